@@ -1,0 +1,327 @@
+"""LangForce: the dual-branch policy and its losses (paper Sec. 3, Eq. 5-9), on a small stand-in VLM.
+
+Three parts, top to bottom:
+1. `TinyVLM`, a small causal transformer standing in for Qwen3-VL: patch embedding of (B, 3, H, W)
+   images into N_v vision tokens, word embeddings for a small instruction vocabulary, a pre-LN causal
+   transformer and an LM head tied to the word embeddings.
+2. `Backbone`, the interface the method needs from any VLM: run one branch ('prior' [v, Q, l],
+   'posterior' [v, l, Q] or 'plain' [v, l]) and return the hidden states, H_Q and the per-token
+   instruction log-probs. `qwen3vl.py` implements it on Hugging Face's Qwen3-VL.
+3. `LangForcePolicy`: the backbone, the queries and the flow-matching head (dit.py), in one of four modes:
+     baseline     QwenGR00T: the head reads the hidden states of the whole [v, l] sequence, no queries
+     queries      the "+ Action Query" ablation: [v, l, Q], the head reads H_Q only
+     vision_only  the instruction removed: the head reads the hidden states of v only
+     langforce    both branches, with the loss of Eq. 9:
+        total = (1 - lam) FM(H_Q^post) + lam FM(sg(H_Q^prior)) - beta LLR
+        LLR   = mean-token log p(l | v, H_Q^prior) - sg(mean-token log p(l | v))     (Eq. 7)
+   Acting always runs one branch (posterior, or plain for the two baselines): no extra cost at test time.
+
+What the stop-gradients do, which the tests check to the bit: FM(sg(H_Q^prior)) trains the action head
+only; -beta LLR is beta times the prior-branch instruction cross-entropy plus a constant, so it trains
+the backbone and the queries and never the head.
+
+NOTE (deviations, all deliberate):
+- vision_only runs [v, l] and conditions on the states of v only; under the causal mask they are exactly
+  the states of [v] alone, and the same pass yields the instruction NLL given v for the collapse meter.
+- The paper extends the VLM vocabulary with K tokens; here Q is a separate parameter (queries.py) written
+  into the input embeddings, which is equivalent and leaves the vocabulary alone.
+- The public code's extras are options, off by default: hard-token LLR (mean over the k instruction tokens
+  with the highest posterior NLL) and the shortcut gate LLR_b * sigmoid((tau - NLL_post_b) / temp) with
+  tau = ratio * EMA of the batch-mean posterior NLL.
+"""
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from dit import DiTConfig, FlowMatchingHead
+from queries import (LatentActionQueries, assemble, build_layout, check_instruction, gather_queries,
+                     instruction_logprobs, mean_token)
+
+MODES = ("baseline", "queries", "vision_only", "langforce")
+
+
+# -----------------------------------------------------------------------------
+# configs
+
+@dataclass
+class VLMConfig:
+    image_size: int = 32      # H = W of the input image
+    patch_size: int = 8       # side of a square patch; N_v = (H / patch)^2 vision tokens
+    vocab_size: int = 32      # instruction vocabulary, pad (id 0) included
+    max_instr_len: int = 16   # L, the longest instruction the position table holds
+    max_queries: int = 64     # the largest K the position table holds
+    d_model: int = 64         # D, the hidden size (the width of H_Q)
+    n_layers: int = 2         # transformer blocks
+    n_heads: int = 4          # attention heads
+    mlp_ratio: float = 4.0    # MLP width / D
+
+    def __post_init__(self):
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
+        for name in ("vocab_size", "max_instr_len", "max_queries", "n_layers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def n_vision(self) -> int:  # N_v
+        return (self.image_size // self.patch_size) ** 2
+
+
+@dataclass
+class LangForceConfig:
+    mode: str = "langforce"   # one of MODES
+    n_queries: int = 8        # K, the number of Latent Action Queries (paper: 64)
+    lam: float = 0.3          # lambda, weight of the prior-branch FM loss (Eq. 9)
+    beta: float = 0.1         # beta, weight of the LLR (Eq. 9)
+    hard_token_k: int = 0     # public-code extra: LLR over the k tokens of highest posterior NLL (0 = all; public: 16)
+    shortcut_gate: bool = False  # public-code extra: weight each sample's LLR by how predictable l is from v
+    gate_ratio: float = 0.7   # tau = gate_ratio * EMA(mean posterior NLL)
+    gate_momentum: float = 0.99  # EMA momentum of that mean
+    gate_temp: float = 0.5    # temperature of the gate's sigmoid
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if not isinstance(self.n_queries, int) or self.n_queries < 1:
+            raise ValueError(f"n_queries (K) must be an integer >= 1, got {self.n_queries!r}")
+        if not 0.0 <= self.lam <= 1.0:
+            raise ValueError(f"lam (lambda) must lie in [0, 1], got {self.lam}")
+        if self.beta < 0 or not math.isfinite(self.beta):
+            raise ValueError(f"beta must be finite and >= 0, got {self.beta}")
+        if self.hard_token_k < 0:
+            raise ValueError(f"hard_token_k must be >= 0, got {self.hard_token_k}")
+
+    @property
+    def uses_queries(self) -> bool:
+        return self.mode in ("queries", "langforce")
+
+
+# -----------------------------------------------------------------------------
+# the backbone interface
+
+@dataclass
+class BranchOutput:
+    """What one pass of the VLM over a branch's sequence gives the method."""
+    hidden: torch.Tensor        # (B, S, D) last-layer hidden states of the whole sequence
+    valid: torch.Tensor         # (B, S) bool, False on padding
+    vision: torch.Tensor        # (B, N_v, D) the hidden states of the vision tokens
+    h_q: torch.Tensor | None    # (B, K, D) H_Q, None for the 'plain' order
+    instr_logp: torch.Tensor    # (B, L) float32 log p(l_j | what precedes l_j), 0 on pads
+    instr_mask: torch.Tensor    # (B, L) bool, True on real instruction tokens
+
+
+class Backbone(nn.Module):
+    """The operations LangForce needs from a VLM. Subclasses set `d_model` and implement forward_branch."""
+    d_model: int
+
+    def forward_branch(self, images: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
+                       queries: torch.Tensor | None, order: str) -> BranchOutput:
+        """images (B, 3, H, W) floats in [0, 1]; instr_ids, instr_mask (B, L) right-padded; queries (K, D)
+        or None; order 'prior' [v, Q, l], 'posterior' [v, l, Q] or 'plain' [v, l]."""
+        raise NotImplementedError
+
+
+# -----------------------------------------------------------------------------
+# the stand-in VLM
+
+class Block(nn.Module):
+    """Pre-LN transformer block; attention obeys an explicit boolean (B, S, S) mask."""
+
+    def __init__(self, cfg: VLMConfig):
+        super().__init__()
+        D = cfg.d_model
+        self.n_heads = cfg.n_heads
+        self.ln1, self.ln2 = nn.LayerNorm(D), nn.LayerNorm(D)
+        self.qkv, self.proj = nn.Linear(D, 3 * D), nn.Linear(D, D)
+        self.mlp = nn.Sequential(nn.Linear(D, int(cfg.mlp_ratio * D)), nn.GELU(), nn.Linear(int(cfg.mlp_ratio * D), D))
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor) -> torch.Tensor:
+        B, S, D = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask[:, None])  # (B, H, S, D/H)
+        x = x + self.proj(a.transpose(1, 2).reshape(B, S, D))
+        return x + self.mlp(self.ln2(x))
+
+
+class TinyVLM(Backbone):
+    def __init__(self, cfg: VLMConfig):
+        super().__init__()
+        self.cfg, self.d_model = cfg, cfg.d_model
+        D = cfg.d_model
+        self.patch = nn.Conv2d(3, D, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        self.words = nn.Embedding(cfg.vocab_size, D)
+        self.pos = nn.Embedding(cfg.n_vision + cfg.max_queries + cfg.max_instr_len, D)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
+        self.ln_f = nn.LayerNorm(D)
+        self.lm_head = nn.Linear(D, cfg.vocab_size, bias=False)
+        self.lm_head.weight = self.words.weight  # tied, as in GPT-2
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m: nn.Module):
+        if isinstance(m, (nn.Linear, nn.Embedding, nn.Conv2d)):
+            nn.init.normal_(m.weight, std=0.02)
+            if getattr(m, "bias", None) is not None:
+                nn.init.zeros_(m.bias)
+
+    def embed_images(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) -> (B, N_v, D) vision token embeddings."""
+        s = self.cfg.image_size
+        if images.dim() != 4 or tuple(images.shape[1:]) != (3, s, s) or not images.is_floating_point():
+            raise ValueError(f"images must be a float tensor of shape (B, 3, {s}, {s}), got shape "
+                             f"{tuple(images.shape)} dtype {images.dtype}")
+        return self.patch(images).flatten(2).transpose(1, 2)
+
+    def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
+        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
+        vision = self.embed_images(images)  # (B, N_v, D)
+        B, N_v, D = vision.shape
+        if instr_ids.shape[0] != B:
+            raise ValueError(f"batch of {B} images but {instr_ids.shape[0]} instructions")
+        if instr_ids.shape[1] > self.cfg.max_instr_len:
+            raise ValueError(f"instruction length {instr_ids.shape[1]} exceeds max_instr_len {self.cfg.max_instr_len}")
+        K = 0 if queries is None else queries.shape[0]
+        if K > self.cfg.max_queries:
+            raise ValueError(f"K = {K} queries exceed max_queries {self.cfg.max_queries}")
+        layout = build_layout(N_v, instr_mask, K, order)
+        x = assemble(layout, vision, self.words(instr_ids), queries) + self.pos(layout.position_ids)  # (B, S, D)
+        for block in self.blocks:
+            x = block(x, layout.attn_mask)
+        hidden = self.ln_f(x)
+        return BranchOutput(
+            hidden=hidden, valid=layout.valid, vision=hidden[:, layout.vision_pos],
+            h_q=gather_queries(hidden, layout) if K else None,
+            instr_logp=instruction_logprobs(hidden, layout, instr_ids, self.lm_head),
+            instr_mask=instr_mask)
+
+
+# -----------------------------------------------------------------------------
+# the method
+
+class LangForcePolicy(nn.Module):
+    def __init__(self, backbone: Backbone, cfg: LangForceConfig, head_cfg: DiTConfig):
+        super().__init__()
+        if head_cfg.cond_dim != backbone.d_model:
+            raise ValueError(f"head cond_dim {head_cfg.cond_dim} != backbone d_model {backbone.d_model}")
+        self.cfg, self.backbone = cfg, backbone
+        self.queries = LatentActionQueries(cfg.n_queries, backbone.d_model) if cfg.uses_queries else None
+        self.head = FlowMatchingHead(head_cfg)
+        # EMA of the batch-mean posterior NLL for the shortcut gate; NaN until the first batch.
+        self.register_buffer("gate_nll_ema", torch.tensor(float("nan")))
+
+    def _branch(self, images, instr_ids, instr_mask, order) -> BranchOutput:
+        q = self.queries() if order != "plain" else None
+        return self.backbone.forward_branch(images, instr_ids, instr_mask, q, order)
+
+    def _condition(self, out: BranchOutput) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The head's condition C and its mask, read from the acting branch of this mode."""
+        if self.cfg.mode == "baseline":
+            return out.hidden, out.valid          # (B, S, D): every token of [v, l]
+        if self.cfg.mode == "vision_only":
+            return out.vision, None               # (B, N_v, D)
+        return out.h_q, None                      # (B, K, D): H_Q^post
+
+    def _acting_order(self) -> str:
+        return "posterior" if self.cfg.uses_queries else "plain"
+
+    def condition(self, images, instr_ids, instr_mask) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """C (B, K', D) and its mask for pi(a | v, l): one pass of the acting branch."""
+        return self._condition(self._branch(images, instr_ids, instr_mask, self._acting_order()))
+
+    def llr(self, prior: BranchOutput, post: BranchOutput) -> torch.Tensor:
+        """Eq. 7 per sample: mean-token log p(l | v, H_Q^prior) - sg(mean-token log p(l | v)), (B,)."""
+        mask = prior.instr_mask
+        lp_post = post.instr_logp.detach()
+        if self.cfg.hard_token_k:
+            # keep, per sample, the k real tokens that the posterior finds hardest to predict from v
+            hardness = (-lp_post).masked_fill(~mask, -float("inf"))
+            k = min(self.cfg.hard_token_k, mask.shape[1])
+            top = hardness.topk(k, dim=1).indices                               # (B, k)
+            mask = torch.zeros_like(mask).scatter(1, top, True) & mask
+        llr = mean_token(prior.instr_logp, mask) - mean_token(lp_post, mask)    # (B,)
+        if self.cfg.shortcut_gate:
+            nll_post = -mean_token(lp_post, post.instr_mask)                    # (B,)
+            if self.training:
+                m, batch_mean = self.cfg.gate_momentum, nll_post.mean()
+                ema = self.gate_nll_ema
+                self.gate_nll_ema.copy_(batch_mean if torch.isnan(ema) else m * ema + (1 - m) * batch_mean)
+            tau = self.cfg.gate_ratio * self.gate_nll_ema
+            llr = llr * torch.sigmoid((tau - nll_post) / self.cfg.gate_temp)
+        return llr
+
+    def loss(self, images, instr_ids, instr_mask, actions, state=None) -> dict[str, torch.Tensor]:
+        """Every term of Eq. 9 separately, plus the two instruction NLLs (nats/token) and the total.
+
+        Terms a mode does not compute are NaN, so a log can never mistake 'absent' for 'zero'.
+        """
+        B, T, A = actions.shape
+        nan = torch.tensor(float("nan"))
+        post = self._branch(images, instr_ids, instr_mask, self._acting_order())
+        cond, cond_mask = self._condition(post)
+        fm_post = self.head.loss(actions, cond, cond_mask=cond_mask, state=state)
+        nll_post = -mean_token(post.instr_logp, instr_mask).mean().detach()
+        if self.cfg.mode != "langforce":
+            return dict(total=fm_post, fm_post=fm_post.detach(), fm_prior=nan, llr=nan, nll_post=nll_post, nll_prior=nan)
+        prior = self._branch(images, instr_ids, instr_mask, "prior")
+        fm_prior = self.head.loss(actions, prior.h_q.detach(), state=state)   # sg(H_Q^prior): head only
+        llr = self.llr(prior, post).mean()
+        lam, beta = self.cfg.lam, self.cfg.beta
+        total = (1 - lam) * fm_post + lam * fm_prior - beta * llr
+        nll_prior = -mean_token(prior.instr_logp, instr_mask).mean().detach()
+        return dict(total=total, fm_post=fm_post.detach(), fm_prior=fm_prior.detach(), llr=llr.detach(),
+                    nll_post=nll_post, nll_prior=nll_prior)
+
+    @torch.no_grad()
+    def act(self, images, instr_ids, instr_mask, state=None, steps: int = 4, generator=None,
+            guidance: float | None = None) -> torch.Tensor:
+        """Sample an action chunk (B, T, A) from the acting branch (one backbone pass).
+
+        guidance=w (langforce only) also runs the prior branch and samples with
+        v = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)); w = 1 is plain posterior sampling.
+        """
+        cond, cond_mask = self.condition(images, instr_ids, instr_mask)
+        if guidance is None:
+            return self.head.sample(cond, cond_mask=cond_mask, state=state, steps=steps, generator=generator)
+        if self.cfg.mode != "langforce":
+            raise ValueError(f"guidance needs the prior branch of mode 'langforce', not mode {self.cfg.mode!r}")
+        prior = self._branch(images, instr_ids, instr_mask, "prior")
+        return self.head.sample(cond, state=state, steps=steps, generator=generator, cond_neg=prior.h_q, w=guidance)
+
+
+def build_policy(vlm_cfg: VLMConfig, cfg: LangForceConfig, head_cfg: DiTConfig) -> LangForcePolicy:
+    """A policy on the stand-in VLM, with the head's condition width set to the VLM's."""
+    head_cfg = DiTConfig(**{**head_cfg.__dict__, "cond_dim": vlm_cfg.d_model})
+    return LangForcePolicy(TinyVLM(vlm_cfg), cfg, head_cfg)
+
+
+if __name__ == "__main__":
+    # Train every mode briefly on one random batch and print every loss term.
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    vlm_cfg, head_cfg = VLMConfig(), DiTConfig()
+    B, L = 32, 8
+    images = torch.rand(B, 3, vlm_cfg.image_size, vlm_cfg.image_size)
+    lengths = torch.randint(3, L + 1, (B,))
+    instr_mask = torch.arange(L)[None] < lengths[:, None]
+    instr_ids = torch.randint(1, vlm_cfg.vocab_size, (B, L)).masked_fill(~instr_mask, 0)
+    actions = torch.randn(B, head_cfg.horizon, head_cfg.action_dim).clamp(-1, 1)
+    for mode in MODES:
+        policy = build_policy(vlm_cfg, LangForceConfig(mode=mode), head_cfg)
+        opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+        n_params = sum(p.numel() for p in policy.parameters())
+        for step in range(61):
+            terms = policy.loss(images, instr_ids, instr_mask, actions)
+            opt.zero_grad()
+            terms["total"].backward()
+            opt.step()
+            if step % 30 == 0:
+                print(f"{mode:12s} ({n_params / 1e3:.0f}k params) step {step:3d} "
+                      + " ".join(f"{k} {v.item():7.4f}" for k, v in terms.items()))
+        chunk = policy.act(images[:2], instr_ids[:2], instr_mask[:2], generator=torch.Generator().manual_seed(0))
+        print(f"{mode:12s} act -> chunk of shape {tuple(chunk.shape)}")
