@@ -1,0 +1,59 @@
+"""Speed of the toy world on one thread: physics steps/s, env steps/s with rendering, renderer frames/s,
+expert demos/s through generate_dataset, and resets/s.
+
+    python benchmarks/bench_env.py
+"""
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread, like every process on this machine
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import toy_env  # noqa: E402
+
+
+def rate(fn, n, repeats=3):
+    """Best of `repeats` runs of n calls, in calls per second (the best run is the least disturbed)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for i in range(n):
+            fn(i)
+        best = min(best, time.perf_counter() - t)
+    return n / best
+
+
+def main():
+    cfg = toy_env.EnvConfig(terminate_on_any=False, max_steps=10**9)
+    env = toy_env.PushEnv(cfg)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).uniform(-1, 1, (20_000, 2)).astype(np.float32)
+    print(f"physics steps/s (control steps of {cfg.substeps} substeps, no render): "
+          f"{rate(lambda i: env._physics_step(actions[i]), 20_000):10.0f}")
+    print(f"env.step/s with a {cfg.image_size}x{cfg.image_size} observation:            "
+          f"{rate(lambda i: env.step(actions[i]), 5_000):10.0f}")
+    state = env.get_state()
+    for size in (32, 64, 256):
+        n = 20_000 if size < 256 else 1_000
+        print(f"renderer frames/s at {size:3d}x{size:<3d}:                          "
+              f"{rate(lambda i: toy_env.render(state, cfg, size), n):10.0f}")
+    print(f"resets/s (layout sampling, space build, first frame):       "
+          f"{rate(lambda i: env.reset(seed=i), 2_000):10.0f}")
+    n_demos = 500
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        data = toy_env.generate_dataset(toy_env.EnvConfig(), n_demos, horizon=8, seed=0, cache_dir=tmp,
+                                        progress=False)
+        dt = time.perf_counter() - t
+    print(f"expert demos/s (generate_dataset, {n_demos} demos, {len(data['task'])} samples):    "
+          f"{n_demos / dt:10.0f}   ({dt:.1f} s in all, {len(data['task']) / n_demos:.1f} steps/demo)")
+
+
+if __name__ == "__main__":
+    main()
