@@ -1,0 +1,684 @@
+"""train.py: information collapse on the toy world, and an honest measurement of whether the LLR fixes it.
+
+    python train.py                  goal-driven data (deterministic regime, H(l|v) = 0)
+    python train.py --ambiguous      ambiguous data (H(l|v) = log #tasks)
+    python train.py --rho 0.1        graded: a fraction rho of the scenes is ambiguous
+    python train.py --quick          the same path in under a minute (CI)
+    python train.py --calibrate      the cue against the words (NOTES.md section 7)
+    python train.py --claims         the claims study (claims.py): every claim of the paper, with a verdict
+
+Stages: expert data in one regime (toy_env.py); an optional stand-in for VLM pretraining (grounded
+captioning of scenes whose cue is unrelated to the words); post-training in one of the four modes of
+langforce.py; evaluation in closed loop on fixed scenes with fixed sampling noise. Runs of different seeds
+and methods go to parallel one-thread processes. Every loss term is logged separately.
+
+What is measured (per run, then mean and 95% interval over seeds):
+- success in distribution; on the counterfactual splits (cue and words disagree) the rate of following the
+  words and the rate of following the scene, per factor; success on the out-of-distribution splits (no
+  usable cue); success with a blank and with a shuffled instruction;
+- the instruction NLL given v (posterior branch) and given v, Q (prior branch), beside the exact H(l|v);
+- the policy's I(l; a | v) on ambiguous scenes, by Bayes inversion over the instructions with dit.log_prob;
+- for langforce, guided sampling with the prior branch as the negative condition.
+"""
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+import toy_env
+from dit import DiTConfig
+from langforce import MODES, LangForceConfig, LangForcePolicy, TinyVLM, VLMConfig
+
+T_95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+SPLITS = ("train", "cf_block", "cf_goal", "cf_both", "ood_nocue", "ood_novel")
+
+
+# -----------------------------------------------------------------------------
+# config
+
+@dataclass
+class RunConfig:
+    mode: str = "langforce"     # one of langforce.MODES
+    seed: int = 0               # seeds data order, initialisation, noise; evaluation scenes are fixed separately
+    regime: str = "deterministic"  # toy_env regime of the training data
+    rho: float = 0.0            # ambiguous fraction for regime 'graded'
+    cue_strength: float = 1.0   # how visible the scene's task cue is (toy_env; set by --calibrate)
+    pretrain: bool = False      # start from the captioning-pretrained backbone
+    steps: int = 600            # optimizer steps of post-training
+    batch_size: int = 64        # B
+    lr: float = 1e-3            # peak AdamW learning rate (linear warm-up, cosine decay to 10%)
+    n_demos: int = 1000         # expert demonstrations in the training set
+    horizon: int = 8            # T, action chunk length
+    n_action_steps: int = 4     # actions executed per chunk in closed loop
+    n_queries: int = 8          # K
+    lam: float = 0.3            # lambda (Eq. 9)
+    beta: float = 0.1           # beta (Eq. 9)
+    d_model: int = 64           # D of the stand-in VLM
+    head_depth: int = 2         # DiT blocks (cross- and self-attention alternate)
+    n_layers: int = 2           # layers of the stand-in VLM
+    eval_episodes: int = 40     # episodes (scenes) per evaluation split
+    cmi_states: int = 8         # ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)
+    backbone: str = "tiny"      # 'tiny' (langforce.TinyVLM), 'qwen3vl-tiny' or 'qwen3vl'
+    model_id: str = ""          # Hugging Face id or local directory for backbone 'qwen3vl'
+    resize_to: int = 0          # backbone 'qwen3vl': resize images to this side first (0: keep 32; 4B needs 32k)
+    device: str = "cpu"         # torch device ('cuda' for a real Qwen3-VL)
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.backbone not in ("tiny", "qwen3vl-tiny", "qwen3vl"):
+            raise ValueError(f"backbone must be 'tiny', 'qwen3vl-tiny' or 'qwen3vl', got {self.backbone!r}")
+        if self.backbone == "qwen3vl" and not self.model_id:
+            raise ValueError("backbone 'qwen3vl' needs --model-id (a Hugging Face id or a local directory)")
+        if self.pretrain and self.backbone != "tiny":
+            raise ValueError(f"pretraining is the stand-in for a pretrained VLM; backbone {self.backbone!r} is one")
+        for name in ("steps", "batch_size", "n_demos", "horizon", "n_action_steps", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_action_steps > self.horizon:
+            raise ValueError(f"n_action_steps {self.n_action_steps} exceeds the horizon {self.horizon}")
+
+    @property
+    def name(self) -> str:
+        extra = "" if (self.lam, self.beta, self.n_queries) == (0.3, 0.1, 8) else \
+            f"_lam{self.lam}_beta{self.beta}_K{self.n_queries}"
+        return f"{self.mode}{extra}_s{self.seed}"
+
+    def env_config(self, split: str = "train") -> "toy_env.EnvConfig":
+        return toy_env.EnvConfig(regime=self.regime, rho=self.rho, cue_strength=self.cue_strength, split=split)
+
+
+# -----------------------------------------------------------------------------
+# small helpers: atomic files, statistics, seeding
+
+def atomic_write(path: str, write) -> None:
+    """Write through a temporary file and rename, so an interrupted run never leaves half a file."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save_json(obj, path: str) -> None:
+    atomic_write(path, lambda p: open(p, "w").write(json.dumps(obj, indent=1, sort_keys=True)))
+
+
+def mean_ci(values) -> tuple[float, float]:
+    """Mean and half-width of the 95% t-interval (NaN half-width for a single value)."""
+    v = np.asarray([x for x in values if x is not None and not math.isnan(x)], dtype=float)
+    if len(v) == 0:
+        return float("nan"), float("nan")
+    if len(v) == 1:
+        return float(v[0]), float("nan")
+    return float(v.mean()), float(T_95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v)))
+
+
+def config_hash(obj) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+def to_model_inputs(images: np.ndarray, instr: np.ndarray, agent: np.ndarray | None = None, device="cpu"):
+    """uint8 (B, H, W, 3), int (B, L), float (B, 2) -> the policy's tensors."""
+    x = torch.as_tensor(images, device=device).permute(0, 3, 1, 2).float().div(255.0)  # (B, 3, H, W)
+    ids = torch.as_tensor(instr, dtype=torch.long, device=device)
+    state = None if agent is None else torch.as_tensor(agent, dtype=torch.float32, device=device)
+    return x, ids, ids != toy_env.PAD_ID, state
+
+
+# -----------------------------------------------------------------------------
+# model
+
+def make_backbone(cfg: RunConfig):
+    if cfg.backbone == "tiny":
+        return TinyVLM(VLMConfig(image_size=32, patch_size=8, vocab_size=len(toy_env.VOCAB),
+                                 max_instr_len=toy_env.MAX_INSTR_LEN, max_queries=max(64, cfg.n_queries),
+                                 d_model=cfg.d_model, n_layers=cfg.n_layers))
+    from qwen3vl import Qwen3VLBackbone  # optional dependency: transformers
+    if cfg.backbone == "qwen3vl-tiny":
+        return Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=32, seed=cfg.seed)
+    dtype = torch.bfloat16 if cfg.device.startswith("cuda") else torch.float32
+    return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_env.VOCAB), resize_to=cfg.resize_to or None,
+                                           dtype=dtype)
+
+
+def make_policy(cfg: RunConfig) -> LangForcePolicy:
+    torch.manual_seed(cfg.seed)
+    backbone = make_backbone(cfg)
+    head = DiTConfig(action_dim=2, horizon=cfg.horizon, cond_dim=backbone.d_model, state_dim=2,
+                     width=64, depth=cfg.head_depth, n_heads=4, repeats=1)
+    return LangForcePolicy(backbone, LangForceConfig(mode=cfg.mode, n_queries=cfg.n_queries,
+                                                     lam=cfg.lam, beta=cfg.beta), head).to(cfg.device)
+
+
+def policy_fn(policy: LangForcePolicy, seed: int, guidance: float | None = None):
+    """The batched callable toy_env.evaluate drives; its sampling noise is fixed by `seed`."""
+    device = next(policy.parameters()).device
+    gen = torch.Generator(device).manual_seed(seed)
+
+    def act(images, agent, instr):
+        x, ids, mask, state = to_model_inputs(images, instr, agent, device)
+        return policy.act(x, ids, mask, state=state, generator=gen, guidance=guidance).cpu().numpy()
+    return act
+
+
+# -----------------------------------------------------------------------------
+# stage 1: the stand-in for VLM pretraining (grounded captioning)
+
+def caption_dataset(env_cfg, n_scenes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Scenes and true captions, e.g. "the blue block right the red block left": each block, in random
+    order, with the goal zone it lies nearest to. The cue is drawn but no word describes it."""
+    env, rng = toy_env.PushEnv(env_cfg), np.random.default_rng(seed)
+    names = [b for b, _ in toy_env.task_names(env_cfg)[::env_cfg.n_goals]]
+    images, captions = [], []
+    for s in toy_env.eval_seeds(seed, n_scenes):
+        obs, _ = env.reset(seed=s)
+        st = env.get_state()
+        words = []
+        for b in rng.permutation(env_cfg.n_blocks):
+            g = int(np.argmin(np.linalg.norm(st.goals - st.blocks[b, :2], axis=1)))
+            words += ["the", names[b], "block", toy_env.GOAL_NAMES[g]]
+        images.append(obs["image"])
+        captions.append(toy_env.encode_instruction(" ".join(words)))
+    return np.stack(images), np.stack(captions)
+
+
+def pretrain_backbone(cfg: RunConfig, cache_dir: str = "runs/cache", steps: int = 1500, n_scenes: int = 3000) -> str:
+    """Train the stand-in VLM to caption diverse scenes; the cue is present but unrelated to the words.
+
+    The captions state true facts of the scene in the instruction vocabulary (caption_dataset), so the
+    backbone learns to ground the words -- what a pretrained Qwen3-VL brings to VLA post-training.
+    Returns the path of the cached checkpoint, shared by every method of a comparison.
+    """
+    key = config_hash(dict(d=cfg.d_model, n=cfg.n_layers, cue=cfg.cue_strength, steps=steps, scenes=n_scenes, v=1))
+    path = os.path.join(cache_dir, f"pretrain_{key}.pt")
+    if os.path.exists(path):
+        return path
+    torch.manual_seed(12345)
+    images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cfg.cue_strength),
+                                       n_scenes, seed=777)
+    backbone = make_backbone(dataclasses.replace(cfg, backbone="tiny"))
+    opt = torch.optim.AdamW(backbone.parameters(), lr=1e-3)
+    gen = torch.Generator().manual_seed(0)
+    for step in range(steps):
+        idx = torch.randint(0, len(images), (cfg.batch_size,), generator=gen).numpy()
+        x, ids, mask, _ = to_model_inputs(images[idx], captions[idx])
+        out = backbone.forward_branch(x, ids, mask, None, "plain")
+        loss = -(out.instr_logp.sum() / mask.sum())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 250 == 0 or step == steps - 1:
+            print(f"pretrain step {step:5d} caption nll {loss.item():.4f} nats/token", flush=True)
+    atomic_write(path, lambda p: torch.save(backbone.state_dict(), p))
+    return path
+
+
+def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0) -> float:
+    """Held-out caption NLL (nats/token): how much of its 'pretrained' language a backbone kept (C8)."""
+    images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cue_strength),
+                                       n_scenes, seed=778)  # other scenes than pretraining's
+    with torch.no_grad():
+        x, ids, mask, _ = to_model_inputs(images, captions)
+        out = backbone.forward_branch(x, ids, mask, None, "plain")
+    return float(-(out.instr_logp.sum() / mask.sum()))
+
+
+# -----------------------------------------------------------------------------
+# stage 2: post-training
+
+def lr_at(step: int, cfg: RunConfig) -> float:
+    warmup = min(100, cfg.steps // 10)
+    if step < warmup:
+        return cfg.lr * (step + 1) / warmup
+    progress = (step - warmup) / max(1, cfg.steps - warmup)
+    return cfg.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
+
+
+def load_data(cfg: RunConfig, n_demos: int, seed: int) -> dict:
+    return toy_env.generate_dataset(cfg.env_config(), n_demos=n_demos, horizon=cfg.horizon, seed=seed,
+                                    cache_dir="data", progress=False)
+
+
+def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | None = None,
+          log_every: int = 25, ckpt_every: int = 250, pretrained: str | None = None) -> LangForcePolicy:
+    """Post-train one policy. Checkpoints atomically; `resume` continues from the last one and ends exactly
+    where an uninterrupted run ends (the checkpoint holds the optimizer, both RNG states and the log).
+    `stop_after` stops (and checkpoints) after that many steps, as an interruption would."""
+    data = load_data(cfg, cfg.n_demos, seed=cfg.seed)
+    policy = make_policy(cfg)
+    if pretrained:
+        policy.backbone.load_state_dict(torch.load(pretrained, weights_only=True, map_location=cfg.device))
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=0.01)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    ckpt_path = os.path.join(out_dir, "checkpoint.pt")
+    step, log, acc = 0, [], {}
+    if resume and os.path.exists(ckpt_path):
+        ck = torch.load(ckpt_path, weights_only=True, map_location=cfg.device)
+        policy.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        step, log, acc = ck["step"], ck["log"], ck["acc"]
+        torch.set_rng_state(ck["rng"].cpu())
+        gen.set_state(ck["gen"])
+
+    def checkpoint():
+        ck = dict(model=policy.state_dict(), opt=opt.state_dict(), step=step, log=log, acc=acc,
+                  rng=torch.get_rng_state(), gen=gen.get_state(), config=dataclasses.asdict(cfg))
+        atomic_write(ckpt_path, lambda p: torch.save(ck, p))
+
+    N = len(data["task"])
+    policy.train()
+    t0 = time.time()
+    while step < min(cfg.steps, stop_after or cfg.steps):
+        idx = torch.randint(0, N, (cfg.batch_size,), generator=gen).numpy()
+        x, ids, mask, state = to_model_inputs(data["images"][idx], data["instruction"][idx], data["agent"][idx],
+                                              cfg.device)
+        actions = torch.as_tensor(data["actions"][idx], device=cfg.device)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, cfg)
+        terms = policy.loss(x, ids, mask, actions, state=state)
+        if not torch.isfinite(terms["total"]):
+            raise FloatingPointError(f"{cfg.name}: loss is {terms['total'].item()} at step {step}: "
+                                     + ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items()))
+        opt.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        step += 1
+        for k, v in terms.items():
+            acc[k] = acc.get(k, 0.0) + v.item()
+        if step % log_every == 0 or step == cfg.steps:
+            n = step - (log[-1]["step"] if log else 0)
+            log.append(dict(step=step, **{k: v / n for k, v in acc.items()}))
+            acc = {}
+            if step % (log_every * 20) == 0:
+                print(f"  {cfg.name} step {step}/{cfg.steps} " + " ".join(
+                    f"{k} {v:.3f}" for k, v in log[-1].items() if k != "step") + f" ({time.time() - t0:.0f}s)",
+                    flush=True)
+        if step % ckpt_every == 0 or step == cfg.steps or step == stop_after:
+            checkpoint()
+    policy.eval()
+    return policy
+
+
+# -----------------------------------------------------------------------------
+# stage 3: evaluation
+
+def closed_loop(policy, cfg: RunConfig, split: str, override=None, guidance=None, seed: int = 0) -> list[dict]:
+    return toy_env.evaluate(policy_fn(policy, seed=seed + 1, guidance=guidance), cfg.env_config(split),
+                            n_episodes=cfg.eval_episodes, seed=seed,
+                            n_action_steps=cfg.n_action_steps, instruction_override=override)
+
+
+def rate(episodes, key) -> float:
+    return float(np.mean([key(e) for e in episodes]))
+
+
+def expert_chunk(env, seed: int, task: int, T: int) -> np.ndarray:
+    """The expert's first T actions for `task` from the scene of `seed` (zero-padded past its end)."""
+    env.reset(seed=seed, options={"task": task})
+    chunk = np.zeros((T, 2), np.float32)
+    for k in range(T):
+        chunk[k] = toy_env.expert_action(env)
+        if any(env.step(chunk[k])[2:4]):
+            break
+    return chunk
+
+
+@torch.no_grad()
+def intent(policy, cfg: RunConfig, split: str, seed: int = 0) -> dict:
+    """Open loop, first chunk of each scene: which task's expert chunk is the sampled chunk nearest to?
+    Returns the rate at which that is the instructed task (words) and the cue's task (scene; -1 where
+    there is no cue). Chance is 1 / #tasks. Cheap, and informative where closed-loop success is low."""
+    env_cfg = cfg.env_config(split)
+    env = toy_env.PushEnv(env_cfg)
+    seeds = toy_env.eval_seeds(seed, cfg.eval_episodes)
+    first = [env.reset(seed=s) for s in seeds]
+    obs = [o for o, _ in first]
+    chunks = policy_fn(policy, seed=seed + 2)(np.stack([o["image"] for o in obs]), np.stack([o["agent"] for o in obs]),
+                                              np.stack([o["instruction"] for o in obs]))
+    chosen = []
+    for s, chunk in zip(seeds, chunks):
+        experts = np.stack([expert_chunk(env, s, t, cfg.horizon) for t in range(env_cfg.n_tasks)])  # (n, T, 2)
+        chosen.append(int(np.argmin(((experts - chunk) ** 2).mean((1, 2)))))
+    words = np.mean([c == info["task"] for c, (_, info) in zip(chosen, first)])
+    scene = np.mean([c == info["cue_task"] for c, (_, info) in zip(chosen, first)])
+    return {f"intent_{split}_words": float(words), f"intent_{split}_scene": float(scene)}
+
+
+@torch.no_grad()
+def instruction_nll(policy, cfg: RunConfig) -> dict:
+    """NLL of the instruction given v and given v, Q^prior (nats per token and per instruction)."""
+    data = load_data(cfg, n_demos=40, seed=999)  # held-out demos: no training seed reaches 999
+    idx = np.arange(min(512, len(data["task"])))
+    x, ids, mask, _ = to_model_inputs(data["images"][idx], data["instruction"][idx], device=cfg.device)
+    out = {}
+    orders = [("post", "posterior" if policy.cfg.uses_queries else "plain")]
+    if policy.cfg.mode == "langforce":
+        orders.append(("prior", "prior"))
+    for name, order in orders:
+        b = policy._branch(x, ids, mask, order)
+        out[f"nll_{name}_token"] = float(-(b.instr_logp.sum() / mask.sum()))
+        out[f"nll_{name}_instr"] = float(-b.instr_logp.sum(1).mean())
+    return out
+
+
+@torch.no_grad()
+def conditional_mi(policy, cfg: RunConfig, n_states: int, seed: int = 0, ode_steps: int = 8) -> dict:
+    """I(l; a | v) of the policy on ambiguous scenes with a uniform instruction, by Bayes inversion:
+    mean over states and l of log pi(a | v, l) - log mean_l' pi(a | v, l'), with a ~ pi(. | v, l)."""
+    env_cfg = toy_env.EnvConfig(regime="ambiguous", cue_strength=cfg.cue_strength)
+    env = toy_env.PushEnv(env_cfg)
+    first = [env.reset(seed=s)[0] for s in toy_env.eval_seeds(9, n_states)]
+    images, agent = np.stack([o["image"] for o in first]), np.stack([o["agent"] for o in first])
+    instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(t, 1)) for t in toy_env.task_names(env_cfg)])
+    n_l = len(instr)
+    # every (state, instruction) pair: (n_states * n_l, ...)
+    rep = lambda a: np.repeat(a, n_l, axis=0)
+    x, ids, mask, state = to_model_inputs(rep(images), np.tile(instr, (n_states, 1)), rep(agent), cfg.device)
+    cond, cond_mask = policy.condition(x, ids, mask)
+    gen = torch.Generator(cfg.device).manual_seed(seed)
+    a = policy.head.sample(cond, cond_mask=cond_mask, state=state, generator=gen)   # (S*n_l, T, A)
+    # score each sampled chunk under every instruction of its state
+    pick = lambda t: t.view(n_states, 1, n_l, *t.shape[1:]).expand(-1, n_l, -1, *[-1] * (t.dim() - 1)) \
+        .reshape(-1, *t.shape[1:])
+    a_rep = a.view(n_states, n_l, 1, *a.shape[1:]).expand(-1, -1, n_l, -1, -1).reshape(-1, *a.shape[1:])
+    logp = policy.head.log_prob(a_rep, pick(cond), cond_mask=None if cond_mask is None else pick(cond_mask),
+                                state=pick(state), steps=ode_steps).view(n_states, n_l, n_l)
+    own = logp.diagonal(dim1=1, dim2=2)                                      # log pi(a_l | v, l)
+    mix = torch.logsumexp(logp, dim=2) - math.log(n_l)                     # log mean_l' pi(a_l | v, l')
+    cmi = float((own - mix).mean())
+    return dict(cmi_nats=cmi, cmi_frac=cmi / math.log(n_l))
+
+
+def evaluate(policy, cfg: RunConfig) -> dict:
+    """Every behavioural and information metric of one trained policy."""
+    m = {}
+    ep = {s: closed_loop(policy, cfg, s) for s in SPLITS}
+    m["id_success"] = rate(ep["train"], lambda e: e["success"])
+    for s in ("cf_block", "cf_goal", "cf_both"):
+        m[f"{s}_words"] = rate(ep[s], lambda e: e["completed"] == e["task"])
+        m[f"{s}_scene"] = rate(ep[s], lambda e: e["completed"] == e["cue_task"])
+    for s in ("ood_nocue", "ood_novel"):
+        m[f"{s}_success"] = rate(ep[s], lambda e: e["success"])
+    for o in ("blank", "shuffled"):
+        m[f"{o}_success"] = rate(closed_loop(policy, cfg, "train", override=o), lambda e: e["success"])
+    for s in SPLITS:
+        m.update(intent(policy, cfg, s))
+    # how much the policy acts on the words: task choice with no cue, and against the cue
+    m["words_score"] = float(np.mean([m["intent_ood_nocue_words"], m["intent_cf_both_words"]]))
+    m.update(instruction_nll(policy, cfg))
+    m["H_l_given_v"] = toy_env.task_entropy(cfg.env_config())
+    if cfg.cmi_states:
+        m.update(conditional_mi(policy, cfg, cfg.cmi_states))
+    if policy.cfg.mode == "langforce":
+        for w in (0.0, 1.0, 2.0, 3.0):
+            m[f"guided_w{w:g}_ood_nocue"] = rate(closed_loop(policy, cfg, "ood_nocue", guidance=w), lambda e: e["success"])
+            m[f"guided_w{w:g}_cf_both_words"] = rate(closed_loop(policy, cfg, "cf_both", guidance=w),
+                                                     lambda e: e["completed"] == e["task"])
+    if cfg.backbone == "tiny":
+        m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength)
+    return m
+
+
+# -----------------------------------------------------------------------------
+# one run, and many in parallel
+
+def run_one(args: tuple) -> dict:
+    """Train (or resume) and evaluate one config in its own directory; returns its metrics."""
+    cfg, out_dir, resume, pretrained = args
+    torch.set_num_threads(1)
+    metrics_path = os.path.join(out_dir, "metrics.json")
+    if resume and os.path.exists(metrics_path):
+        return json.load(open(metrics_path))
+    t0 = time.time()
+    policy = train(cfg, out_dir, resume=resume, pretrained=pretrained if cfg.pretrain else None)
+    log = torch.load(os.path.join(out_dir, "checkpoint.pt"), weights_only=True)["log"]
+    metrics = dict(config=dataclasses.asdict(cfg), log=log, **evaluate(policy, cfg),
+                   fm_post_final=float(np.mean([e["fm_post"] for e in log[-4:]])))
+    save_json(metrics, metrics_path)
+    print(f"  done {cfg.name} ({cfg.regime}, rho {cfg.rho:g}{', pretrained' if cfg.pretrain else ''}) in "
+          f"{time.time() - t0:.0f}s: ID choice {metrics['intent_train_words']:.2f}, words score "
+          f"{metrics['words_score']:.2f}, ID success {metrics['id_success']:.2f}", flush=True)
+    return metrics
+
+
+def run_many(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2) -> list[dict]:
+    """Run configs in parallel one-thread processes (processes x threads <= 2 cores)."""
+    pretrained = pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
+    jobs = [(c, os.path.join(out_dir, ("pre_" if c.pretrain else "") + f"{c.regime}_rho{c.rho:g}", c.name),
+             resume, pretrained) for c in cfgs]
+    print(f"{len(jobs)} runs on {workers} worker(s)", flush=True)
+    if workers == 1 or len(jobs) == 1:
+        return [run_one(j) for j in jobs]
+    import multiprocessing as mp
+    with mp.get_context("spawn").Pool(workers) as pool:
+        results = []
+        for i, r in enumerate(pool.imap(run_one, jobs), 1):
+            print(f"[{i}/{len(jobs)}] finished", flush=True)
+            results.append(r)
+    return results
+
+
+# -----------------------------------------------------------------------------
+# tables and plots
+
+TABLE = [("intent_train_words", "ID choice"), ("intent_cf_both_words", "CF choice: words"),
+         ("intent_cf_both_scene", "CF choice: scene"), ("intent_ood_nocue_words", "no-cue choice"),
+         ("intent_ood_novel_words", "novel-cue choice"), ("id_success", "ID success"), ("ood_nocue_success", "no-cue success"),
+         ("blank_success", "blank-l success"), ("fm_post_final", "final FM"), ("nll_post_token", "NLL l|v"),
+         ("cmi_frac", "I(l;a|v)/log n")]
+
+
+def summarise(results: list[dict]) -> dict:
+    """{method: {metric: (mean, ci)}} over seeds."""
+    by = {}
+    for r in results:
+        c = r["config"]
+        key = c["mode"] + ("" if (c["lam"], c["beta"], c["n_queries"]) == (0.3, 0.1, 8)
+                           else f" (lam {c['lam']}, beta {c['beta']}, K {c['n_queries']})")
+        by.setdefault(key, []).append(r)
+    return {k: {m: mean_ci([r.get(m, float("nan")) for r in rs]) for m in rs[0] if m not in ("config", "log")}
+            | {"n_seeds": (len(rs), 0.0)} for k, rs in by.items()}
+
+
+def results_table(summary: dict) -> str:
+    fmt = lambda mc: f"{mc[0]:.2f}" + ("" if math.isnan(mc[1]) else f" ± {mc[1]:.2f}")
+    lines = ["| method | seeds | " + " | ".join(n for _, n in TABLE) + " |", "|---" * (len(TABLE) + 2) + "|"]
+    for method, s in summary.items():
+        lines.append(f"| {method} | {s['n_seeds'][0]} | " + " | ".join(fmt(s.get(k, (float('nan'),) * 2))
+                                                                     for k, _ in TABLE) + " |")
+    return "\n".join(lines)
+
+
+def plot_results(results: list[dict], out_dir: str) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    paths = []
+    methods = sorted({r["config"]["mode"] for r in results}, key=MODES.index)
+    colors = dict(zip(MODES, ["tab:blue", "tab:orange", "tab:gray", "tab:green"]))
+    terms = ["fm_post", "fm_prior", "llr", "nll_post", "nll_prior"]
+    fig, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2))
+    for ax, term in zip(axes, terms):
+        for m in methods:
+            logs = [r["log"] for r in results if r["config"]["mode"] == m]
+            steps = [e["step"] for e in logs[0]]
+            vals = np.nanmean([[e[term] for e in lg] for lg in logs], axis=0)
+            if not np.all(np.isnan(vals)):
+                ax.plot(steps, vals, label=m, color=colors[m])
+        ax.set(title=term, xlabel="step", ylabel="nats/token" if term.startswith(("nll", "llr")) else "loss")
+        if term.startswith("fm"):
+            ax.set_yscale("log")
+    axes[0].legend()
+    fig.suptitle("Training curves (mean over seeds)")
+    fig.tight_layout()
+    paths.append(os.path.join(out_dir, "loss_curves.png"))
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    summary = summarise(results)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), sharey=True)
+    for ax, s in zip(axes, ("cf_block", "cf_goal", "cf_both")):
+        for i, m in enumerate(k for k in summary if k in methods):
+            for j, (what, hatch) in enumerate((("words", ""), ("scene", "//"))):
+                mu, ci = summary[m][f"intent_{s}_{what}"]
+                ax.bar(i * 3 + j, mu, yerr=0 if math.isnan(ci) else ci, color=colors[m], hatch=hatch,
+                       label=f"{m} follows {what}")
+        ax.axhline(0.25, color="k", lw=0.8, ls=":")
+        ax.set(title=f"counterfactual: {s[3:]} differs", xlabel="method", ylabel="rate of choosing the task", ylim=(0, 1),
+               xticks=[])
+    axes[-1].legend(fontsize=7, loc="upper right")
+    fig.suptitle("Task chosen by the first chunk when cue and words disagree: words (plain) vs scene (hatched); "
+                 "dotted: chance", fontsize=9)
+    fig.tight_layout()
+    paths.append(os.path.join(out_dir, "follows_words_vs_scene.png"))
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+def filmstrip(out_dir: str, run_dirs: dict, cfg: RunConfig, n_frames: int = 6) -> str | None:
+    """One counterfactual episode, baseline beside langforce, from their final checkpoints."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = []
+    for mode, d in run_dirs.items():
+        policy = make_policy(dataclasses.replace(cfg, mode=mode))
+        policy.load_state_dict(torch.load(os.path.join(d, "checkpoint.pt"), weights_only=True)["model"])
+        policy.eval()
+        act = policy_fn(policy, seed=1)
+        env = toy_env.PushEnv(cfg.env_config("cf_both"), render_mode="rgb_array")
+        obs, info = env.reset(seed=toy_env.eval_seeds(0, 1)[0])
+        frames, done = [env.render()], False
+        while not done:
+            chunk = act(obs["image"][None], obs["agent"][None], obs["instruction"][None])[0]
+            for a in chunk[:cfg.n_action_steps]:
+                obs, _, term, trunc, info = env.step(a)
+                frames.append(env.render())
+                if (done := term or trunc):
+                    break
+        rows.append((mode, frames, info))
+    fig, axes = plt.subplots(len(rows), n_frames, figsize=(2 * n_frames, 2.2 * len(rows)), squeeze=False)
+    for r, (mode, frames, info) in enumerate(rows):
+        pick = np.linspace(0, len(frames) - 1, n_frames).astype(int)
+        for c, i in enumerate(pick):
+            axes[r, c].imshow(frames[i])
+            axes[r, c].set_xticks([]), axes[r, c].set_yticks([])
+            axes[r, c].set_title(f"t={i}", fontsize=8)
+        axes[r, 0].set_ylabel(mode)
+    inst = toy_env.detokenize(env.instruction)
+    fig.suptitle(f'Counterfactual episode: "{inst}" (cue says task {rows[0][2]["cue_task"]})')
+    fig.tight_layout()
+    path = os.path.join(out_dir, "counterfactual_filmstrip.png")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def report(results: list[dict], out_dir: str, cfg: RunConfig, title: str, wall: float) -> str:
+    summary = summarise(results)
+    save_json(dict(summary=summary, runs=[{k: v for k, v in r.items() if k != "log"} for r in results]),
+              os.path.join(out_dir, "metrics.json"))
+    plots = plot_results(results, out_dir)
+    table = results_table(summary)
+    text = (f"# {title}\n\nRegime {cfg.regime} (rho {cfg.rho}), exact H(l|v) = "
+            f"{results[0]['H_l_given_v']:.3f} nats; {cfg.steps} steps, {cfg.eval_episodes} episodes per split; "
+            f"wall time {wall:.0f} s.\n\n{table}\n\nMean ± 95% interval over seeds. CF: counterfactual split "
+            f"(block and goal both differ from the cue). OOD: out-of-distribution splits (no cue / an unseen cue).\n\n"
+            + "\n".join(f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in plots) + "\n")
+    atomic_write(os.path.join(out_dir, "results.md"), lambda p: open(p, "w").write(text))
+    return table
+
+
+# -----------------------------------------------------------------------------
+# command line
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    d = RunConfig()
+    p.add_argument("--ambiguous", action="store_true", help="train on ambiguous data (H(l|v) = log #tasks)")
+    p.add_argument("--rho", type=float, default=None, help="graded regime with this ambiguous fraction (0..1)")
+    p.add_argument("--methods", default="baseline,vision_only,langforce", help="comma-separated modes")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
+    p.add_argument("--steps", type=int, default=d.steps, help="post-training steps per run")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="batch size B")
+    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
+    p.add_argument("--n-demos", type=int, default=d.n_demos, help="expert demonstrations in the training set")
+    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes, help="episodes per evaluation split")
+    p.add_argument("--n-queries", type=int, default=d.n_queries, help="K, latent action queries")
+    p.add_argument("--lam", type=float, default=d.lam, help="lambda, weight of the prior-branch FM loss")
+    p.add_argument("--beta", type=float, default=d.beta, help="beta, weight of the LLR")
+    p.add_argument("--cue-strength", type=float, default=d.cue_strength, help="visibility of the scene's task cue")
+    p.add_argument("--pretrain", action="store_true", help="start from the captioning-pretrained backbone")
+    p.add_argument("--backbone", default=d.backbone, help="tiny, qwen3vl-tiny or qwen3vl")
+    p.add_argument("--model-id", default=d.model_id, help="Hugging Face id or directory for --backbone qwen3vl")
+    p.add_argument("--resize-to", type=int, default=d.resize_to, help="--backbone qwen3vl: image side fed to the model")
+    p.add_argument("--device", default=d.device, help="torch device, e.g. cuda for a real Qwen3-VL")
+    p.add_argument("--workers", type=int, default=2, help="parallel one-thread processes")
+    p.add_argument("--out", default=None, help="output directory (default runs/<name>)")
+    p.add_argument("--resume", action="store_true", help="continue interrupted runs from their checkpoints")
+    p.add_argument("--quick", action="store_true", help="tiny budgets: the same path in under a minute (CI)")
+    p.add_argument("--calibrate", action="store_true", help="measure the cue against the words (NOTES.md section 7)")
+    p.add_argument("--claims", action="store_true", help="run the claims study (claims.py)")
+    args = p.parse_args(argv)
+    if args.rho is not None and not 0.0 <= args.rho <= 1.0:
+        p.error(f"--rho must lie in [0, 1], got {args.rho}")
+    if args.ambiguous and args.rho is not None:
+        p.error("--ambiguous and --rho are exclusive")
+    if args.workers < 1 or args.workers > 2:
+        p.error(f"--workers must be 1 or 2 on this 2-core machine, got {args.workers}")
+    for m in args.methods.split(","):
+        if m not in MODES:
+            p.error(f"unknown method {m!r} in --methods; choose from {', '.join(MODES)}")
+    try:
+        args.seed_list = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        p.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    if args.claims:
+        import claims
+        return claims.main(args)
+    if args.calibrate:
+        import claims
+        return claims.calibrate(out=args.out or "runs/calibration", workers=args.workers)
+    regime, rho = ("ambiguous", 0.0) if args.ambiguous else ("graded", args.rho) if args.rho is not None \
+        else ("deterministic", 0.0)
+    base = RunConfig(regime=regime, rho=rho, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                     n_demos=args.n_demos, eval_episodes=args.eval_episodes, n_queries=args.n_queries,
+                     lam=args.lam, beta=args.beta, cue_strength=args.cue_strength, pretrain=args.pretrain,
+                     backbone=args.backbone, model_id=args.model_id, resize_to=args.resize_to, device=args.device)
+    if args.quick:
+        base = dataclasses.replace(base, steps=60, n_demos=40, eval_episodes=8)
+    methods, seeds = args.methods.split(","), args.seed_list
+    if args.quick:
+        methods, seeds = [m for m in methods if m in ("baseline", "langforce")] or methods[:1], seeds[:1]
+    name = regime if regime != "graded" else f"rho{rho:g}"
+    out = args.out or os.path.join("runs", name + ("_quick" if args.quick else ""))
+    t0 = time.time()
+    cfgs = [dataclasses.replace(base, mode=m, seed=s) for m in methods for s in seeds]
+    results = run_many(cfgs, out, args.resume, workers=args.workers)
+    table = report(results, out, base, f"LangForce on the toy world: {name} data", time.time() - t0)
+    if {"baseline", "langforce"} <= set(methods):
+        run_dir = lambda m: os.path.join(out, ("pre_" if base.pretrain else "") + f"{regime}_rho{rho:g}",
+                                         dataclasses.replace(base, mode=m, seed=seeds[0]).name)
+        filmstrip(out, {m: run_dir(m) for m in ("baseline", "langforce")}, base)
+    print(f"\n{table}\n\nwrote {out}/metrics.json, {out}/results.md and plots ({time.time() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
