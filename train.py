@@ -512,8 +512,9 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
         for m in methods:
             logs = [r["log"] for r in results if r["config"]["mode"] == m]
             steps = [e["step"] for e in logs[0]]
-            vals = np.nanmean([[e[term] for e in lg] for lg in logs], axis=0)
-            if not np.all(np.isnan(vals)):
+            vals = np.array([[e[term] for e in lg] for lg in logs])  # (seeds, points); NaN: not this mode's term
+            if not np.isnan(vals).all():
+                vals = vals.mean(0)
                 ax.plot(steps, vals, label=m, color=colors[m])
         ax.set(title=term, xlabel="step", ylabel="nats/token" if term.startswith(("nll", "llr")) else "loss")
         if term.startswith("fm"):
