@@ -239,7 +239,7 @@ def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], 
     against the steps the baseline needs when the cue is removed and only the words tell the task."""
     import multiprocessing as mp
     base = RunConfig(regime="deterministic", steps=steps, n_demos=n_demos, eval_episodes=40, cmi_states=0)
-    every = max(50, args.steps // 6)
+    every = max(50, steps // 6)
     jobs = [(dataclasses.replace(base, mode="vision_only", cue_strength=s), f"{out}/cue_{s:g}", every)
             for s in CALIBRATION_STRENGTHS]
     jobs.append((dataclasses.replace(base, mode="baseline", cue_strength=0.0), f"{out}/words_only", every))
