@@ -9,7 +9,7 @@ verdict by a rule that is written here, before any run. The rules compare paired
 
 Measures. Closed-loop success on this toy stays near the floor at a CPU budget (measured: 5-15% after
 1500 steps, for every method), so the verdicts use the open-loop task choice of train.intent: which task's
-expert chunk the policy's first sampled chunk is nearest to (chance 1/4). The closed-loop numbers are
+expert chunk the policy's first sampled chunk is nearer to, pairwise (chance 1/2). The closed-loop numbers are
 reported beside them. The "words score" is the mean of the task-choice accuracy with no cue (ood_nocue)
 and the rate of choosing the instructed task when block and goal both contradict the cue (cf_both).
 
@@ -30,13 +30,13 @@ import numpy as np
 import train
 from train import RunConfig
 
-RHOS = (0.0, 0.05, 0.1, 0.2, 0.3)
+RHOS = (0.0, 0.1, 0.3)  # NOTE: the issue asks for 0, 0.05, 0.1, 0.2, 0.3; three fit the hour
 SEEDS = (0, 1, 2)
 ABLATION_CELL = dict(rho=0.1, pretrain=True)
 EQUIV = 0.15            # "about equal" band for success rates
-GRID_BUDGET = dict(steps=600, n_demos=1000, eval_episodes=40, cmi_states=0)
+GRID_BUDGET = dict(steps=1000, n_demos=1000, eval_episodes=40, cmi_states=0)
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
-CALIBRATION_THRESHOLD = 0.6   # open-loop task-choice accuracy that counts as "solved" (chance 0.25)
+CALIBRATION_THRESHOLD = 0.7   # open-loop pairwise task-choice accuracy that counts as "solved" (chance 0.5)
 
 
 # -----------------------------------------------------------------------------
@@ -129,9 +129,9 @@ def judge(results: list[dict]) -> list[dict]:
     v, b = get("intent_train_words", "vision_only", **amb), get("intent_train_words", "baseline", **amb)
     sv, sb = get("id_success", "vision_only", **amb), get("id_success", "baseline", **amb)
     g = greater(b, v)
-    at_chance = ("reproduced" if v and train.mean_ci(v)[0] <= 0.25 + 0.1 else "not reproduced", "")
+    at_chance = ("reproduced" if v and train.mean_ci(v)[0] <= 0.5 + 0.1 else "not reproduced", "")
     claim("C2", "vision-only falls to chance on ambiguous data, the baseline succeeds", "LIBERO-Goal 9.8 vs 97.4",
-          f"task choice {fmt(v)} vs {fmt(b)} (chance 0.25); success {fmt(sv)} vs {fmt(sb)}", both(g, at_chance),
+          f"task choice {fmt(v)} vs {fmt(b)} (chance 0.5); success {fmt(sv)} vs {fmt(sb)}", both(g, at_chance),
           "baseline > vision-only: " + g[1] + "; vision-only <= chance + 0.1")
 
     scene, words = get("intent_cf_both_scene", "baseline", **det), get("intent_cf_both_words", "baseline", **det)
@@ -152,7 +152,7 @@ def judge(results: list[dict]) -> list[dict]:
                 continue
             g = greater(lw, bw)
             kept = paired(li, bi)[1] >= -0.1  # in-distribution task choice kept: lo(langforce - baseline) >= -0.1
-            in_band = 0.35 < np.mean(bw) < 0.9
+            in_band = 0.6 < np.mean(bw) < 0.9
             verdict = g[0] if kept or g[0] != "reproduced" else "not reproduced"
             cells.append(dict(pretrain=pretrain, rho=rho, langforce=fmt(lw), baseline=fmt(bw), verdict=verdict,
                               in_band=bool(in_band), kept=bool(kept), rule=g[1]))
@@ -165,7 +165,7 @@ def judge(results: list[dict]) -> list[dict]:
                                         f"{c['baseline']} ({c['verdict']}{'' if c['in_band'] else ', out of band'})"
                                         for c in cells), verdict,
           f"words score per cell (langforce vs baseline); reproduced in {n_rep} of the {len(band)} cells where the "
-          f"baseline is in the band (0.35, 0.9) between the floor (chance 0.25) and the ceiling")
+          f"baseline is in the band (0.6, 0.9) between the floor (chance 0.5) and the ceiling")
 
     ln, bn = get("nll_post_token", "langforce", **pre), get("nll_post_token", "baseline", **pre)
     verdict, detail = greater(ln, bn)
@@ -220,7 +220,7 @@ def steps_to_solve(cfg: RunConfig, out_dir: str, every: int) -> tuple[int | None
     curve = []
     for stop in range(every, cfg.steps + 1, every):
         policy = train.train(cfg, out_dir, resume=True, stop_after=stop)
-        curve.append((stop, train.intent(policy, cfg, "train")["intent_train_words"]))
+        curve.append((stop, train.intent(train.policy_fn(policy, seed=2), cfg, "train")["intent_train_words"]))
         if curve[-1][1] >= CALIBRATION_THRESHOLD:
             return stop, curve
     return None, curve

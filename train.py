@@ -53,7 +53,7 @@ class RunConfig:
     rho: float = 0.0            # ambiguous fraction for regime 'graded'
     cue_strength: float = 1.0   # how visible the scene's task cue is (toy_env; set by --calibrate)
     pretrain: bool = False      # start from the captioning-pretrained backbone
-    steps: int = 600            # optimizer steps of post-training
+    steps: int = 1000           # optimizer steps of post-training
     batch_size: int = 64        # B
     lr: float = 1e-3            # peak AdamW learning rate (linear warm-up, cosine decay to 10%)
     n_demos: int = 1000         # expert demonstrations in the training set
@@ -333,25 +333,37 @@ def expert_chunk(env, seed: int, task: int, T: int) -> np.ndarray:
     return chunk
 
 
-@torch.no_grad()
-def intent(policy, cfg: RunConfig, split: str, seed: int = 0) -> dict:
-    """Open loop, first chunk of each scene: which task's expert chunk is the sampled chunk nearest to?
-    Returns the rate at which that is the instructed task (words) and the cue's task (scene; -1 where
-    there is no cue). Chance is 1 / #tasks. Cheap, and informative where closed-loop success is low."""
+def intent(act, cfg: RunConfig, split: str, seed: int = 0, min_gap: float = 0.25) -> dict:
+    """Open loop, the first chunk of each scene: which task does it set out to do? Cheap, and informative
+    where closed-loop success is at the floor.
+
+    Pairwise: the sampled chunk "chooses" task t over task t' when it is nearer (mean squared) to the
+    expert's chunk for t than for t'; a pair counts only where the two expert chunks differ by more than
+    `min_gap` (early on, tasks that share a block can look alike). Returns, chance 0.5:
+      words  the rate of choosing the instructed task over each other task,
+      scene  (splits with a cue that contradicts the words) the rate of choosing the cue's task over it.
+    """
     env_cfg = cfg.env_config(split)
     env = toy_env.PushEnv(env_cfg)
     seeds = toy_env.eval_seeds(seed, cfg.eval_episodes)
     first = [env.reset(seed=s) for s in seeds]
     obs = [o for o, _ in first]
-    chunks = policy_fn(policy, seed=seed + 2)(np.stack([o["image"] for o in obs]), np.stack([o["agent"] for o in obs]),
-                                              np.stack([o["instruction"] for o in obs]))
-    chosen = []
-    for s, chunk in zip(seeds, chunks):
+    chunks = act(np.stack([o["image"] for o in obs]), np.stack([o["agent"] for o in obs]),
+                 np.stack([o["instruction"] for o in obs]))  # act: the batched policy callable (policy_fn)
+    words, scene = [], []
+    for (_, info), s, chunk in zip(first, seeds, chunks):
         experts = np.stack([expert_chunk(env, s, t, cfg.horizon) for t in range(env_cfg.n_tasks)])  # (n, T, 2)
-        chosen.append(int(np.argmin(((experts - chunk) ** 2).mean((1, 2)))))
-    words = np.mean([c == info["task"] for c, (_, info) in zip(chosen, first)])
-    scene = np.mean([c == info["cue_task"] for c, (_, info) in zip(chosen, first)])
-    return {f"intent_{split}_words": float(words), f"intent_{split}_scene": float(scene)}
+        dist = ((experts - chunk) ** 2).mean((1, 2))                                                  # (n,)
+        task, cue = info["task"], info["cue_task"]
+        for other in range(env_cfg.n_tasks):
+            if other != task and ((experts[task] - experts[other]) ** 2).mean() > min_gap:
+                words.append(dist[task] < dist[other])
+                if other == cue:
+                    scene.append(dist[cue] < dist[task])
+    out = {f"intent_{split}_words": float(np.mean(words)) if words else float("nan")}
+    if split.startswith("cf_"):
+        out[f"intent_{split}_scene"] = float(np.mean(scene)) if scene else float("nan")
+    return out
 
 
 @torch.no_grad()
@@ -412,7 +424,7 @@ def evaluate(policy, cfg: RunConfig) -> dict:
     for o in ("blank", "shuffled"):
         m[f"{o}_success"] = rate(closed_loop(policy, cfg, "train", override=o), lambda e: e["success"])
     for s in SPLITS:
-        m.update(intent(policy, cfg, s))
+        m.update(intent(policy_fn(policy, seed=2), cfg, s))
     # how much the policy acts on the words: task choice with no cue, and against the cue
     m["words_score"] = float(np.mean([m["intent_ood_nocue_words"], m["intent_cf_both_words"]]))
     m.update(instruction_nll(policy, cfg))
@@ -610,7 +622,7 @@ def parse_args(argv=None):
     p.add_argument("--ambiguous", action="store_true", help="train on ambiguous data (H(l|v) = log #tasks)")
     p.add_argument("--rho", type=float, default=None, help="graded regime with this ambiguous fraction (0..1)")
     p.add_argument("--methods", default="baseline,vision_only,langforce", help="comma-separated modes")
-    p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
+    p.add_argument("--seeds", default="0,1", help="comma-separated seeds")
     p.add_argument("--steps", type=int, default=d.steps, help="post-training steps per run")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="batch size B")
     p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")

@@ -79,3 +79,19 @@ def test_bad_config_names_the_bad_value():
         train.RunConfig(backbone="qwen3vl")
     with pytest.raises(ValueError, match="n_action_steps 9"):
         train.RunConfig(n_action_steps=9)
+
+
+@pytest.mark.parametrize("follow", ["words", "scene"])
+def test_intent_scores_an_oracle_that_follows_the_words_or_the_scene(follow):
+    import toy_env
+    cfg = dataclasses.replace(TINY, regime="deterministic", eval_episodes=8)
+    env = toy_env.PushEnv(cfg.env_config("cf_both"))
+    seeds = toy_env.eval_seeds(0, cfg.eval_episodes)
+    infos = [env.reset(seed=s)[1] for s in seeds]
+    chunks = np.stack([train.expert_chunk(env, s, info["task" if follow == "words" else "cue_task"], cfg.horizon)
+                       for s, info in zip(seeds, infos)])
+    got = train.intent(lambda images, agent, instr: chunks, cfg, "cf_both")
+    if follow == "words":  # the instructed task beats every other task, the cue's included
+        assert got["intent_cf_both_words"] == 1.0 and got["intent_cf_both_scene"] == 0.0
+    else:
+        assert got["intent_cf_both_scene"] == 1.0 and got["intent_cf_both_words"] < 0.5
