@@ -22,8 +22,8 @@ def in_tmp(tmp_path, monkeypatch):
 def test_same_seed_same_metrics():
     a = train.run_one((TINY, "runs/a", False, None))
     b = train.run_one((TINY, "runs/b", False, None))
-    assert a == b
-    assert json.load(open("runs/a/metrics.json")) == json.load(open("runs/b/metrics.json"))
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # NaN-aware: "NaN" == "NaN"
+    assert open("runs/a/metrics.json").read() == open("runs/b/metrics.json").read()
     # every loss term is logged separately, and the LLR is really non-zero
     assert {"fm_post", "fm_prior", "llr", "nll_post", "nll_prior", "total"} <= set(a["log"][0])
     assert all(e["llr"] != 0 and math.isfinite(e["llr"]) for e in a["log"])
