@@ -34,7 +34,8 @@ RHOS = (0.0, 0.1, 0.3)  # NOTE: the issue asks for 0, 0.05, 0.1, 0.2, 0.3; three
 SEEDS = (0, 1, 2)
 ABLATION_CELL = dict(rho=0.1, pretrain=True)
 EQUIV = 0.15            # "about equal" band for success rates
-GRID_BUDGET = dict(steps=1000, n_demos=1000, eval_episodes=40, cmi_states=0)
+GRID_BUDGET = dict(steps=1000, n_demos=1000, eval_episodes=40, cmi_states=0, guidance=False)
+STUDY_MINUTES = 55      # no run is waited for past this; claims without their runs are reported "not run"
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
 CALIBRATION_THRESHOLD = 0.7   # open-loop pairwise task-choice accuracy that counts as "solved" (chance 0.5)
 
@@ -43,6 +44,9 @@ CALIBRATION_THRESHOLD = 0.7   # open-loop pairwise task-choice accuracy that cou
 # rules
 
 def paired(a: list[float], b: list[float]) -> tuple[float, float, float]:
+    """Mean and 95% interval of the per-seed differences a - b (NaN unless both have the same seeds)."""
+    if len(a) != len(b) or not a:
+        return float("nan"), float("nan"), float("nan")
     d = np.asarray(a, float) - np.asarray(b, float)
     mean, ci = train.mean_ci(d)
     ci = 0.0 if math.isnan(ci) else ci
@@ -76,20 +80,21 @@ def cell_key(cfg: RunConfig) -> str:
 
 
 def grid(cue_strength: float) -> list[RunConfig]:
+    """Every run of the study, most informative first, so that a deadline cuts the least."""
     base = RunConfig(cue_strength=cue_strength, **GRID_BUDGET)
+    runs = lambda **kw: [dataclasses.replace(base, seed=s, **kw) for s in SEEDS]
+    graded = lambda rho: dict(regime="deterministic" if rho == 0 else "graded", rho=rho)
     cfgs = []
-    for pretrain in (False, True):
-        for rho in RHOS:
-            regime = "deterministic" if rho == 0 else "graded"
-            for mode in ("baseline", "langforce"):
-                cfgs += [dataclasses.replace(base, mode=mode, regime=regime, rho=rho, pretrain=pretrain, seed=s)
-                         for s in SEEDS]
-    for regime in ("deterministic", "ambiguous"):
-        cfgs += [dataclasses.replace(base, mode="vision_only", regime=regime, seed=s) for s in SEEDS]
-    cfgs += [dataclasses.replace(base, mode="baseline", regime="ambiguous", seed=s) for s in SEEDS]
-    abl = dataclasses.replace(base, mode="langforce", regime="graded", **ABLATION_CELL)
+    for regime in ("deterministic", "ambiguous"):          # C1, C2, C3
+        cfgs += runs(mode="baseline", regime=regime) + runs(mode="vision_only", regime=regime)
+    cell = dict(mode="langforce", regime="graded", **ABLATION_CELL)  # C4-C8 at one cell, with its ablations
+    cfgs += runs(mode="baseline", regime="graded", **ABLATION_CELL) + runs(**cell)
     for change in (dict(beta=0.0), dict(lam=0.0), dict(n_queries=2), dict(n_queries=32)):
-        cfgs += [dataclasses.replace(abl, seed=s, **change) for s in SEEDS]
+        cfgs += runs(**cell, **change)
+    for rho in RHOS:                                       # C4 over rho, C9 at rho = 0
+        for pretrain in (False, True):
+            cfgs += [c for mode in ("baseline", "langforce")
+                     for c in runs(mode=mode, pretrain=pretrain, **graded(rho)) if c not in cfgs]
     return cfgs
 
 
@@ -112,7 +117,9 @@ def judge(results: list[dict]) -> list[dict]:
     fmt = lambda xs: "{:.2f} ± {:.2f}".format(*train.mean_ci(xs))
     out = []
 
-    def claim(cid, text, paper, toy, verdict, detail):
+    def claim(cid, text, paper, toy, verdict, detail, needs=()):
+        if any(len(x) == 0 for x in needs):
+            verdict, toy = "not run", "the study's deadline came before its runs"
         out.append(dict(id=cid, claim=text, paper=paper, toy=toy, verdict=verdict, rule=detail))
 
     def get(metric, mode, **want):
@@ -124,7 +131,7 @@ def judge(results: list[dict]) -> list[dict]:
     verdict, detail = about_equal(v, b)
     claim("C1", "vision-only ~ baseline on goal-driven data", "RoboCasa 44.6 vs 47.8; action loss 0.13 vs 0.08",
           f"task choice {fmt(v)} vs {fmt(b)}; final FM loss {fmt(fv)} vs {fmt(fb)}; success {fmt(sv)} vs {fmt(sb)}",
-          verdict, "task choice: " + detail)
+          verdict, "task choice: " + detail, needs=(v, b))
 
     v, b = get("intent_train_words", "vision_only", **amb), get("intent_train_words", "baseline", **amb)
     sv, sb = get("id_success", "vision_only", **amb), get("id_success", "baseline", **amb)
@@ -132,7 +139,7 @@ def judge(results: list[dict]) -> list[dict]:
     at_chance = ("reproduced" if v and train.mean_ci(v)[0] <= 0.5 + 0.1 else "not reproduced", "")
     claim("C2", "vision-only falls to chance on ambiguous data, the baseline succeeds", "LIBERO-Goal 9.8 vs 97.4",
           f"task choice {fmt(v)} vs {fmt(b)} (chance 0.5); success {fmt(sv)} vs {fmt(sb)}", both(g, at_chance),
-          "baseline > vision-only: " + g[1] + "; vision-only <= chance + 0.1")
+          "baseline > vision-only: " + g[1] + "; vision-only <= chance + 0.1", needs=(v, b))
 
     scene, words = get("intent_cf_both_scene", "baseline", **det), get("intent_cf_both_words", "baseline", **det)
     ood, idd = get("intent_ood_nocue_words", "baseline", **det), get("intent_train_words", "baseline", **det)
@@ -140,7 +147,7 @@ def judge(results: list[dict]) -> list[dict]:
     claim("C3", "goal-driven baseline follows the scene on counterfactuals and fails without the cue", "Sec. 2, Exp. 1-3",
           f"CF: scene {fmt(scene)} vs words {fmt(words)}; task choice ID {fmt(idd)} vs no cue {fmt(ood)}; success "
           f"ID {fmt(get('id_success', 'baseline', **det))} vs no cue {fmt(get('ood_nocue_success', 'baseline', **det))}",
-          both(g1, g2), f"scene > words: {g1[1]}; ID > no cue: {g2[1]}")
+          both(g1, g2), f"scene > words: {g1[1]}; ID > no cue: {g2[1]}", needs=(scene, words))
 
     cells, band = [], []
     for pretrain in (False, True):
@@ -165,12 +172,13 @@ def judge(results: list[dict]) -> list[dict]:
                                         f"{c['baseline']} ({c['verdict']}{'' if c['in_band'] else ', out of band'})"
                                         for c in cells), verdict,
           f"words score per cell (langforce vs baseline); reproduced in {n_rep} of the {len(band)} cells where the "
-          f"baseline is in the band (0.6, 0.9) between the floor (chance 0.5) and the ceiling")
+          f"baseline is in the band (0.6, 0.9) between the floor (chance 0.5) and the ceiling", needs=(cells,))
 
     ln, bn = get("nll_post_token", "langforce", **pre), get("nll_post_token", "baseline", **pre)
     verdict, detail = greater(ln, bn)
     claim("C5", "LangForce keeps the instruction less predictable from vision", "NLL 9.47 vs 8.51 nats/token",
-          f"NLL(l|v) {fmt(ln)} vs {fmt(bn)} nats/token (pretrained, rho {ABLATION_CELL['rho']})", verdict, detail)
+          f"NLL(l|v) {fmt(ln)} vs {fmt(bn)} nats/token (pretrained, rho {ABLATION_CELL['rho']})", verdict, detail,
+          needs=(ln, bn))
 
     bw = get("words_score", "baseline", **pre)
     b0 = [r["words_score"] for r in select(results, mode="langforce", beta=0.0, **pre)]
@@ -178,28 +186,32 @@ def judge(results: list[dict]) -> list[dict]:
     g1, g2 = greater(b0, bw), greater(l0, bw)
     claim("C6", "the dual branch alone (beta = 0) and the LLR alone (lambda = 0) each help", "61.3 and 63.3 vs 55.2",
           f"words score: beta=0 {fmt(b0)}, lambda=0 {fmt(l0)} vs baseline {fmt(bw)}", both(g1, g2),
-          f"beta=0: {g1[1]}; lambda=0: {g2[1]}")
+          f"beta=0: {g1[1]}; lambda=0: {g2[1]}", needs=(b0, l0, bw))
 
     ks = {k: [r["words_score"] for r in select(results, mode="langforce", n_queries=k, **pre)] for k in (2, 8, 32)}
     g = greater(ks[8], ks[2])
     flat = bool(ks[32] and ks[8] and paired(ks[32], ks[8])[0] <= 0.05)
     claim("C7", "more queries help up to a point", "K 16: 49.7 ... 64: 57.5, 128: 57.5",
           "words score " + ", ".join(f"K={k} {fmt(v)}" for k, v in ks.items()),
-          both(g, ("reproduced" if flat else "not reproduced", "")), g[1] + f" (K=8 > K=2); K=32 - K=8 <= 0.05: {flat}")
+          both(g, ("reproduced" if flat else "not reproduced", "")), g[1] + f" (K=8 > K=2); K=32 - K=8 <= 0.05: {flat}",
+          needs=tuple(ks.values()))
 
     lc, bc = get("caption_nll", "langforce", **pre), get("caption_nll", "baseline", **pre)
     verdict, detail = greater(bc, lc)
     claim("C8", "with pretraining, LangForce keeps the captioning ability better", "text ability preserved",
-          f"held-out caption NLL {fmt(lc)} vs baseline {fmt(bc)} nats/token", verdict, detail + " (baseline - langforce)")
+          f"held-out caption NLL {fmt(lc)} vs baseline {fmt(bc)} nats/token", verdict, detail + " (baseline - langforce)",
+          needs=(lc, bc))
 
-    parts = []
+    parts, zeros = [], []
     for pretrain in (False, True):
         zero = dict(regime="deterministic", rho=0.0, pretrain=pretrain)
-        mean, lo, hi = paired(get("words_score", "langforce", **zero), get("words_score", "baseline", **zero))
+        zeros += [get("words_score", "langforce", **zero), get("words_score", "baseline", **zero)]
+        mean, lo, hi = paired(*zeros[-2:])
         parts.append(("reproduced" if hi < 0.1 else "not reproduced" if lo > 0 else "inconclusive",
                       f"{'pre' if pretrain else 'scratch'}: diff {mean:+.3f} [{lo:+.3f}, {hi:+.3f}]"))
     claim("C9", "with rho = 0 there is no headroom: no gain", "(theory, NOTES.md section 4)",
-          "; ".join(p[1] for p in parts), both(*parts), "reproduced if the gain's upper bound < 0.1 in both arms")
+          "; ".join(p[1] for p in parts), both(*parts), "reproduced if the gain's upper bound < 0.1 in both arms",
+          needs=zeros)
     return out
 
 
@@ -270,9 +282,16 @@ def main(args) -> list[dict]:
         calibrate(workers=args.workers)
     cue = json.load(open(cal_path))["chosen_cue_strength"]
     cfgs = grid(cue)
-    results = train.run_many(cfgs, out, resume=True, workers=args.workers)
+    results = train.run_many(cfgs, out, resume=True, workers=args.workers, deadline=t0 + STUDY_MINUTES * 60)
     claims = judge(results)
     wall = time.time() - t0
+    # the paper's pilot figure (vision-only vs full on goal-driven data) and the method comparison
+    for name, want in (("pilot_goal_driven", dict(regime="deterministic", rho=0.0, pretrain=False)),
+                       ("pilot_ambiguous", dict(regime="ambiguous", rho=0.0, pretrain=False)),
+                       ("langforce_vs_baseline_pretrained_rho0.1", dict(regime="graded", **ABLATION_CELL))):
+        rs = [r for m in ("baseline", "vision_only", "langforce") for r in select(results, mode=m, **want)]
+        os.makedirs(f"{out}/{name}", exist_ok=True)
+        train.plot_results(rs, f"{out}/{name}")
     train.save_json(dict(claims=claims, cue_strength=cue, budget=GRID_BUDGET, wall_s=wall,
                          runs=[{k: v for k, v in r.items() if k != "log"} for r in results]), f"{out}/claims.json")
     text = claims_markdown(claims, wall, len(results))

@@ -13,9 +13,13 @@ langforce.py; evaluation in closed loop on fixed scenes with fixed sampling nois
 and methods go to parallel one-thread processes. Every loss term is logged separately.
 
 What is measured (per run, then mean and 95% interval over seeds):
-- success in distribution; on the counterfactual splits (cue and words disagree) the rate of following the
-  words and the rate of following the scene, per factor; success on the out-of-distribution splits (no
-  usable cue); success with a blank and with a shuffled instruction;
+- closed loop: success in distribution; on the counterfactual splits (cue and words disagree) the rate of
+  following the words and the rate of following the scene, per factor; success on the out-of-distribution
+  splits (no usable cue); success with a blank and with a shuffled instruction;
+- open loop, the task choice of the first chunk (`intent`): pairwise, is the sampled chunk nearer to the
+  expert's chunk for the instructed task, or for the cue's task, than to the others'? NOTE: not in the
+  paper; added because closed-loop success of these small policies stays near the floor at a CPU budget,
+  where the task choice still shows which signal a policy acts on;
 - the instruction NLL given v (posterior branch) and given v, Q (prior branch), beside the exact H(l|v);
 - the policy's I(l; a | v) on ambiguous scenes, by Bayes inversion over the instructions with dit.log_prob;
 - for langforce, guided sampling with the prior branch as the negative condition.
@@ -39,7 +43,7 @@ from dit import DiTConfig
 from langforce import MODES, LangForceConfig, LangForcePolicy, TinyVLM, VLMConfig
 
 T_95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
-SPLITS = ("train", "cf_block", "cf_goal", "cf_both", "ood_nocue", "ood_novel")
+SPLITS = toy_env.SPLITS
 
 
 # -----------------------------------------------------------------------------
@@ -66,6 +70,7 @@ class RunConfig:
     head_depth: int = 2         # DiT blocks (cross- and self-attention alternate)
     n_layers: int = 2           # layers of the stand-in VLM
     eval_episodes: int = 40     # episodes (scenes) per evaluation split
+    guidance: bool = True       # langforce: also evaluate guided sampling, w in {0, 1, 2, 3}
     cmi_states: int = 8         # ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)
     backbone: str = "tiny"      # 'tiny' (langforce.TinyVLM), 'qwen3vl-tiny' or 'qwen3vl'
     model_id: str = ""          # Hugging Face id or local directory for backbone 'qwen3vl'
@@ -431,7 +436,7 @@ def evaluate(policy, cfg: RunConfig) -> dict:
     m["H_l_given_v"] = toy_env.task_entropy(cfg.env_config())
     if cfg.cmi_states:
         m.update(conditional_mi(policy, cfg, cfg.cmi_states))
-    if policy.cfg.mode == "langforce":
+    if policy.cfg.mode == "langforce" and cfg.guidance:
         for w in (0.0, 1.0, 2.0, 3.0):
             m[f"guided_w{w:g}_ood_nocue"] = rate(closed_loop(policy, cfg, "ood_nocue", guidance=w), lambda e: e["success"])
             m[f"guided_w{w:g}_cf_both_words"] = rate(closed_loop(policy, cfg, "cf_both", guidance=w),
@@ -463,8 +468,10 @@ def run_one(args: tuple) -> dict:
     return metrics
 
 
-def run_many(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2) -> list[dict]:
-    """Run configs in parallel one-thread processes (processes x threads <= 2 cores)."""
+def run_many(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
+             deadline: float | None = None) -> list[dict]:
+    """Run configs in parallel one-thread processes (processes x threads <= 2 cores), in order. With a
+    `deadline` (time.time() value) no run is waited for past it: the results of the finished runs return."""
     pretrained = pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
     jobs = [(c, os.path.join(out_dir, ("pre_" if c.pretrain else "") + f"{c.regime}_rho{c.rho:g}", c.name),
              resume, pretrained) for c in cfgs]
@@ -472,11 +479,20 @@ def run_many(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2
     if workers == 1 or len(jobs) == 1:
         return [run_one(j) for j in jobs]
     import multiprocessing as mp
+    results = []
     with mp.get_context("spawn").Pool(workers) as pool:
-        results = []
-        for i, r in enumerate(pool.imap(run_one, jobs), 1):
+        pending = [pool.apply_async(run_one, (j,)) for j in jobs]
+        for i, p in enumerate(pending, 1):
+            left = None if deadline is None else deadline - time.time()
+            if left is not None and left <= 0:
+                break
+            try:
+                results.append(p.get(timeout=left))
+            except mp.TimeoutError:
+                break
             print(f"[{i}/{len(jobs)}] finished", flush=True)
-            results.append(r)
+    if len(results) < len(jobs):
+        print(f"deadline reached: {len(results)} of {len(jobs)} runs finished", flush=True)
     return results
 
 
