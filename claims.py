@@ -35,7 +35,7 @@ SEEDS = (0, 1, 2)
 ABLATION_CELL = dict(rho=0.1, pretrain=True)
 EQUIV = 0.15            # "about equal" band for success rates
 GRID_BUDGET = dict(steps=1000, n_demos=1000, eval_episodes=40, cmi_states=0, guidance=False)
-STUDY_MINUTES = 55      # no run is waited for past this; claims without their runs are reported "not run"
+STUDY_MINUTES = 45      # no run is waited for past this; claims without their runs are reported "not run"
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
 CALIBRATION_THRESHOLD = 0.7   # open-loop pairwise task-choice accuracy that counts as "solved" (chance 0.5)
 

@@ -176,7 +176,11 @@ class TinyVLM(Backbone):
         if images.dim() != 4 or tuple(images.shape[1:]) != (3, s, s) or not images.is_floating_point():
             raise ValueError(f"images must be a float tensor of shape (B, 3, {s}, {s}), got shape "
                              f"{tuple(images.shape)} dtype {images.dtype}")
-        return self.patch(images).flatten(2).transpose(1, 2)
+        # NOTE: each image is standardised per channel first. A uniform background fills most of every
+        # patch; unnormalised, its constant colour swamped the vision tokens and the toy's policies
+        # learned to ignore the image (shuffling the images changed their loss by less than 1e-6).
+        x = (images - images.mean((2, 3), keepdim=True)) / (images.std((2, 3), keepdim=True) + 1e-2)
+        return self.patch(x).flatten(2).transpose(1, 2)
 
     def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
         check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
@@ -189,7 +193,7 @@ class TinyVLM(Backbone):
         K = 0 if queries is None else queries.shape[0]
         if K > self.cfg.max_queries:
             raise ValueError(f"K = {K} queries exceed max_queries {self.cfg.max_queries}")
-        layout = build_layout(N_v, instr_mask, K, order)
+        layout = build_layout(N_v, instr_mask, K, order, self.cfg.max_instr_len)
         x = assemble(layout, vision, self.words(instr_ids), queries) + self.pos(layout.position_ids)  # (B, S, D)
         for block in self.blocks:
             x = block(x, layout.attn_mask)

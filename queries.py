@@ -19,8 +19,14 @@ Conventions
 - A batch holds instructions of different lengths, right-padded to L, with `instr_mask` True on real
   tokens. NOTE: the pads stay inside the instruction slot, [v, Q, l_1..l_n, pad..] and
   [v, l_1..l_n, pad.., Q], so every Q index is the same for the whole batch. Pads are hidden from every
-  other token by the attention mask and skipped by the position ids, so a padded sample computes what it
-  computes alone. (A Hugging Face backbone left-pads instead: its adapter builds its own layout.)
+  other token by the attention mask, so a padded sample computes what it computes alone. (A Hugging Face
+  backbone left-pads instead: its adapter builds its own layout.)
+- NOTE: position ids name a token's role, not its place in the sequence: v_i -> i, l_j -> N_v + j,
+  Q_k -> N_v + L_max + k, in every order; only the causal mask differs between the branches. A VLM with
+  rotary positions (Qwen3-VL) sees mostly relative offsets, but with a learned absolute table (the
+  stand-in VLM) sequential ids would give l another embedding in each branch (N_v + K + j in the prior,
+  N_v + j in the posterior), and the LLR would measure that offset instead of what Q carries: on a trained
+  toy model the whole logged LLR survived setting Q to zero.
 - The attention mask is boolean (B, S, S), True = may attend: causal, minus padded keys. A pad row
   attends to itself only, so no softmax row is empty.
 """
@@ -65,7 +71,7 @@ class Layout:
     pred_pos: torch.Tensor     # (L,) index of the hidden state that predicts each instruction token
     instr_mask: torch.Tensor   # (B, L) bool, True on real instruction tokens
     valid: torch.Tensor        # (B, S) bool, False on pads
-    position_ids: torch.Tensor  # (B, S) long, 0, 1, 2, ... over the valid tokens only
+    position_ids: torch.Tensor  # (B, S) long, by role: v 0.., l N_v.., Q N_v + L_max..
     attn_mask: torch.Tensor    # (B, S, S) bool, True where row i may attend to column j
 
 
@@ -87,8 +93,10 @@ def check_instruction(instr_ids: torch.Tensor, instr_mask: torch.Tensor, vocab_s
                          f"{instr_mask[row].int().tolist()}")
 
 
-def build_layout(n_vision: int, instr_mask: torch.Tensor, n_queries: int, order: str) -> Layout:
-    """Lay out [v, Q, l] ('prior'), [v, l, Q] ('posterior') or [v, l] ('plain') for a padded batch."""
+def build_layout(n_vision: int, instr_mask: torch.Tensor, n_queries: int, order: str,
+                 max_instr_len: int | None = None) -> Layout:
+    """Lay out [v, Q, l] ('prior'), [v, l, Q] ('posterior') or [v, l] ('plain') for a padded batch.
+    `max_instr_len` (L_max, default L) places the queries' position ids after every possible instruction."""
     if order not in ORDERS:
         raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
     if order == "plain" and n_queries != 0:
@@ -108,9 +116,14 @@ def build_layout(n_vision: int, instr_mask: torch.Tensor, n_queries: int, order:
     # predictor of token 0 is the last Q (prior) or the last vision token (posterior, plain).
     pred_pos = instr_pos - 1
 
+    L_max = L if max_instr_len is None else max_instr_len
+    if L > L_max:
+        raise ValueError(f"instruction length {L} exceeds max_instr_len {L_max}")
     valid = torch.ones(B, S, dtype=torch.bool, device=dev)
     valid[:, instr_pos] = instr_mask
-    position_ids = (valid.long().cumsum(1) - 1).clamp(min=0)
+    role = torch.empty(S, dtype=torch.long, device=dev)
+    role[vision_pos], role[instr_pos], role[query_pos] = ar(0, n_vision), ar(n_vision, L), ar(n_vision + L_max, K)
+    position_ids = role.expand(B, S)
     causal = torch.ones(S, S, dtype=torch.bool, device=dev).tril()
     eye = torch.eye(S, dtype=torch.bool, device=dev)
     attn_mask = (causal & valid[:, None, :]) | eye  # (B, S, S)

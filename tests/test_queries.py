@@ -21,17 +21,19 @@ def test_prior_layout_matches_hand_built_mask():
     full = rows("x......", "xx.....", "xxx....", "xxxx...", "xxxxx..", "xxxxxx.", "xxxxxxx")
     short = rows("x......", "xx.....", "xxx....", "xxxx...", "xxxxx..", "xxxxxx.", "xxxxx.x")
     assert torch.equal(lay.attn_mask[0], full) and torch.equal(lay.attn_mask[1], short)
-    assert lay.position_ids.tolist() == [[0, 1, 2, 3, 4, 5, 6], [0, 1, 2, 3, 4, 4, 4]]
+    # by role: v 0, 1; l 2, 3, 4 (= N_v + j); Q 5, 6 (= N_v + L_max + k), whatever the order or padding
+    assert lay.position_ids.tolist() == [[0, 1, 5, 6, 2, 3, 4]] * 2
 
 
 def test_posterior_layout_matches_hand_built_mask():
     lay = build_layout(2, MASK, 2, "posterior")  # v v l l l Q Q
     assert lay.instr_pos.tolist() == [2, 3, 4] and lay.query_pos.tolist() == [5, 6]
     assert lay.pred_pos.tolist() == [1, 2, 3]  # the last vision token predicts the first word
-    # sample 1: the two pads (columns 3, 4) are invisible to the queries, which get positions 3 and 4
+    # sample 1: the two pads (columns 3, 4) are invisible to the queries
     short = rows("x......", "xx.....", "xxx....", "xxxx...", "xxx.x..", "xxx..x.", "xxx..xx")
     assert torch.equal(lay.attn_mask[1], short)
-    assert lay.position_ids[1].tolist() == [0, 1, 2, 2, 2, 3, 4]
+    assert lay.position_ids.tolist() == [[0, 1, 2, 3, 4, 5, 6]] * 2
+    assert build_layout(2, MASK, 2, "posterior", max_instr_len=5).position_ids[0].tolist() == [0, 1, 2, 3, 4, 7, 8]
     assert lay.valid[1].tolist() == [True, True, True, False, False, True, True]
 
 

@@ -95,3 +95,16 @@ def test_intent_scores_an_oracle_that_follows_the_words_or_the_scene(follow):
         assert got["intent_cf_both_words"] == 1.0 and got["intent_cf_both_scene"] == 0.0
     else:
         assert got["intent_cf_both_scene"] == 1.0 and got["intent_cf_both_words"] < 0.5
+
+
+def test_a_nan_loss_stops_training_with_the_terms_named(monkeypatch):
+    from langforce import LangForcePolicy
+    real = LangForcePolicy.loss
+
+    def poisoned(self, *args, **kw):
+        terms = real(self, *args, **kw)
+        return {**terms, "total": terms["total"] * float("nan")}
+
+    monkeypatch.setattr(LangForcePolicy, "loss", poisoned)
+    with pytest.raises(FloatingPointError, match=r"loss is nan at step 0: .*fm_post="):
+        train.train(TINY, "runs/nan")
