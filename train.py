@@ -622,8 +622,11 @@ def report(results: list[dict], out_dir: str, cfg: RunConfig, title: str, wall: 
     table = results_table(summary)
     text = (f"# {title}\n\nRegime {cfg.regime} (rho {cfg.rho}), exact H(l|v) = "
             f"{results[0]['H_l_given_v']:.3f} nats; {cfg.steps} steps, {cfg.eval_episodes} episodes per split; "
-            f"wall time {wall:.0f} s.\n\n{table}\n\nMean ± 95% interval over seeds. CF: counterfactual split "
-            f"(block and goal both differ from the cue). OOD: out-of-distribution splits (no cue / an unseen cue).\n\n"
+            f"wall time {wall:.0f} s.\n\n{table}\n\nMean ± 95% interval over seeds. 'choice' columns: open-loop "
+            f"task choice of the first chunk (train.intent), pairwise, chance 0.5: ID = instructed task in "
+            f"distribution; CF = counterfactual scenes whose cue contradicts both block and goal of the words "
+            f"(words: the instructed task chosen; scene: the cue's task chosen); no-cue / novel-cue = out of "
+            f"distribution, only the words tell the task. 'success' columns: closed loop. NLL l|v: nats/token.\n\n"
             + "\n".join(f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in plots) + "\n")
     atomic_write(os.path.join(out_dir, "results.md"), lambda p: open(p, "w").write(text))
     return table
