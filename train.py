@@ -562,7 +562,7 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
                 mu, ci = summary[m][f"intent_{s}_{what}"]
                 ax.bar(i * 3 + j, mu, yerr=0 if math.isnan(ci) else ci, color=colors[m], hatch=hatch,
                        label=f"{m} follows {what}")
-        ax.axhline(0.25, color="k", lw=0.8, ls=":")
+        ax.axhline(0.5, color="k", lw=0.8, ls=":")  # pairwise choice: chance is 1/2
         ax.set(title=f"counterfactual: {s[3:]} differs", xlabel="method", ylabel="rate of choosing the task", ylim=(0, 1),
                xticks=[])
     axes[-1].legend(fontsize=7, loc="upper right")
