@@ -605,8 +605,8 @@ def filmstrip(out_dir: str, run_dirs: dict, cfg: RunConfig, n_frames: int = 6) -
             axes[r, c].set_xticks([]), axes[r, c].set_yticks([])
             axes[r, c].set_title(f"t={i}", fontsize=8)
         axes[r, 0].set_ylabel(mode)
-    inst = toy_env.detokenize(env.instruction)
-    fig.suptitle(f'Counterfactual episode: "{inst}" (cue says task {rows[0][2]["cue_task"]})')
+    inst, cue = toy_env.detokenize(env.instruction), toy_env.task_names(env.cfg)[rows[0][2]["cue_task"]]
+    fig.suptitle(f'Counterfactual episode: the words say "{inst}", the cue says {cue[0]} block to {cue[1]} goal')
     fig.tight_layout()
     path = os.path.join(out_dir, "counterfactual_filmstrip.png")
     fig.savefig(path, dpi=100)
