@@ -219,7 +219,8 @@ class LangForcePolicy(nn.Module):
         # EMA of the batch-mean posterior NLL for the shortcut gate; NaN until the first batch.
         self.register_buffer("gate_nll_ema", torch.tensor(float("nan")))
 
-    def _branch(self, images, instr_ids, instr_mask, order) -> BranchOutput:
+    def branch(self, images, instr_ids, instr_mask, order) -> BranchOutput:
+        """One pass of the backbone over the sequence of `order`, with this policy's queries."""
         q = self.queries() if order != "plain" else None
         return self.backbone.forward_branch(images, instr_ids, instr_mask, q, order)
 
@@ -231,12 +232,14 @@ class LangForcePolicy(nn.Module):
             return out.vision, None               # (B, N_v, D)
         return out.h_q, None                      # (B, K, D): H_Q^post
 
-    def _acting_order(self) -> str:
+    @property
+    def acting_order(self) -> str:
+        """The branch that serves pi(a | v, l): posterior with queries, plain [v, l] without."""
         return "posterior" if self.cfg.uses_queries else "plain"
 
     def condition(self, images, instr_ids, instr_mask) -> tuple[torch.Tensor, torch.Tensor | None]:
         """C (B, K', D) and its mask for pi(a | v, l): one pass of the acting branch."""
-        return self._condition(self._branch(images, instr_ids, instr_mask, self._acting_order()))
+        return self._condition(self.branch(images, instr_ids, instr_mask, self.acting_order))
 
     def llr(self, prior: BranchOutput, post: BranchOutput) -> torch.Tensor:
         """Eq. 7 per sample: mean-token log p(l | v, H_Q^prior) - sg(mean-token log p(l | v)), (B,)."""
@@ -266,13 +269,13 @@ class LangForcePolicy(nn.Module):
         """
         B, T, A = actions.shape
         nan = torch.tensor(float("nan"))
-        post = self._branch(images, instr_ids, instr_mask, self._acting_order())
+        post = self.branch(images, instr_ids, instr_mask, self.acting_order)
         cond, cond_mask = self._condition(post)
         fm_post = self.head.loss(actions, cond, cond_mask=cond_mask, state=state)
         nll_post = -mean_token(post.instr_logp, instr_mask).mean().detach()
         if self.cfg.mode != "langforce":
             return dict(total=fm_post, fm_post=fm_post.detach(), fm_prior=nan, llr=nan, nll_post=nll_post, nll_prior=nan)
-        prior = self._branch(images, instr_ids, instr_mask, "prior")
+        prior = self.branch(images, instr_ids, instr_mask, "prior")
         fm_prior = self.head.loss(actions, prior.h_q.detach(), state=state)   # sg(H_Q^prior): head only
         llr = self.llr(prior, post).mean()
         lam, beta = self.cfg.lam, self.cfg.beta
@@ -294,7 +297,7 @@ class LangForcePolicy(nn.Module):
             return self.head.sample(cond, cond_mask=cond_mask, state=state, steps=steps, generator=generator)
         if self.cfg.mode != "langforce":
             raise ValueError(f"guidance needs the prior branch of mode 'langforce', not mode {self.cfg.mode!r}")
-        prior = self._branch(images, instr_ids, instr_mask, "prior")
+        prior = self.branch(images, instr_ids, instr_mask, "prior")
         return self.head.sample(cond, state=state, steps=steps, generator=generator, cond_neg=prior.h_q, w=guidance)
 
 

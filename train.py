@@ -378,11 +378,11 @@ def instruction_nll(policy, cfg: RunConfig) -> dict:
     idx = np.arange(min(512, len(data["task"])))
     x, ids, mask, _ = to_model_inputs(data["images"][idx], data["instruction"][idx], device=cfg.device)
     out = {}
-    orders = [("post", "posterior" if policy.cfg.uses_queries else "plain")]
+    orders = [("post", policy.acting_order)]
     if policy.cfg.mode == "langforce":
         orders.append(("prior", "prior"))
     for name, order in orders:
-        b = policy._branch(x, ids, mask, order)
+        b = policy.branch(x, ids, mask, order)
         out[f"nll_{name}_token"] = float(-(b.instr_logp.sum() / mask.sum()))
         out[f"nll_{name}_instr"] = float(-b.instr_logp.sum(1).mean())
     return out

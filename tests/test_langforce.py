@@ -238,15 +238,15 @@ def test_every_mode_overfits_a_tiny_batch(mode):
     assert fm_loss() < before / 10
 
 
-@pytest.mark.parametrize("mode,calls", [("langforce", 1), ("queries", 1), ("baseline", 1), ("vision_only", 1)])
-def test_acting_runs_the_backbone_once(mode, calls, monkeypatch):
+@pytest.mark.parametrize("mode", MODES)
+def test_acting_runs_the_backbone_once(mode, monkeypatch):
     policy = make_policy(mode)
     images, ids, mask, _ = make_batch()
     orders = []
     original = policy.backbone.forward_branch
     monkeypatch.setattr(policy.backbone, "forward_branch", lambda *a: orders.append(a[-1]) or original(*a))
     chunk = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
-    assert len(orders) == calls and chunk.shape == (4, HEAD.horizon, HEAD.action_dim)
+    assert len(orders) == 1 and chunk.shape == (4, HEAD.horizon, HEAD.action_dim)
     assert orders[0] == ("posterior" if mode in ("langforce", "queries") else "plain")
 
 
