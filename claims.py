@@ -1,4 +1,7 @@
-"""claims.py: the claims study of `python train.py --claims`, and the cue calibration of `--calibrate`.
+"""claims.py: the claims study, and the calibration of the cue against the words that comes before it.
+
+    python claims.py                 every claim of the paper, with a verdict (calibrates first if needed)
+    python claims.py --calibrate     the cue against the words only (NOTES.md section 7)
 
 For every claim of the paper: the toy's number (mean and 95% interval over seeds), the paper's figure, and a
 verdict by a rule that is written here, before any run. The rules compare paired per-seed differences
@@ -8,7 +11,7 @@ verdict by a rule that is written here, before any run. The rules compare paired
     "A ~ B"   reproduced if [lo, hi] lies inside +-EQUIV; not reproduced if it lies outside; else inconclusive.
 
 Measures. Closed-loop success on this toy stays near the floor at a CPU budget (measured: 5-15% after
-1500 steps, for every method), so the verdicts use the open-loop task choice of train.intent: which task's
+1500 steps, for every method), so the verdicts use the open-loop task choice of evaluate.intent: which task's
 expert chunk the policy's first sampled chunk is nearer to, pairwise (chance 1/2). The closed-loop numbers are
 reported beside them. The "words score" is the mean of the task-choice accuracy with no cue (ood_nocue)
 and the rate of choosing the instructed task when block and goal both contradict the cue (cf_both).
@@ -19,14 +22,18 @@ The budgets (steps, demos, episodes) are fixed in GRID_BUDGET so that the whole 
 on 2 cores; they were set from the timing of one run, not from any result.
 """
 
+import argparse
 import dataclasses
 import json
 import math
 import os
+import sys
 import time
 
 import numpy as np
+import torch
 
+import evaluate
 import train
 from train import RunConfig
 
@@ -232,14 +239,13 @@ def steps_to_solve(cfg: RunConfig, out_dir: str, every: int) -> tuple[int | None
     curve = []
     for stop in range(every, cfg.steps + 1, every):
         policy = train.train(cfg, out_dir, resume=True, stop_after=stop)
-        curve.append((stop, train.intent(train.policy_fn(policy, seed=2), cfg, "train")["intent_train_words"]))
+        curve.append((stop, evaluate.intent(evaluate.policy_fn(policy, seed=2), cfg, "train")["intent_train_words"]))
         if curve[-1][1] >= CALIBRATION_THRESHOLD:
             return stop, curve
     return None, curve
 
 
 def _calibration_job(job):
-    import torch
     torch.set_num_threads(1)
     cfg, out_dir, every = job
     return steps_to_solve(cfg, out_dir, every)
@@ -274,15 +280,14 @@ def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], 
 # -----------------------------------------------------------------------------
 # the study
 
-def main(args) -> list[dict]:
-    out = args.out or "runs/claims"
+def study(out: str = "runs/claims", workers: int = 2) -> list[dict]:
     t0 = time.time()
     cal_path = "runs/calibration/calibration.json"
     if not os.path.exists(cal_path):  # the cue is calibrated against the words before the study
-        calibrate(workers=args.workers)
+        calibrate(workers=workers)
     cue = json.load(open(cal_path))["chosen_cue_strength"]
     cfgs = grid(cue)
-    results = train.run_many(cfgs, out, resume=True, workers=args.workers, deadline=t0 + STUDY_MINUTES * 60)
+    results = train.run_many(cfgs, out, resume=True, workers=workers, deadline=t0 + STUDY_MINUTES * 60)
     claims = judge(results)
     wall = time.time() - t0
     # the paper's pilot figure (vision-only vs full on goal-driven data) and the method comparison
@@ -298,3 +303,23 @@ def main(args) -> list[dict]:
     train.atomic_write(f"{out}/claims.md", lambda p: open(p, "w").write(text))
     print(text)
     return claims
+
+
+# -----------------------------------------------------------------------------
+# command line
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--calibrate", action="store_true", help="only calibrate the cue against the words")
+    p.add_argument("--out", default=None, help="output directory (default runs/claims, or runs/calibration)")
+    p.add_argument("--workers", type=int, default=2, choices=(1, 2), help="parallel one-thread processes (default 2)")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    if args.calibrate:
+        calibrate(out=args.out or "runs/calibration", workers=args.workers)
+    else:
+        study(out=args.out or "runs/claims", workers=args.workers)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,13 +1,11 @@
-"""LangForce: the dual-branch policy and its losses (paper Sec. 3, Eq. 5-9), on a small stand-in VLM.
+"""LangForce: the dual-branch policy and its losses (paper Sec. 3, Eq. 5-9), on any VLM backbone.
 
-Three parts, top to bottom:
-1. `TinyVLM`, a small causal transformer standing in for Qwen3-VL: patch embedding of (B, 3, H, W)
-   images into N_v vision tokens, word embeddings for a small instruction vocabulary, a pre-LN causal
-   transformer and an LM head tied to the word embeddings.
-2. `Backbone`, the interface the method needs from any VLM: run one branch ('prior' [v, Q, l],
+Two parts, top to bottom:
+1. `Backbone`, the interface the method needs from a VLM: run one branch ('prior' [v, Q, l],
    'posterior' [v, l, Q] or 'plain' [v, l]) and return the hidden states, H_Q and the per-token
-   instruction log-probs. `qwen3vl.py` implements it on Hugging Face's Qwen3-VL.
-3. `LangForcePolicy`: the backbone, the queries and the flow-matching head (dit.py), in one of four modes:
+   instruction log-probs. Two implementations: `tiny_vlm.TinyVLM`, a small stand-in trained from scratch
+   on a CPU, and `qwen3vl.Qwen3VLBackbone` on Hugging Face's Qwen3-VL.
+2. `LangForcePolicy`: the backbone, the queries and the flow-matching head (dit.py), in one of four modes:
      baseline     QwenGR00T: the head reads the hidden states of the whole [v, l] sequence, no queries
      queries      the "+ Action Query" ablation: [v, l, Q], the head reads H_Q only
      vision_only  the instruction removed: the head reads the hidden states of v only
@@ -28,6 +26,8 @@ NOTE (deviations, all deliberate):
 - The public code's extras are options, off by default: hard-token LLR (mean over the k instruction tokens
   with the highest posterior NLL) and the shortcut gate LLR_b * sigmoid((tau - NLL_post_b) / temp) with
   tau = ratio * EMA of the batch-mean posterior NLL.
+
+No demo here: a policy needs a backbone; `python tiny_vlm.py` trains every mode on the stand-in VLM.
 """
 
 import math
@@ -35,43 +35,15 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from dit import DiTConfig, FlowMatchingHead
-from queries import (LatentActionQueries, assemble, build_layout, check_instruction, gather_queries,
-                     instruction_logprobs, mean_token)
+from queries import LatentActionQueries, mean_token
 
 MODES = ("baseline", "queries", "vision_only", "langforce")
 
 
 # -----------------------------------------------------------------------------
-# configs
-
-@dataclass
-class VLMConfig:
-    image_size: int = 32      # H = W of the input image
-    patch_size: int = 8       # side of a square patch; N_v = (H / patch)^2 vision tokens
-    vocab_size: int = 32      # instruction vocabulary, pad (id 0) included
-    max_instr_len: int = 16   # L, the longest instruction the position table holds
-    max_queries: int = 64     # the largest K the position table holds
-    d_model: int = 64         # D, the hidden size (the width of H_Q)
-    n_layers: int = 2         # transformer blocks
-    n_heads: int = 4          # attention heads
-    mlp_ratio: float = 4.0    # MLP width / D
-
-    def __post_init__(self):
-        if self.image_size % self.patch_size:
-            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
-        if self.d_model % self.n_heads:
-            raise ValueError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
-        for name in ("vocab_size", "max_instr_len", "max_queries", "n_layers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-
-    @property
-    def n_vision(self) -> int:  # N_v
-        return (self.image_size // self.patch_size) ** 2
-
+# config
 
 @dataclass
 class LangForceConfig:
@@ -125,84 +97,6 @@ class Backbone(nn.Module):
         """images (B, 3, H, W) floats in [0, 1]; instr_ids, instr_mask (B, L) right-padded; queries (K, D)
         or None; order 'prior' [v, Q, l], 'posterior' [v, l, Q] or 'plain' [v, l]."""
         raise NotImplementedError
-
-
-# -----------------------------------------------------------------------------
-# the stand-in VLM
-
-class Block(nn.Module):
-    """Pre-LN transformer block; attention obeys an explicit boolean (B, S, S) mask."""
-
-    def __init__(self, cfg: VLMConfig):
-        super().__init__()
-        D = cfg.d_model
-        self.n_heads = cfg.n_heads
-        self.ln1, self.ln2 = nn.LayerNorm(D), nn.LayerNorm(D)
-        self.qkv, self.proj = nn.Linear(D, 3 * D), nn.Linear(D, D)
-        self.mlp = nn.Sequential(nn.Linear(D, int(cfg.mlp_ratio * D)), nn.GELU(), nn.Linear(int(cfg.mlp_ratio * D), D))
-
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor) -> torch.Tensor:
-        B, S, D = x.shape
-        q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask[:, None])  # (B, H, S, D/H)
-        x = x + self.proj(a.transpose(1, 2).reshape(B, S, D))
-        return x + self.mlp(self.ln2(x))
-
-
-class TinyVLM(Backbone):
-    def __init__(self, cfg: VLMConfig):
-        super().__init__()
-        self.cfg, self.d_model = cfg, cfg.d_model
-        D = cfg.d_model
-        self.patch = nn.Conv2d(3, D, kernel_size=cfg.patch_size, stride=cfg.patch_size)
-        self.words = nn.Embedding(cfg.vocab_size, D)
-        self.pos = nn.Embedding(cfg.n_vision + cfg.max_queries + cfg.max_instr_len, D)
-        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
-        self.ln_f = nn.LayerNorm(D)
-        self.lm_head = nn.Linear(D, cfg.vocab_size, bias=False)
-        self.lm_head.weight = self.words.weight  # tied, as in GPT-2
-        self.apply(self._init)
-
-    @staticmethod
-    def _init(m: nn.Module):
-        if isinstance(m, (nn.Linear, nn.Embedding, nn.Conv2d)):
-            nn.init.normal_(m.weight, std=0.02)
-            if getattr(m, "bias", None) is not None:
-                nn.init.zeros_(m.bias)
-
-    def embed_images(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) -> (B, N_v, D) vision token embeddings."""
-        s = self.cfg.image_size
-        if images.dim() != 4 or tuple(images.shape[1:]) != (3, s, s) or not images.is_floating_point():
-            raise ValueError(f"images must be a float tensor of shape (B, 3, {s}, {s}), got shape "
-                             f"{tuple(images.shape)} dtype {images.dtype}")
-        # NOTE: each image is standardised per channel first. A uniform background fills most of every
-        # patch; unnormalised, its constant colour swamped the vision tokens and the toy's policies
-        # learned to ignore the image (shuffling the images changed their loss by less than 1e-6).
-        x = (images - images.mean((2, 3), keepdim=True)) / (images.std((2, 3), keepdim=True) + 1e-2)
-        return self.patch(x).flatten(2).transpose(1, 2)
-
-    def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
-        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
-        vision = self.embed_images(images)  # (B, N_v, D)
-        B, N_v, D = vision.shape
-        if instr_ids.shape[0] != B:
-            raise ValueError(f"batch of {B} images but {instr_ids.shape[0]} instructions")
-        if instr_ids.shape[1] > self.cfg.max_instr_len:
-            raise ValueError(f"instruction length {instr_ids.shape[1]} exceeds max_instr_len {self.cfg.max_instr_len}")
-        K = 0 if queries is None else queries.shape[0]
-        if K > self.cfg.max_queries:
-            raise ValueError(f"K = {K} queries exceed max_queries {self.cfg.max_queries}")
-        layout = build_layout(N_v, instr_mask, K, order, self.cfg.max_instr_len)
-        x = assemble(layout, vision, self.words(instr_ids), queries) + self.pos(layout.position_ids)  # (B, S, D)
-        for block in self.blocks:
-            x = block(x, layout.attn_mask)
-        hidden = self.ln_f(x)
-        return BranchOutput(
-            hidden=hidden, valid=layout.valid, vision=hidden[:, layout.vision_pos],
-            h_q=gather_queries(hidden, layout) if K else None,
-            instr_logp=instruction_logprobs(hidden, layout, instr_ids, self.lm_head),
-            instr_mask=instr_mask)
 
 
 # -----------------------------------------------------------------------------
@@ -300,35 +194,3 @@ class LangForcePolicy(nn.Module):
         prior = self.branch(images, instr_ids, instr_mask, "prior")
         return self.head.sample(cond, state=state, steps=steps, generator=generator, cond_neg=prior.h_q, w=guidance)
 
-
-def build_policy(vlm_cfg: VLMConfig, cfg: LangForceConfig, head_cfg: DiTConfig) -> LangForcePolicy:
-    """A policy on the stand-in VLM, with the head's condition width set to the VLM's."""
-    head_cfg = DiTConfig(**{**head_cfg.__dict__, "cond_dim": vlm_cfg.d_model})
-    return LangForcePolicy(TinyVLM(vlm_cfg), cfg, head_cfg)
-
-
-if __name__ == "__main__":
-    # Train every mode briefly on one random batch and print every loss term.
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    vlm_cfg, head_cfg = VLMConfig(), DiTConfig()
-    B, L = 32, 8
-    images = torch.rand(B, 3, vlm_cfg.image_size, vlm_cfg.image_size)
-    lengths = torch.randint(3, L + 1, (B,))
-    instr_mask = torch.arange(L)[None] < lengths[:, None]
-    instr_ids = torch.randint(1, vlm_cfg.vocab_size, (B, L)).masked_fill(~instr_mask, 0)
-    actions = torch.randn(B, head_cfg.horizon, head_cfg.action_dim).clamp(-1, 1)
-    for mode in MODES:
-        policy = build_policy(vlm_cfg, LangForceConfig(mode=mode), head_cfg)
-        opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
-        n_params = sum(p.numel() for p in policy.parameters())
-        for step in range(61):
-            terms = policy.loss(images, instr_ids, instr_mask, actions)
-            opt.zero_grad()
-            terms["total"].backward()
-            opt.step()
-            if step % 30 == 0:
-                print(f"{mode:12s} ({n_params / 1e3:.0f}k params) step {step:3d} "
-                      + " ".join(f"{k} {v.item():7.4f}" for k, v in terms.items()))
-        chunk = policy.act(images[:2], instr_ids[:2], instr_mask[:2], generator=torch.Generator().manual_seed(0))
-        print(f"{mode:12s} act -> chunk of shape {tuple(chunk.shape)}")

@@ -4,25 +4,18 @@
     python train.py --ambiguous      ambiguous data (H(l|v) = log #tasks)
     python train.py --rho 0.1        graded: a fraction rho of the scenes is ambiguous
     python train.py --quick          the same path in under a minute (CI)
-    python train.py --calibrate      the cue against the words (NOTES.md section 7)
-    python train.py --claims         the claims study (claims.py): every claim of the paper, with a verdict
+
+(The claims study and the cue calibration sit on top of this file: `python claims.py [--calibrate]`.)
 
 Stages: expert data in one regime (toy_env.py); an optional stand-in for VLM pretraining (grounded
 captioning of scenes whose cue is unrelated to the words); post-training in one of the four modes of
-langforce.py; evaluation in closed loop on fixed scenes with fixed sampling noise. Runs of different seeds
-and methods go to parallel one-thread processes. Every loss term is logged separately.
+langforce.py; every measure of evaluate.py (closed loop on fixed scenes with fixed sampling noise, the
+open-loop task choice, the instruction NLLs, I(l; a | v), guided sampling). Runs of different seeds and
+methods go to parallel one-thread processes. Every loss term is logged separately; the report gives each
+measure's mean and 95% interval over seeds, in a table and plots.
 
-What is measured (per run, then mean and 95% interval over seeds):
-- closed loop: success in distribution; on the counterfactual splits (cue and words disagree) the rate of
-  following the words and the rate of following the scene, per factor; success on the out-of-distribution
-  splits (no usable cue); success with a blank and with a shuffled instruction;
-- open loop, the task choice of the first chunk (`intent`): pairwise, is the sampled chunk nearer to the
-  expert's chunk for the instructed task, or for the cue's task, than to the others'? NOTE: not in the
-  paper; added because closed-loop success of these small policies stays near the floor at a CPU budget,
-  where the task choice still shows which signal a policy acts on;
-- the instruction NLL given v (posterior branch) and given v, Q (prior branch), beside the exact H(l|v);
-- the policy's I(l; a | v) on ambiguous scenes, by Bayes inversion over the instructions with dit.log_prob;
-- for langforce, guided sampling with the prior branch as the negative condition.
+`RunConfig` is evaluate.EvalConfig (the world, the chunk length, the evaluation budget) plus the model and
+the training budget.
 """
 
 import argparse
@@ -40,42 +33,34 @@ import torch
 
 import toy_env
 from dit import DiTConfig
-from langforce import MODES, LangForceConfig, LangForcePolicy, TinyVLM, VLMConfig
+from evaluate import EvalConfig, caption_dataset, evaluate, load_data, policy_fn, to_model_inputs
+from langforce import MODES, LangForceConfig, LangForcePolicy
+from tiny_vlm import TinyVLM, VLMConfig
 
 T_95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
-SPLITS = toy_env.SPLITS
 
 
 # -----------------------------------------------------------------------------
 # config
 
 @dataclass
-class RunConfig:
+class RunConfig(EvalConfig):
     mode: str = "langforce"     # one of langforce.MODES
     seed: int = 0               # seeds data order, initialisation, noise; evaluation scenes are fixed separately
-    regime: str = "deterministic"  # toy_env regime of the training data
-    rho: float = 0.0            # ambiguous fraction for regime 'graded'
-    cue_strength: float = 1.0   # how visible the scene's task cue is (toy_env; set by --calibrate)
     pretrain: bool = False      # start from the captioning-pretrained backbone
     steps: int = 1000           # optimizer steps of post-training
     batch_size: int = 64        # B
     lr: float = 1e-3            # peak AdamW learning rate (linear warm-up, cosine decay to 10%)
     n_demos: int = 1000         # expert demonstrations in the training set
-    horizon: int = 8            # T, action chunk length
-    n_action_steps: int = 4     # actions executed per chunk in closed loop
     n_queries: int = 8          # K
     lam: float = 0.3            # lambda (Eq. 9)
     beta: float = 0.1           # beta (Eq. 9)
     d_model: int = 64           # D of the stand-in VLM
     head_depth: int = 2         # DiT blocks (cross- and self-attention alternate)
     n_layers: int = 2           # layers of the stand-in VLM
-    eval_episodes: int = 40     # episodes (scenes) per evaluation split
-    guidance: bool = True       # langforce: also evaluate guided sampling, w in {0, 1, 2, 3}
-    cmi_states: int = 8         # ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)
-    backbone: str = "tiny"      # 'tiny' (langforce.TinyVLM), 'qwen3vl-tiny' or 'qwen3vl'
+    backbone: str = "tiny"      # 'tiny' (tiny_vlm.TinyVLM), 'qwen3vl-tiny' or 'qwen3vl'
     model_id: str = ""          # Hugging Face id or local directory for backbone 'qwen3vl'
     resize_to: int = 0          # backbone 'qwen3vl': resize images to this side first (0: keep 32; 4B needs 32k)
-    device: str = "cpu"         # torch device ('cuda' for a real Qwen3-VL)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -86,20 +71,16 @@ class RunConfig:
             raise ValueError("backbone 'qwen3vl' needs --model-id (a Hugging Face id or a local directory)")
         if self.pretrain and self.backbone != "tiny":
             raise ValueError(f"pretraining is the stand-in for a pretrained VLM; backbone {self.backbone!r} is one")
-        for name in ("steps", "batch_size", "n_demos", "horizon", "n_action_steps", "eval_episodes"):
+        for name in ("steps", "batch_size", "n_demos"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.n_action_steps > self.horizon:
-            raise ValueError(f"n_action_steps {self.n_action_steps} exceeds the horizon {self.horizon}")
+        super().__post_init__()  # the evaluation budget and the chunk length
 
     @property
     def name(self) -> str:
         extra = "" if (self.lam, self.beta, self.n_queries) == (0.3, 0.1, 8) else \
             f"_lam{self.lam}_beta{self.beta}_K{self.n_queries}"
         return f"{self.mode}{extra}_s{self.seed}"
-
-    def env_config(self, split: str = "train") -> "toy_env.EnvConfig":
-        return toy_env.EnvConfig(regime=self.regime, rho=self.rho, cue_strength=self.cue_strength, split=split)
 
 
 # -----------------------------------------------------------------------------
@@ -131,14 +112,6 @@ def config_hash(obj) -> str:
     return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
-def to_model_inputs(images: np.ndarray, instr: np.ndarray, agent: np.ndarray | None = None, device="cpu"):
-    """uint8 (B, H, W, 3), int (B, L), float (B, 2) -> the policy's tensors."""
-    x = torch.as_tensor(images, device=device).permute(0, 3, 1, 2).float().div(255.0)  # (B, 3, H, W)
-    ids = torch.as_tensor(instr, dtype=torch.long, device=device)
-    state = None if agent is None else torch.as_tensor(agent, dtype=torch.float32, device=device)
-    return x, ids, ids != toy_env.PAD_ID, state
-
-
 # -----------------------------------------------------------------------------
 # model
 
@@ -164,37 +137,8 @@ def make_policy(cfg: RunConfig) -> LangForcePolicy:
                                                      lam=cfg.lam, beta=cfg.beta), head).to(cfg.device)
 
 
-def policy_fn(policy: LangForcePolicy, seed: int, guidance: float | None = None):
-    """The batched callable toy_env.evaluate drives; its sampling noise is fixed by `seed`."""
-    device = next(policy.parameters()).device
-    gen = torch.Generator(device).manual_seed(seed)
-
-    def act(images, agent, instr):
-        x, ids, mask, state = to_model_inputs(images, instr, agent, device)
-        return policy.act(x, ids, mask, state=state, generator=gen, guidance=guidance).cpu().numpy()
-    return act
-
-
 # -----------------------------------------------------------------------------
 # stage 1: the stand-in for VLM pretraining (grounded captioning)
-
-def caption_dataset(env_cfg, n_scenes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Scenes and true captions, e.g. "the blue block right the red block left": each block, in random
-    order, with the goal zone it lies nearest to. The cue is drawn but no word describes it."""
-    env, rng = toy_env.PushEnv(env_cfg), np.random.default_rng(seed)
-    names = [b for b, _ in toy_env.task_names(env_cfg)[::env_cfg.n_goals]]
-    images, captions = [], []
-    for s in toy_env.eval_seeds(seed, n_scenes):
-        obs, _ = env.reset(seed=s)
-        st = env.get_state()
-        words = []
-        for b in rng.permutation(env_cfg.n_blocks):
-            g = int(np.argmin(np.linalg.norm(st.goals - st.blocks[b, :2], axis=1)))
-            words += ["the", names[b], "block", toy_env.GOAL_NAMES[g]]
-        images.append(obs["image"])
-        captions.append(toy_env.encode_instruction(" ".join(words)))
-    return np.stack(images), np.stack(captions)
-
 
 def pretrain_backbone(cfg: RunConfig, cache_dir: str = "runs/cache", steps: int = 1500, n_scenes: int = 3000) -> str:
     """Train the stand-in VLM to caption diverse scenes; the cue is present but unrelated to the words.
@@ -227,16 +171,6 @@ def pretrain_backbone(cfg: RunConfig, cache_dir: str = "runs/cache", steps: int 
     return path
 
 
-def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0) -> float:
-    """Held-out caption NLL (nats/token): how much of its 'pretrained' language a backbone kept (C8)."""
-    images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cue_strength),
-                                       n_scenes, seed=778)  # other scenes than pretraining's
-    with torch.no_grad():
-        x, ids, mask, _ = to_model_inputs(images, captions)
-        out = backbone.forward_branch(x, ids, mask, None, "plain")
-    return float(-(out.instr_logp.sum() / mask.sum()))
-
-
 # -----------------------------------------------------------------------------
 # stage 2: post-training
 
@@ -246,11 +180,6 @@ def lr_at(step: int, cfg: RunConfig) -> float:
         return cfg.lr * (step + 1) / warmup
     progress = (step - warmup) / max(1, cfg.steps - warmup)
     return cfg.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
-
-
-def load_data(cfg: RunConfig, n_demos: int, seed: int) -> dict:
-    return toy_env.generate_dataset(cfg.env_config(), n_demos=n_demos, horizon=cfg.horizon, seed=seed,
-                                    cache_dir="data", progress=False)
 
 
 def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | None = None,
@@ -312,138 +241,6 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
             checkpoint()
     policy.eval()
     return policy
-
-
-# -----------------------------------------------------------------------------
-# stage 3: evaluation
-
-def closed_loop(policy, cfg: RunConfig, split: str, override=None, guidance=None, seed: int = 0) -> list[dict]:
-    return toy_env.evaluate(policy_fn(policy, seed=seed + 1, guidance=guidance), cfg.env_config(split),
-                            n_episodes=cfg.eval_episodes, seed=seed,
-                            n_action_steps=cfg.n_action_steps, instruction_override=override)
-
-
-def rate(episodes, key) -> float:
-    return float(np.mean([key(e) for e in episodes]))
-
-
-def expert_chunk(env, seed: int, task: int, T: int) -> np.ndarray:
-    """The expert's first T actions for `task` from the scene of `seed` (zero-padded past its end)."""
-    env.reset(seed=seed, options={"task": task})
-    chunk = np.zeros((T, 2), np.float32)
-    for k in range(T):
-        chunk[k] = toy_env.expert_action(env)
-        if any(env.step(chunk[k])[2:4]):
-            break
-    return chunk
-
-
-def intent(act, cfg: RunConfig, split: str, seed: int = 0, min_gap: float = 0.25) -> dict:
-    """Open loop, the first chunk of each scene: which task does it set out to do? Cheap, and informative
-    where closed-loop success is at the floor.
-
-    Pairwise: the sampled chunk "chooses" task t over task t' when it is nearer (mean squared) to the
-    expert's chunk for t than for t'; a pair counts only where the two expert chunks differ by more than
-    `min_gap` (early on, tasks that share a block can look alike). Returns, chance 0.5:
-      words  the rate of choosing the instructed task over each other task,
-      scene  (splits with a cue that contradicts the words) the rate of choosing the cue's task over it.
-    """
-    env_cfg = cfg.env_config(split)
-    env = toy_env.PushEnv(env_cfg)
-    seeds = toy_env.eval_seeds(seed, cfg.eval_episodes)
-    first = [env.reset(seed=s) for s in seeds]
-    obs = [o for o, _ in first]
-    chunks = act(np.stack([o["image"] for o in obs]), np.stack([o["agent"] for o in obs]),
-                 np.stack([o["instruction"] for o in obs]))  # act: the batched policy callable (policy_fn)
-    words, scene = [], []
-    for (_, info), s, chunk in zip(first, seeds, chunks):
-        experts = np.stack([expert_chunk(env, s, t, cfg.horizon) for t in range(env_cfg.n_tasks)])  # (n, T, 2)
-        dist = ((experts - chunk) ** 2).mean((1, 2))                                                  # (n,)
-        task, cue = info["task"], info["cue_task"]
-        for other in range(env_cfg.n_tasks):
-            if other != task and ((experts[task] - experts[other]) ** 2).mean() > min_gap:
-                words.append(dist[task] < dist[other])
-                if other == cue:
-                    scene.append(dist[cue] < dist[task])
-    out = {f"intent_{split}_words": float(np.mean(words)) if words else float("nan")}
-    if split.startswith("cf_"):
-        out[f"intent_{split}_scene"] = float(np.mean(scene)) if scene else float("nan")
-    return out
-
-
-@torch.no_grad()
-def instruction_nll(policy, cfg: RunConfig) -> dict:
-    """NLL of the instruction given v and given v, Q^prior (nats per token and per instruction)."""
-    data = load_data(cfg, n_demos=40, seed=999)  # held-out demos: no training seed reaches 999
-    idx = np.arange(min(512, len(data["task"])))
-    x, ids, mask, _ = to_model_inputs(data["images"][idx], data["instruction"][idx], device=cfg.device)
-    out = {}
-    orders = [("post", policy.acting_order)]
-    if policy.cfg.mode == "langforce":
-        orders.append(("prior", "prior"))
-    for name, order in orders:
-        b = policy.branch(x, ids, mask, order)
-        out[f"nll_{name}_token"] = float(-(b.instr_logp.sum() / mask.sum()))
-        out[f"nll_{name}_instr"] = float(-b.instr_logp.sum(1).mean())
-    return out
-
-
-@torch.no_grad()
-def conditional_mi(policy, cfg: RunConfig, n_states: int, seed: int = 0, ode_steps: int = 8) -> dict:
-    """I(l; a | v) of the policy on ambiguous scenes with a uniform instruction, by Bayes inversion:
-    mean over states and l of log pi(a | v, l) - log mean_l' pi(a | v, l'), with a ~ pi(. | v, l)."""
-    env_cfg = toy_env.EnvConfig(regime="ambiguous", cue_strength=cfg.cue_strength)
-    env = toy_env.PushEnv(env_cfg)
-    first = [env.reset(seed=s)[0] for s in toy_env.eval_seeds(9, n_states)]
-    images, agent = np.stack([o["image"] for o in first]), np.stack([o["agent"] for o in first])
-    instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(t, 1)) for t in toy_env.task_names(env_cfg)])
-    n_l = len(instr)
-    # every (state, instruction) pair: (n_states * n_l, ...)
-    rep = lambda a: np.repeat(a, n_l, axis=0)
-    x, ids, mask, state = to_model_inputs(rep(images), np.tile(instr, (n_states, 1)), rep(agent), cfg.device)
-    cond, cond_mask = policy.condition(x, ids, mask)
-    gen = torch.Generator(cfg.device).manual_seed(seed)
-    a = policy.head.sample(cond, cond_mask=cond_mask, state=state, generator=gen)   # (S*n_l, T, A)
-    # score each sampled chunk under every instruction of its state
-    pick = lambda t: t.view(n_states, 1, n_l, *t.shape[1:]).expand(-1, n_l, -1, *[-1] * (t.dim() - 1)) \
-        .reshape(-1, *t.shape[1:])
-    a_rep = a.view(n_states, n_l, 1, *a.shape[1:]).expand(-1, -1, n_l, -1, -1).reshape(-1, *a.shape[1:])
-    logp = policy.head.log_prob(a_rep, pick(cond), cond_mask=None if cond_mask is None else pick(cond_mask),
-                                state=pick(state), steps=ode_steps).view(n_states, n_l, n_l)
-    own = logp.diagonal(dim1=1, dim2=2)                                      # log pi(a_l | v, l)
-    mix = torch.logsumexp(logp, dim=2) - math.log(n_l)                     # log mean_l' pi(a_l | v, l')
-    cmi = float((own - mix).mean())
-    return dict(cmi_nats=cmi, cmi_frac=cmi / math.log(n_l))
-
-
-def evaluate(policy, cfg: RunConfig) -> dict:
-    """Every behavioural and information metric of one trained policy."""
-    m = {}
-    ep = {s: closed_loop(policy, cfg, s) for s in SPLITS}
-    m["id_success"] = rate(ep["train"], lambda e: e["success"])
-    for s in ("cf_block", "cf_goal", "cf_both"):
-        m[f"{s}_words"] = rate(ep[s], lambda e: e["completed"] == e["task"])
-        m[f"{s}_scene"] = rate(ep[s], lambda e: e["completed"] == e["cue_task"])
-    for s in ("ood_nocue", "ood_novel"):
-        m[f"{s}_success"] = rate(ep[s], lambda e: e["success"])
-    for o in ("blank", "shuffled"):
-        m[f"{o}_success"] = rate(closed_loop(policy, cfg, "train", override=o), lambda e: e["success"])
-    for s in SPLITS:
-        m.update(intent(policy_fn(policy, seed=2), cfg, s))
-    # how much the policy acts on the words: task choice with no cue, and against the cue
-    m["words_score"] = float(np.mean([m["intent_ood_nocue_words"], m["intent_cf_both_words"]]))
-    m.update(instruction_nll(policy, cfg))
-    m["H_l_given_v"] = toy_env.task_entropy(cfg.env_config())
-    if cfg.cmi_states:
-        m.update(conditional_mi(policy, cfg, cfg.cmi_states))
-    if policy.cfg.mode == "langforce" and cfg.guidance:
-        for w in (0.0, 1.0, 2.0, 3.0):
-            m[f"guided_w{w:g}_ood_nocue"] = rate(closed_loop(policy, cfg, "ood_nocue", guidance=w), lambda e: e["success"])
-            m[f"guided_w{w:g}_cf_both_words"] = rate(closed_loop(policy, cfg, "cf_both", guidance=w),
-                                                     lambda e: e["completed"] == e["task"])
-    if cfg.backbone == "tiny":
-        m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength)
-    return m
 
 
 # -----------------------------------------------------------------------------
@@ -623,7 +420,7 @@ def report(results: list[dict], out_dir: str, cfg: RunConfig, title: str, wall: 
     text = (f"# {title}\n\nRegime {cfg.regime} (rho {cfg.rho}), exact H(l|v) = "
             f"{results[0]['H_l_given_v']:.3f} nats; {cfg.steps} steps, {cfg.eval_episodes} episodes per split; "
             f"wall time {wall:.0f} s.\n\n{table}\n\nMean ± 95% interval over seeds. 'choice' columns: open-loop "
-            f"task choice of the first chunk (train.intent), pairwise, chance 0.5: ID = instructed task in "
+            f"task choice of the first chunk (evaluate.intent), pairwise, chance 0.5: ID = instructed task in "
             f"distribution; CF = counterfactual scenes whose cue contradicts both block and goal of the words "
             f"(words: the instructed task chosen; scene: the cue's task chosen); no-cue / novel-cue = out of "
             f"distribution, only the words tell the task. 'success' columns: closed loop. NLL l|v: nats/token.\n\n"
@@ -660,8 +457,6 @@ def parse_args(argv=None):
     p.add_argument("--out", default=None, help="output directory (default runs/<name>)")
     p.add_argument("--resume", action="store_true", help="continue interrupted runs from their checkpoints")
     p.add_argument("--quick", action="store_true", help="tiny budgets: the same path in under a minute (CI)")
-    p.add_argument("--calibrate", action="store_true", help="measure the cue against the words (NOTES.md section 7)")
-    p.add_argument("--claims", action="store_true", help="run the claims study (claims.py)")
     args = p.parse_args(argv)
     if args.rho is not None and not 0.0 <= args.rho <= 1.0:
         p.error(f"--rho must lie in [0, 1], got {args.rho}")
@@ -682,12 +477,6 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     torch.set_num_threads(1)
-    if args.claims:
-        import claims
-        return claims.main(args)
-    if args.calibrate:
-        import claims
-        return claims.calibrate(out=args.out or "runs/calibration", workers=args.workers)
     regime, rho = ("ambiguous", 0.0) if args.ambiguous else ("graded", args.rho) if args.rho is not None \
         else ("deterministic", 0.0)
     base = RunConfig(regime=regime, rho=rho, steps=args.steps, batch_size=args.batch_size, lr=args.lr,

@@ -11,7 +11,8 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from dit import DiTConfig  # noqa: E402
-from langforce import MODES, LangForceConfig, VLMConfig, build_policy  # noqa: E402
+from langforce import MODES, LangForceConfig  # noqa: E402
+from tiny_vlm import VLMConfig, build_policy  # noqa: E402
 
 
 def main():

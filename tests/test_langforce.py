@@ -7,7 +7,8 @@ import torch
 import torch.nn.functional as F
 
 from dit import DiTConfig
-from langforce import MODES, LangForceConfig, LangForcePolicy, VLMConfig, build_policy
+from langforce import MODES, LangForceConfig, LangForcePolicy
+from tiny_vlm import VLMConfig, build_policy
 
 VLM = VLMConfig(image_size=16, patch_size=8, vocab_size=20, max_instr_len=6, d_model=32, n_layers=2, n_heads=4)
 HEAD = DiTConfig(action_dim=2, horizon=4, width=32, depth=2, n_heads=4, repeats=8)

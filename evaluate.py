@@ -1,0 +1,290 @@
+"""evaluate.py: every measure of a trained policy on the toy world, and what each one would read at chance.
+
+A policy pi(a | v, l) acts on the scene v and the words l. The paper's question is which of the two it
+acts on, and how much the words can tell it (I(l; a | v) <= H(l | v), Eq. 3). With n = n_tasks (4 by
+default: 2 blocks x 2 goals), the measures, each on fixed scenes (toy_env.eval_seeds) with fixed
+sampling noise, so that the same seed gives the same number:
+
+1. Closed-loop success (`closed_loop`, `rate`): run the policy, executing n_action_steps of each chunk;
+     success = (1/N) sum_e 1[the instructed task of episode e is done]
+   in distribution (`id_success`), with no cue (`ood_nocue_success`) and an unseen grey cue
+   (`ood_novel_success`), and on training scenes whose instruction is blanked (`blank_success`) or
+   shuffled across episodes (`shuffled_success`). Chance: a policy that finishes a task, picked
+   uniformly, succeeds 1/n of the time it finishes one; one that finishes none, 0.
+2. Counterfactual rates (`cf_block_words`, `cf_block_scene`, ... `cf_both_scene`): on scenes whose cue
+   names another task than the words (another block, another goal, or both),
+     words = P(first task done = instructed task),   scene = P(first task done = cue's task).
+   Chance 1/n each; a policy that follows the vision shortcut has scene > words.
+3. Task choice, open loop (`intent`, `intent_<split>_words`, `intent_cf_*_scene`): the first sampled
+   chunk a^ of each scene against the expert's first chunks a*_t of every task t (`expert_chunk`),
+     d_t = mean_(k, i) (a^_ki - a*_t,ki)^2,
+     words = mean over scenes and tasks t' != task, where |a*_task - a*_t'|^2 > min_gap, of 1[d_task < d_t'],
+     scene = the same over the pair (cue task, instructed task) only: 1[d_cue < d_task].
+   Chance 1/2 (pairwise; a policy that sets out on a task drawn at random). `words_score` = mean(intent_ood_nocue_words, intent_cf_both_words): the task
+   choice with no cue and against a contradicting cue, chance 1/2. NOTE: not in the paper; closed-loop
+   success of these small policies stays near the floor at a CPU budget, where the task choice still
+   shows which signal a policy acts on.
+4. Instruction NLLs (`instruction_nll`) on held-out demonstrations, from the acting branch (post: [v, l]
+   or [v, l, Q], the LM sees v only) and, for langforce, the prior branch [v, Q, l]:
+     nll_<branch>_token = -sum_b sum_j log p(l_bj | v_b, (H_Q^prior), l_b<j) / sum_b n_b   (nats/token)
+     nll_<branch>_instr = -(1/B) sum_b log p(l_b | v_b, ...)                            (nats/instruction)
+   Beside them `H_l_given_v`, the exact H(task | v) of the training regime (toy_env.task_entropy).
+   Chance, an LM that knows nothing: log |V| = log 19 = 2.94 nats/token (toy_env.VOCAB).
+5. The policy's conditional mutual information (`conditional_mi`) on ambiguous scenes, the instruction
+   uniform over the n tasks, by Bayes inversion with the head's exact log-likelihood (dit.log_prob):
+     I(l; a | v) = E_v E_l E_(a ~ pi(. | v, l)) [log pi(a | v, l) - log (1/n) sum_l' pi(a | v, l')]
+   (one sample a per (v, l)). It lies in [0, log n]; `cmi_frac` = I / log n. A policy that ignores the
+   words: 0 (and 0 is where a policy at chance reads too).
+6. Guided sampling (langforce only, `guided_w<w>_*`): with the prior branch as the negative condition,
+     v_w = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)),   w in {0, 1, 2, 3}   (w = 1: plain sampling),
+   success with no cue and the words rate on cf_both. Chance as in 1 and 2.
+7. Caption NLL (`caption_nll`, stand-in VLM only): the NLL per token of true held-out captions in the
+   plain branch [v, l]: how much of its "pretrained" language the backbone kept (claim C8). Chance log |V|.
+
+`EvalConfig` holds what the measures need: the world, the chunk length and the evaluation budget;
+train.RunConfig extends it with the model and the training budget. This file imports the method and the
+world, never train.py.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+import toy_env
+from langforce import LangForcePolicy
+from tiny_vlm import TinyVLM
+
+
+# -----------------------------------------------------------------------------
+# config
+
+@dataclass
+class EvalConfig:
+    regime: str = "deterministic"  # toy_env regime of the training data
+    rho: float = 0.0            # ambiguous fraction for regime 'graded'
+    cue_strength: float = 1.0   # how visible the scene's task cue is (toy_env; set by claims.py --calibrate)
+    horizon: int = 8            # T, action chunk length
+    n_action_steps: int = 4     # actions executed per chunk in closed loop
+    eval_episodes: int = 40     # episodes (scenes) per evaluation split
+    guidance: bool = True       # langforce: also evaluate guided sampling, w in {0, 1, 2, 3}
+    cmi_states: int = 8         # ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)
+    device: str = "cpu"         # torch device ('cuda' for a real Qwen3-VL)
+
+    def __post_init__(self):
+        for name in ("horizon", "n_action_steps", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_action_steps > self.horizon:
+            raise ValueError(f"n_action_steps {self.n_action_steps} exceeds the horizon {self.horizon}")
+
+    def env_config(self, split: str = "train") -> "toy_env.EnvConfig":
+        return toy_env.EnvConfig(regime=self.regime, rho=self.rho, cue_strength=self.cue_strength, split=split)
+
+
+# -----------------------------------------------------------------------------
+# helpers: the world's arrays as the policy's tensors, datasets, the policy as the world's callable
+
+def to_model_inputs(images: np.ndarray, instr: np.ndarray, agent: np.ndarray | None = None, device="cpu"):
+    """uint8 (B, H, W, 3), int (B, L), float (B, 2) -> the policy's tensors."""
+    x = torch.as_tensor(images, device=device).permute(0, 3, 1, 2).float().div(255.0)  # (B, 3, H, W)
+    ids = torch.as_tensor(instr, dtype=torch.long, device=device)
+    state = None if agent is None else torch.as_tensor(agent, dtype=torch.float32, device=device)
+    return x, ids, ids != toy_env.PAD_ID, state
+
+
+def load_data(cfg: EvalConfig, n_demos: int, seed: int) -> dict:
+    return toy_env.generate_dataset(cfg.env_config(), n_demos=n_demos, horizon=cfg.horizon, seed=seed,
+                                    cache_dir="data", progress=False)
+
+
+def caption_dataset(env_cfg, n_scenes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Scenes and true captions, e.g. "the blue block right the red block left": each block, in random
+    order, with the goal zone it lies nearest to. The cue is drawn but no word describes it."""
+    env, rng = toy_env.PushEnv(env_cfg), np.random.default_rng(seed)
+    names = [b for b, _ in toy_env.task_names(env_cfg)[::env_cfg.n_goals]]
+    images, captions = [], []
+    for s in toy_env.eval_seeds(seed, n_scenes):
+        obs, _ = env.reset(seed=s)
+        st = env.get_state()
+        words = []
+        for b in rng.permutation(env_cfg.n_blocks):
+            g = int(np.argmin(np.linalg.norm(st.goals - st.blocks[b, :2], axis=1)))
+            words += ["the", names[b], "block", toy_env.GOAL_NAMES[g]]
+        images.append(obs["image"])
+        captions.append(toy_env.encode_instruction(" ".join(words)))
+    return np.stack(images), np.stack(captions)
+
+
+def policy_fn(policy: LangForcePolicy, seed: int, guidance: float | None = None):
+    """The batched callable toy_env.evaluate drives; its sampling noise is fixed by `seed`."""
+    device = next(policy.parameters()).device
+    gen = torch.Generator(device).manual_seed(seed)
+
+    def act(images, agent, instr):
+        x, ids, mask, state = to_model_inputs(images, instr, agent, device)
+        return policy.act(x, ids, mask, state=state, generator=gen, guidance=guidance).cpu().numpy()
+    return act
+
+
+def expert_chunk(env, seed: int, task: int, T: int) -> np.ndarray:
+    """The expert's first T actions for `task` from the scene of `seed` (zero-padded past its end)."""
+    env.reset(seed=seed, options={"task": task})
+    chunk = np.zeros((T, 2), np.float32)
+    for k in range(T):
+        chunk[k] = toy_env.expert_action(env)
+        if any(env.step(chunk[k])[2:4]):
+            break
+    return chunk
+
+
+# -----------------------------------------------------------------------------
+# the measures
+
+def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=None, seed: int = 0) -> list[dict]:
+    return toy_env.evaluate(policy_fn(policy, seed=seed + 1, guidance=guidance), cfg.env_config(split),
+                            n_episodes=cfg.eval_episodes, seed=seed,
+                            n_action_steps=cfg.n_action_steps, instruction_override=override)
+
+
+def rate(episodes, key) -> float:
+    return float(np.mean([key(e) for e in episodes]))
+
+
+def intent(act, cfg: EvalConfig, split: str, seed: int = 0, min_gap: float = 0.25) -> dict:
+    """Open loop, the first chunk of each scene: which task does it set out to do? Cheap, and informative
+    where closed-loop success is at the floor.
+
+    Pairwise: the sampled chunk "chooses" task t over task t' when it is nearer (mean squared) to the
+    expert's chunk for t than for t'; a pair counts only where the two expert chunks differ by more than
+    `min_gap` (early on, tasks that share a block can look alike). Returns, chance 0.5:
+      words  the rate of choosing the instructed task over each other task,
+      scene  (splits with a cue that contradicts the words) the rate of choosing the cue's task over it.
+    """
+    env_cfg = cfg.env_config(split)
+    env = toy_env.PushEnv(env_cfg)
+    seeds = toy_env.eval_seeds(seed, cfg.eval_episodes)
+    first = [env.reset(seed=s) for s in seeds]
+    obs = [o for o, _ in first]
+    chunks = act(np.stack([o["image"] for o in obs]), np.stack([o["agent"] for o in obs]),
+                 np.stack([o["instruction"] for o in obs]))  # act: the batched policy callable (policy_fn)
+    words, scene = [], []
+    for (_, info), s, chunk in zip(first, seeds, chunks):
+        experts = np.stack([expert_chunk(env, s, t, cfg.horizon) for t in range(env_cfg.n_tasks)])  # (n, T, 2)
+        dist = ((experts - chunk) ** 2).mean((1, 2))                                                  # (n,)
+        task, cue = info["task"], info["cue_task"]
+        for other in range(env_cfg.n_tasks):
+            if other != task and ((experts[task] - experts[other]) ** 2).mean() > min_gap:
+                words.append(dist[task] < dist[other])
+                if other == cue:
+                    scene.append(dist[cue] < dist[task])
+    out = {f"intent_{split}_words": float(np.mean(words)) if words else float("nan")}
+    if split.startswith("cf_"):
+        out[f"intent_{split}_scene"] = float(np.mean(scene)) if scene else float("nan")
+    return out
+
+
+@torch.no_grad()
+def instruction_nll(policy, cfg: EvalConfig) -> dict:
+    """NLL of the instruction given v and given v, Q^prior (nats per token and per instruction)."""
+    data = load_data(cfg, n_demos=40, seed=999)  # held-out demos: no training seed reaches 999
+    idx = np.arange(min(512, len(data["task"])))
+    x, ids, mask, _ = to_model_inputs(data["images"][idx], data["instruction"][idx], device=cfg.device)
+    out = {}
+    orders = [("post", policy.acting_order)]
+    if policy.cfg.mode == "langforce":
+        orders.append(("prior", "prior"))
+    for name, order in orders:
+        b = policy.branch(x, ids, mask, order)
+        out[f"nll_{name}_token"] = float(-(b.instr_logp.sum() / mask.sum()))
+        out[f"nll_{name}_instr"] = float(-b.instr_logp.sum(1).mean())
+    return out
+
+
+@torch.no_grad()
+def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = 0, ode_steps: int = 8) -> dict:
+    """I(l; a | v) of the policy on ambiguous scenes with a uniform instruction, by Bayes inversion:
+    mean over states and l of log pi(a | v, l) - log mean_l' pi(a | v, l'), with a ~ pi(. | v, l)."""
+    env_cfg = toy_env.EnvConfig(regime="ambiguous", cue_strength=cfg.cue_strength)
+    env = toy_env.PushEnv(env_cfg)
+    first = [env.reset(seed=s)[0] for s in toy_env.eval_seeds(9, n_states)]
+    images, agent = np.stack([o["image"] for o in first]), np.stack([o["agent"] for o in first])
+    instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(t, 1)) for t in toy_env.task_names(env_cfg)])
+    n_l = len(instr)
+    # every (state, instruction) pair: (n_states * n_l, ...)
+    rep = lambda a: np.repeat(a, n_l, axis=0)
+    x, ids, mask, state = to_model_inputs(rep(images), np.tile(instr, (n_states, 1)), rep(agent), cfg.device)
+    cond, cond_mask = policy.condition(x, ids, mask)
+    gen = torch.Generator(cfg.device).manual_seed(seed)
+    a = policy.head.sample(cond, cond_mask=cond_mask, state=state, generator=gen)   # (S*n_l, T, A)
+    # score each sampled chunk under every instruction of its state
+    pick = lambda t: t.view(n_states, 1, n_l, *t.shape[1:]).expand(-1, n_l, -1, *[-1] * (t.dim() - 1)) \
+        .reshape(-1, *t.shape[1:])
+    a_rep = a.view(n_states, n_l, 1, *a.shape[1:]).expand(-1, -1, n_l, -1, -1).reshape(-1, *a.shape[1:])
+    logp = policy.head.log_prob(a_rep, pick(cond), cond_mask=None if cond_mask is None else pick(cond_mask),
+                                state=pick(state), steps=ode_steps).view(n_states, n_l, n_l)
+    own = logp.diagonal(dim1=1, dim2=2)                                      # log pi(a_l | v, l)
+    mix = torch.logsumexp(logp, dim=2) - math.log(n_l)                     # log mean_l' pi(a_l | v, l')
+    cmi = float((own - mix).mean())
+    return dict(cmi_nats=cmi, cmi_frac=cmi / math.log(n_l))
+
+
+def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0) -> float:
+    """Held-out caption NLL (nats/token): how much of its 'pretrained' language a backbone kept (C8)."""
+    images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cue_strength),
+                                       n_scenes, seed=778)  # other scenes than pretraining's
+    with torch.no_grad():
+        x, ids, mask, _ = to_model_inputs(images, captions)
+        out = backbone.forward_branch(x, ids, mask, None, "plain")
+    return float(-(out.instr_logp.sum() / mask.sum()))
+
+
+# -----------------------------------------------------------------------------
+# all of them
+
+def evaluate(policy, cfg: EvalConfig) -> dict:
+    """Every behavioural and information metric of one trained policy."""
+    m = {}
+    ep = {s: closed_loop(policy, cfg, s) for s in toy_env.SPLITS}
+    m["id_success"] = rate(ep["train"], lambda e: e["success"])
+    for s in ("cf_block", "cf_goal", "cf_both"):
+        m[f"{s}_words"] = rate(ep[s], lambda e: e["completed"] == e["task"])
+        m[f"{s}_scene"] = rate(ep[s], lambda e: e["completed"] == e["cue_task"])
+    for s in ("ood_nocue", "ood_novel"):
+        m[f"{s}_success"] = rate(ep[s], lambda e: e["success"])
+    for o in ("blank", "shuffled"):
+        m[f"{o}_success"] = rate(closed_loop(policy, cfg, "train", override=o), lambda e: e["success"])
+    for s in toy_env.SPLITS:
+        m.update(intent(policy_fn(policy, seed=2), cfg, s))
+    # how much the policy acts on the words: task choice with no cue, and against the cue
+    m["words_score"] = float(np.mean([m["intent_ood_nocue_words"], m["intent_cf_both_words"]]))
+    m.update(instruction_nll(policy, cfg))
+    m["H_l_given_v"] = toy_env.task_entropy(cfg.env_config())
+    if cfg.cmi_states:
+        m.update(conditional_mi(policy, cfg, cfg.cmi_states))
+    if policy.cfg.mode == "langforce" and cfg.guidance:
+        for w in (0.0, 1.0, 2.0, 3.0):
+            m[f"guided_w{w:g}_ood_nocue"] = rate(closed_loop(policy, cfg, "ood_nocue", guidance=w), lambda e: e["success"])
+            m[f"guided_w{w:g}_cf_both_words"] = rate(closed_loop(policy, cfg, "cf_both", guidance=w),
+                                                     lambda e: e["completed"] == e["task"])
+    if isinstance(policy.backbone, TinyVLM):  # the captioning stand-in for pretraining exists for it only
+        m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength)
+    return m
+
+
+if __name__ == "__main__":
+    # The task choice of three oracles on counterfactual scenes: the expert for the instructed task, for
+    # the cue's task, and for a task drawn at random (chance: 1/2).
+    cfg = EvalConfig(eval_episodes=16)
+    env = toy_env.PushEnv(cfg.env_config("cf_both"))
+    seeds = toy_env.eval_seeds(0, cfg.eval_episodes)
+    infos = [env.reset(seed=s)[1] for s in seeds]
+    oracles = {follow: np.stack([expert_chunk(env, s, info[key], cfg.horizon) for s, info in zip(seeds, infos)])
+               for follow, key in (("the words", "task"), ("the scene", "cue_task"))}
+    random_tasks = np.random.default_rng(0).integers(cfg.env_config().n_tasks, size=len(seeds))
+    oracles["a die"] = np.stack([expert_chunk(env, s, int(t), cfg.horizon) for s, t in zip(seeds, random_tasks)])
+    for follow, chunks in oracles.items():
+        got = intent(lambda images, agent, instr: chunks, cfg, "cf_both")
+        print(f"an oracle that follows {follow:9s}: task choice words {got['intent_cf_both_words']:.2f}, "
+              f"scene {got['intent_cf_both_scene']:.2f}")

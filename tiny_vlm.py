@@ -1,0 +1,178 @@
+"""The stand-in VLM: a small causal transformer that implements langforce.Backbone (paper Sec. 3.2-3.3, Eq. 5-7).
+
+`TinyVLM` stands in for Qwen3-VL on a laptop CPU; `qwen3vl.py` is the other implementation of the same
+interface. One branch is one pass over the sequence that queries.build_layout lays out,
+
+    prior      [v, Q, l]   (Eq. 5)
+    posterior  [v, l, Q]   (Eq. 6)
+    plain      [v, l]      (the QwenGR00T baseline)
+
+and returns the last-layer hidden states, H_Q and log p(l_j | what precedes l_j) (Eq. 7).
+
+Conventions
+- v: images (B, 3, H, W), floats in [0, 1], cut into (H / patch)^2 = N_v patches, each embedded by one
+  convolution into a vision token of width D.
+- l: right-padded instruction ids (B, L) in a small vocabulary, pad id 0, with instr_mask True on real
+  tokens; word embeddings, tied to the LM head as in GPT-2.
+- Positions are a learned absolute table indexed by role (queries.py): v_i -> i, l_j -> N_v + j,
+  Q_k -> N_v + L_max + k, in every branch.
+- Pre-LN transformer blocks whose attention obeys the layout's boolean (B, S, S) mask (causal, minus pads).
+
+`build_policy` puts a LangForcePolicy on it; the demo below trains every mode briefly on one random batch.
+"""
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from dit import DiTConfig
+from langforce import MODES, Backbone, BranchOutput, LangForceConfig, LangForcePolicy
+from queries import assemble, build_layout, check_instruction, gather_queries, instruction_logprobs
+
+
+# -----------------------------------------------------------------------------
+# config
+
+@dataclass
+class VLMConfig:
+    image_size: int = 32      # H = W of the input image
+    patch_size: int = 8       # side of a square patch; N_v = (H / patch)^2 vision tokens
+    vocab_size: int = 32      # instruction vocabulary, pad (id 0) included
+    max_instr_len: int = 16   # L, the longest instruction the position table holds
+    max_queries: int = 64     # the largest K the position table holds
+    d_model: int = 64         # D, the hidden size (the width of H_Q)
+    n_layers: int = 2         # transformer blocks
+    n_heads: int = 4          # attention heads
+    mlp_ratio: float = 4.0    # MLP width / D
+
+    def __post_init__(self):
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
+        for name in ("vocab_size", "max_instr_len", "max_queries", "n_layers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def n_vision(self) -> int:  # N_v
+        return (self.image_size // self.patch_size) ** 2
+
+
+# -----------------------------------------------------------------------------
+# the transformer block
+
+class Block(nn.Module):
+    """Pre-LN transformer block; attention obeys an explicit boolean (B, S, S) mask."""
+
+    def __init__(self, cfg: VLMConfig):
+        super().__init__()
+        D = cfg.d_model
+        self.n_heads = cfg.n_heads
+        self.ln1, self.ln2 = nn.LayerNorm(D), nn.LayerNorm(D)
+        self.qkv, self.proj = nn.Linear(D, 3 * D), nn.Linear(D, D)
+        self.mlp = nn.Sequential(nn.Linear(D, int(cfg.mlp_ratio * D)), nn.GELU(), nn.Linear(int(cfg.mlp_ratio * D), D))
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor) -> torch.Tensor:
+        B, S, D = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask[:, None])  # (B, H, S, D/H)
+        x = x + self.proj(a.transpose(1, 2).reshape(B, S, D))
+        return x + self.mlp(self.ln2(x))
+
+
+# -----------------------------------------------------------------------------
+# the stand-in VLM
+
+class TinyVLM(Backbone):
+    def __init__(self, cfg: VLMConfig):
+        super().__init__()
+        self.cfg, self.d_model = cfg, cfg.d_model
+        D = cfg.d_model
+        self.patch = nn.Conv2d(3, D, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        self.words = nn.Embedding(cfg.vocab_size, D)
+        self.pos = nn.Embedding(cfg.n_vision + cfg.max_queries + cfg.max_instr_len, D)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
+        self.ln_f = nn.LayerNorm(D)
+        self.lm_head = nn.Linear(D, cfg.vocab_size, bias=False)
+        self.lm_head.weight = self.words.weight  # tied, as in GPT-2
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m: nn.Module):
+        if isinstance(m, (nn.Linear, nn.Embedding, nn.Conv2d)):
+            nn.init.normal_(m.weight, std=0.02)
+            if getattr(m, "bias", None) is not None:
+                nn.init.zeros_(m.bias)
+
+    def embed_images(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) -> (B, N_v, D) vision token embeddings."""
+        s = self.cfg.image_size
+        if images.dim() != 4 or tuple(images.shape[1:]) != (3, s, s) or not images.is_floating_point():
+            raise ValueError(f"images must be a float tensor of shape (B, 3, {s}, {s}), got shape "
+                             f"{tuple(images.shape)} dtype {images.dtype}")
+        # NOTE: each image is standardised per channel first. A uniform background fills most of every
+        # patch; unnormalised, its constant colour swamped the vision tokens and the toy's policies
+        # learned to ignore the image (shuffling the images changed their loss by less than 1e-6).
+        x = (images - images.mean((2, 3), keepdim=True)) / (images.std((2, 3), keepdim=True) + 1e-2)
+        return self.patch(x).flatten(2).transpose(1, 2)
+
+    def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
+        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
+        vision = self.embed_images(images)  # (B, N_v, D)
+        B, N_v, D = vision.shape
+        if instr_ids.shape[0] != B:
+            raise ValueError(f"batch of {B} images but {instr_ids.shape[0]} instructions")
+        if instr_ids.shape[1] > self.cfg.max_instr_len:
+            raise ValueError(f"instruction length {instr_ids.shape[1]} exceeds max_instr_len {self.cfg.max_instr_len}")
+        K = 0 if queries is None else queries.shape[0]
+        if K > self.cfg.max_queries:
+            raise ValueError(f"K = {K} queries exceed max_queries {self.cfg.max_queries}")
+        layout = build_layout(N_v, instr_mask, K, order, self.cfg.max_instr_len)
+        x = assemble(layout, vision, self.words(instr_ids), queries) + self.pos(layout.position_ids)  # (B, S, D)
+        for block in self.blocks:
+            x = block(x, layout.attn_mask)
+        hidden = self.ln_f(x)
+        return BranchOutput(
+            hidden=hidden, valid=layout.valid, vision=hidden[:, layout.vision_pos],
+            h_q=gather_queries(hidden, layout) if K else None,
+            instr_logp=instruction_logprobs(hidden, layout, instr_ids, self.lm_head),
+            instr_mask=instr_mask)
+
+
+# -----------------------------------------------------------------------------
+# a policy on it
+
+def build_policy(vlm_cfg: VLMConfig, cfg: LangForceConfig, head_cfg: DiTConfig) -> LangForcePolicy:
+    """A policy on the stand-in VLM, with the head's condition width set to the VLM's."""
+    head_cfg = DiTConfig(**{**head_cfg.__dict__, "cond_dim": vlm_cfg.d_model})
+    return LangForcePolicy(TinyVLM(vlm_cfg), cfg, head_cfg)
+
+
+if __name__ == "__main__":
+    # Train every mode briefly on one random batch and print every loss term.
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    vlm_cfg, head_cfg = VLMConfig(), DiTConfig()
+    B, L = 32, 8
+    images = torch.rand(B, 3, vlm_cfg.image_size, vlm_cfg.image_size)
+    lengths = torch.randint(3, L + 1, (B,))
+    instr_mask = torch.arange(L)[None] < lengths[:, None]
+    instr_ids = torch.randint(1, vlm_cfg.vocab_size, (B, L)).masked_fill(~instr_mask, 0)
+    actions = torch.randn(B, head_cfg.horizon, head_cfg.action_dim).clamp(-1, 1)
+    for mode in MODES:
+        policy = build_policy(vlm_cfg, LangForceConfig(mode=mode), head_cfg)
+        opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+        n_params = sum(p.numel() for p in policy.parameters())
+        for step in range(61):
+            terms = policy.loss(images, instr_ids, instr_mask, actions)
+            opt.zero_grad()
+            terms["total"].backward()
+            opt.step()
+            if step % 30 == 0:
+                print(f"{mode:12s} ({n_params / 1e3:.0f}k params) step {step:3d} "
+                      + " ".join(f"{k} {v.item():7.4f}" for k, v in terms.items()))
+        chunk = policy.act(images[:2], instr_ids[:2], instr_mask[:2], generator=torch.Generator().manual_seed(0))
+        print(f"{mode:12s} act -> chunk of shape {tuple(chunk.shape)}")
