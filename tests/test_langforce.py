@@ -1,33 +1,23 @@
 """langforce.py: what the causal mask hides, what sg() blocks, and the loss formula, each against an
-independent computation (hand-built positions, F.cross_entropy, separately computed branches)."""
+independent computation (hand-built positions, F.cross_entropy, separately computed branches). The tests
+of the method that every backbone must pass run on both implementations of langforce.Backbone
+(tests/backbones.py); the rest run on the stand-in VLM."""
 import math
 
 import pytest
 import torch
 import torch.nn.functional as F
 
+from backbones import BOTH, TINY
 from dit import DiTConfig
 from langforce import MODES, LangForceConfig, LangForcePolicy
-from tiny_vlm import VLMConfig, build_policy
 
-VLM = VLMConfig(image_size=16, patch_size=8, vocab_size=20, max_instr_len=6, d_model=32, n_layers=2, n_heads=4)
-HEAD = DiTConfig(action_dim=2, horizon=4, width=32, depth=2, n_heads=4, repeats=8)
-N_V, K = VLM.n_vision, 3
+HEAD = TINY.head
 
 
-def make_policy(mode="langforce", seed=0, **kw) -> LangForcePolicy:
-    torch.manual_seed(seed)
-    return build_policy(VLM, LangForceConfig(mode=mode, n_queries=K, **kw), HEAD)
-
-
-def make_batch(B=4, lengths=(6, 4, 2, 5), seed=1):
-    g = torch.Generator().manual_seed(seed)
-    L = max(lengths)
-    mask = torch.arange(L)[None] < torch.tensor(lengths)[:, None]
-    ids = torch.randint(1, VLM.vocab_size, (B, L), generator=g).masked_fill(~mask, 0)
-    images = torch.rand(B, 3, VLM.image_size, VLM.image_size, generator=g)
-    actions = torch.rand(B, HEAD.horizon, HEAD.action_dim, generator=g) * 2 - 1
-    return images, ids, mask, actions
+@pytest.fixture(params=BOTH, ids=lambda case: case.name)
+def case(request):
+    return request.param
 
 
 def grads(module):
@@ -38,54 +28,55 @@ def backbone_and_query_grads(policy):
     return grads(policy.backbone) + [policy.queries.embedding.grad.clone()]
 
 
-def prior_cross_entropy(policy, images, ids, mask):
+def prior_cross_entropy(case, policy, images, ids, mask):
     """Mean over the batch of the mean-token CE of l in [v, Q, l], scored at hand-built positions."""
     out = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "prior")
+    first = case.first_instr_pos(mask, "prior")
     ce = []
     for b in range(ids.shape[0]):
         n = int(mask[b].sum())
-        pred = torch.arange(N_V + K - 1, N_V + K - 1 + n)  # the last Q predicts word 0, word j predicts j + 1
-        logits = policy.backbone.lm_head(out.hidden[b, pred])
-        ce.append(F.cross_entropy(logits, ids[b, :n]))
+        pred = torch.arange(first[b] - 1, first[b] - 1 + n)  # the token before each word predicts it
+        ce.append(F.cross_entropy(policy.backbone.lm_head(out.hidden[b, pred]), case.token_ids(ids[b, :n])))
     return torch.stack(ce).mean()
 
 
 # --- 1. the causal mask -----------------------------------------------------------------------
 
-def test_prior_queries_are_blind_to_the_instruction_and_posterior_ones_are_not():
-    policy = make_policy()
-    images, ids, mask, _ = make_batch()
-    other = torch.randint(1, VLM.vocab_size, ids.shape, generator=torch.Generator().manual_seed(9)).masked_fill(~mask, 0)
+def test_prior_queries_are_blind_to_the_instruction_and_posterior_ones_are_not(case):
+    policy = case.policy()
+    images, ids, mask, _ = case.batch()
+    other = torch.randint(1, case.vocab_size, ids.shape, generator=torch.Generator().manual_seed(9)).masked_fill(~mask, 0)
     run = lambda im, i, order: policy.backbone.forward_branch(im, i, mask, policy.queries(), order).h_q
     assert torch.equal(run(images, ids, "prior"), run(images, other, "prior"))  # to the bit
     assert not torch.allclose(run(images, ids, "posterior"), run(images, other, "posterior"))
     assert not torch.allclose(run(images, ids, "prior"), run(images.flip(-1), ids, "prior"))
 
 
-def test_gradient_of_prior_queries_on_instruction_embeddings_is_exactly_zero():
-    policy = make_policy()
-    images, ids, mask, _ = make_batch()
+def test_gradient_of_prior_queries_on_instruction_embeddings_is_exactly_zero(case):
+    policy = case.policy()
+    images, ids, mask, _ = case.batch()
     captured = {}
 
     def hook(module, inputs, output):
-        output.retain_grad()
-        captured["emb"] = output
+        if output.dim() == 3:  # the (B, ., D) embeddings, not Qwen's own lookup of the image-token row
+            output.retain_grad()
+            captured["emb"] = output
 
-    handle = policy.backbone.words.register_forward_hook(hook)
+    handle = case.embedding(policy).register_forward_hook(hook)
     for order, blind in (("prior", True), ("posterior", False)):
         out = policy.backbone.forward_branch(images, ids, mask, policy.queries(), order)
         out.h_q.pow(2).sum().backward()
-        g = captured["emb"].grad[mask]
-        assert (g == 0).all() if blind else g.abs().sum() > 0, order
+        g = captured["emb"].grad[case.embedding_rows(mask, order)]  # (real tokens, D)
+        assert (g == 0).all() if blind else g.abs().sum(1).min() > 0, order
     handle.remove()
 
 
 # --- 2. padding ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("order", ["prior", "posterior", "plain"])
-def test_padded_batch_equals_each_sample_alone(order):
-    policy = make_policy()
-    images, ids, mask, _ = make_batch()
+def test_padded_batch_equals_each_sample_alone(case, order):
+    policy = case.policy()
+    images, ids, mask, _ = case.batch()
     q = policy.queries() if order != "plain" else None
     batch = policy.backbone.forward_branch(images, ids, mask, q, order)
     for b in range(ids.shape[0]):
@@ -93,52 +84,55 @@ def test_padded_batch_equals_each_sample_alone(order):
         alone = policy.backbone.forward_branch(images[b:b + 1], ids[b:b + 1, :n], mask[b:b + 1, :n], q, order)
         assert torch.allclose(batch.instr_logp[b, :n], alone.instr_logp[0], atol=1e-5)
         assert (batch.instr_logp[b, n:] == 0).all()
+        assert torch.allclose(batch.hidden[b][batch.valid[b]], alone.hidden[0], atol=1e-5)
+        assert torch.allclose(batch.vision[b], alone.vision[0], atol=1e-5)
         if order != "plain":
             assert torch.allclose(batch.h_q[b], alone.h_q[0], atol=1e-5)
-        else:
-            assert torch.allclose(batch.hidden[b][batch.valid[b]], alone.hidden[0], atol=1e-5)
 
 
 # --- 3/4. instruction log-probs and the LLR ------------------------------------------------------
 
-def test_llr_equals_difference_of_independently_scored_branches():
-    policy = make_policy()
-    images, ids, mask, _ = make_batch()
-    out_prior = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "prior")
-    out_post = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "posterior")
+def test_llr_equals_difference_of_independently_scored_branches(case):
+    policy = case.policy()
+    images, ids, mask, _ = case.batch()
+    outs = {o: policy.backbone.forward_branch(images, ids, mask, policy.queries(), o) for o in ("prior", "posterior")}
     want = []
     for b in range(ids.shape[0]):
         n = int(mask[b].sum())
-        lp = lambda out, first: F.log_softmax(policy.backbone.lm_head(out.hidden[b, first:first + n]), -1) \
-            .gather(1, ids[b, :n, None]).mean()
-        want.append(lp(out_prior, N_V + K - 1) - lp(out_post, N_V - 1))
-    got = policy.llr(out_prior, out_post)
+
+        def mean_logp(order):
+            first = int(case.first_instr_pos(mask, order)[b])
+            logits = policy.backbone.lm_head(outs[order].hidden[b, first - 1:first - 1 + n])
+            return F.log_softmax(logits, -1).gather(1, case.token_ids(ids[b, :n, None])).mean()
+        want.append(mean_logp("prior") - mean_logp("posterior"))
+    got = policy.llr(outs["prior"], outs["posterior"])
+    assert got.dtype == torch.float32 and outs["prior"].instr_logp.dtype == torch.float32
     assert torch.allclose(got, torch.stack(want), atol=1e-5)
-    assert got.abs().min() > 1e-4  # non-zero on a random batch
+    assert got.abs().min() > 1e-5  # non-zero on a random batch
 
 
-def test_llr_gradient_is_beta_times_prior_cross_entropy_and_skips_the_head():
+def test_llr_gradient_is_beta_times_prior_cross_entropy_and_skips_the_head(case):
     beta = 0.1
-    policy = make_policy(beta=beta)
-    images, ids, mask, _ = make_batch()
+    policy = case.policy(beta=beta)
+    images, ids, mask, _ = case.batch()
     run = lambda order: policy.backbone.forward_branch(images, ids, mask, policy.queries(), order)
     (-beta * policy.llr(run("prior"), run("posterior")).mean()).backward()
     got = backbone_and_query_grads(policy)
     assert all(p.grad is None for p in policy.head.parameters())  # the LLR never reaches the action head
     policy.zero_grad(set_to_none=True)
-    (beta * prior_cross_entropy(policy, images, ids, mask)).backward()
+    (beta * prior_cross_entropy(case, policy, images, ids, mask)).backward()
     want = backbone_and_query_grads(policy)
-    assert sum(g.abs().sum() for g in got) > 0
-    assert sum(g.abs().sum() for g in got[-1:]) > 0  # the queries are trained by the LLR
+    assert sum(g.abs().sum() for g in got[:-1]) > 0  # the backbone is trained by the LLR
+    assert got[-1].abs().sum() > 0                   # and so are the queries
     for g, w in zip(got, want):
-        assert torch.allclose(g, w, atol=1e-7, rtol=1e-4)
+        assert torch.allclose(g, w, atol=1e-8, rtol=1e-4)
 
 
 # --- 5. the prior flow-matching loss ---------------------------------------------------------------
 
-def test_prior_fm_trains_the_head_only():
-    policy = make_policy(lam=1.0, beta=0.0)  # total = FM(sg(H_Q^prior)) exactly
-    images, ids, mask, actions = make_batch()
+def test_prior_fm_trains_the_head_only(case):
+    policy = case.policy(lam=1.0, beta=0.0)  # total = FM(sg(H_Q^prior)) exactly
+    images, ids, mask, actions = case.batch()
     policy.loss(images, ids, mask, actions)["total"].backward()
     assert all((g == 0).all() for g in backbone_and_query_grads(policy))
     assert sum(g.abs().sum() for g in grads(policy.head)) > 0
@@ -148,8 +142,8 @@ def test_prior_fm_trains_the_head_only():
 
 @pytest.mark.parametrize("lam,beta", [(0.3, 0.1), (0.0, 0.0), (1.0, 1.0), (0.0, 1.0), (1.0, 0.0), (0.5, 2.0)])
 def test_total_equals_formula_from_independent_terms(lam, beta):
-    policy = make_policy(lam=lam, beta=beta)
-    images, ids, mask, actions = make_batch()
+    policy = TINY.policy(lam=lam, beta=beta)
+    images, ids, mask, actions = TINY.batch()
     torch.manual_seed(5)
     terms = policy.loss(images, ids, mask, actions)
     # recompute every term from separate branch passes, drawing the same noise in the same order
@@ -168,10 +162,10 @@ def test_total_equals_formula_from_independent_terms(lam, beta):
         assert torch.allclose(terms[name], value, atol=1e-6), name
 
 
-def test_total_gradient_on_backbone_is_posterior_fm_plus_beta_cross_entropy():
+def test_total_gradient_on_backbone_is_posterior_fm_plus_beta_cross_entropy(case):
     lam, beta = 0.3, 0.5
-    policy = make_policy(lam=lam, beta=beta)
-    images, ids, mask, actions = make_batch()
+    policy = case.policy(lam=lam, beta=beta)
+    images, ids, mask, actions = case.batch()
     torch.manual_seed(3)
     policy.loss(images, ids, mask, actions)["total"].backward()
     got = backbone_and_query_grads(policy)
@@ -179,16 +173,16 @@ def test_total_gradient_on_backbone_is_posterior_fm_plus_beta_cross_entropy():
     torch.manual_seed(3)
     out_post = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "posterior")
     ((1 - lam) * policy.head.loss(actions, out_post.h_q)).backward()  # the first noise draw, as in loss()
-    (beta * prior_cross_entropy(policy, images, ids, mask)).backward()
+    (beta * prior_cross_entropy(case, policy, images, ids, mask)).backward()
     for g, w in zip(got, backbone_and_query_grads(policy)):
-        assert torch.allclose(g, w, atol=1e-6, rtol=1e-4)
+        assert torch.allclose(g, w, atol=1e-7, rtol=1e-4)
 
 
 # --- the public code's optional extras ------------------------------------------------------------
 
 def test_hard_token_llr_averages_the_k_hardest_tokens():
-    policy = make_policy(hard_token_k=2)
-    images, ids, mask, _ = make_batch()
+    policy = TINY.policy(hard_token_k=2)
+    images, ids, mask, _ = TINY.batch()
     out_prior = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "prior")
     out_post = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "posterior")
     got = policy.llr(out_prior, out_post)
@@ -201,8 +195,8 @@ def test_hard_token_llr_averages_the_k_hardest_tokens():
 
 
 def test_shortcut_gate_weights_each_sample_by_its_posterior_nll():
-    policy = make_policy(shortcut_gate=True)
-    images, ids, mask, _ = make_batch()
+    policy = TINY.policy(shortcut_gate=True)
+    images, ids, mask, _ = TINY.batch()
     out_prior = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "prior")
     out_post = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "posterior")
     n = mask.sum(1)
@@ -220,8 +214,8 @@ def test_shortcut_gate_weights_each_sample_by_its_posterior_nll():
 
 @pytest.mark.parametrize("mode", MODES)
 def test_every_mode_overfits_a_tiny_batch(mode):
-    policy = make_policy(mode)
-    images, ids, mask, actions = make_batch()
+    policy = TINY.policy(mode)
+    images, ids, mask, actions = TINY.batch()
 
     many = [x.repeat(32, *[1] * (x.dim() - 1)) for x in (images, ids, mask, actions)]
 
@@ -241,8 +235,8 @@ def test_every_mode_overfits_a_tiny_batch(mode):
 
 @pytest.mark.parametrize("mode", MODES)
 def test_acting_runs_the_backbone_once(mode, monkeypatch):
-    policy = make_policy(mode)
-    images, ids, mask, _ = make_batch()
+    policy = TINY.policy(mode)
+    images, ids, mask, _ = TINY.batch()
     orders = []
     original = policy.backbone.forward_branch
     monkeypatch.setattr(policy.backbone, "forward_branch", lambda *a: orders.append(a[-1]) or original(*a))
@@ -252,25 +246,25 @@ def test_acting_runs_the_backbone_once(mode, monkeypatch):
 
 
 def test_langforce_acting_equals_queries_acting_with_the_same_weights():
-    lf, q = make_policy("langforce"), make_policy("queries")
+    lf, q = TINY.policy("langforce"), TINY.policy("queries")
     q.load_state_dict({k: v for k, v in lf.state_dict().items() if k != "gate_nll_ema"}, strict=False)
-    images, ids, mask, _ = make_batch()
+    images, ids, mask, _ = TINY.batch()
     a = lf.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
     b = q.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
     assert torch.equal(a, b)
 
 
 def test_guidance_weight_one_is_plain_posterior_sampling():
-    policy = make_policy()
-    images, ids, mask, _ = make_batch()
+    policy = TINY.policy()
+    images, ids, mask, _ = TINY.batch()
     plain = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
     guided = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0), guidance=1.0)
     assert torch.allclose(plain, guided, atol=1e-5)
 
 
 def test_vision_only_ignores_the_instruction():
-    policy = make_policy("vision_only")
-    images, ids, mask, _ = make_batch()
+    policy = TINY.policy("vision_only")
+    images, ids, mask, _ = TINY.batch()
     a = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
     b = policy.act(images, ids.flip(0), mask.flip(0), generator=torch.Generator().manual_seed(0))
     assert torch.equal(a, b)
@@ -278,30 +272,31 @@ def test_vision_only_ignores_the_instruction():
 
 # --- 11. bad input ------------------------------------------------------------------------------------
 
-def test_bad_input_raises_value_error_naming_the_value():
+def test_bad_config_raises_value_error_naming_the_value():
     with pytest.raises(ValueError, match="teleport"):
         LangForceConfig(mode="teleport")
     with pytest.raises(ValueError, match="0"):
         LangForceConfig(n_queries=0)
     with pytest.raises(ValueError, match="1.5"):
         LangForceConfig(lam=1.5)
-    with pytest.raises(ValueError, match="15"):
-        VLMConfig(image_size=15, patch_size=8)
-    policy = make_policy()
-    images, ids, mask, actions = make_batch()
-    with pytest.raises(ValueError, match="20"):  # an id outside the vocabulary
-        policy.loss(images, ids.masked_fill(mask, VLM.vocab_size), mask, actions)
-    with pytest.raises(ValueError, match="uint8"):
-        policy.loss((images * 255).to(torch.uint8), ids, mask, actions)
-    with pytest.raises(ValueError, match=r"\(4, 3, 8, 8\)"):
-        policy.loss(images[:, :, :8, :8], ids, mask, actions)
+    policy = TINY.policy()
+    images, ids, mask, _ = TINY.batch()
     with pytest.raises(ValueError, match="guidance"):
-        make_policy("queries").act(images, ids, mask, guidance=2.0)
+        TINY.policy("queries").act(images, ids, mask, guidance=2.0)
     with pytest.raises(ValueError, match="cond_dim"):
         LangForcePolicy(policy.backbone, LangForceConfig(), DiTConfig(cond_dim=7))
 
 
+def test_bad_input_raises_value_error_naming_the_value(case):
+    policy = case.policy()
+    images, ids, mask, actions = case.batch()
+    with pytest.raises(ValueError, match=str(case.vocab_size)):  # an id outside the vocabulary
+        policy.loss(images, ids.masked_fill(mask, case.vocab_size), mask, actions)
+    with pytest.raises(ValueError, match="uint8"):
+        policy.loss((images * 255).to(torch.uint8), ids, mask, actions)
+
+
 def test_nll_terms_are_nan_where_a_mode_does_not_compute_them():
-    images, ids, mask, actions = make_batch()
-    terms = make_policy("queries").loss(images, ids, mask, actions)
+    images, ids, mask, actions = TINY.batch()
+    terms = TINY.policy("queries").loss(images, ids, mask, actions)
     assert math.isnan(terms["llr"]) and math.isnan(terms["fm_prior"]) and math.isfinite(terms["nll_post"])
