@@ -23,6 +23,8 @@ NOTE (deviations, all deliberate):
   the states of [v] alone, and the same pass yields the instruction NLL given v for the collapse meter.
 - The paper extends the VLM vocabulary with K tokens; here Q is a separate parameter (queries.py) written
   into the input embeddings, which is equivalent and leaves the vocabulary alone.
+- NOTE: an instruction without a real token (all pads, L = 0) raises in `loss` and `llr` (check_scored)
+  instead of scoring 0; `act` takes it (a blank instruction is an evaluation input).
 - The public code's extras are options, off by default: hard-token LLR (mean over the k instruction tokens
   with the highest posterior NLL) and the shortcut gate LLR_b * sigmoid((tau - NLL_post_b) / temp) with
   tau = ratio * EMA of the batch-mean posterior NLL.
@@ -75,6 +77,38 @@ class LangForceConfig:
 
 
 # -----------------------------------------------------------------------------
+# checks: bad input is named where it enters, not where it first breaks something
+
+def _samples(flags: torch.Tensor) -> str:
+    """'sample 2' or 'samples 0, 1, 2' for the True entries of a (B,) bool tensor (the first 8 named)."""
+    idx = flags.nonzero().flatten().tolist()
+    names = ", ".join(map(str, idx[:8])) + (f" and {len(idx) - 8} more" if len(idx) > 8 else "")
+    return f"sample{'s' if len(idx) > 1 else ''} {names}"
+
+
+def check_images(images: torch.Tensor) -> None:
+    """Raise ValueError naming the samples whose image holds NaN or inf. Backbones call it before their
+    first layer; unchecked, the error surfaced in the head as "cond contains NaN or inf"."""
+    bad = ~torch.isfinite(images).flatten(1).all(1)
+    if bad.any():
+        raise ValueError(f"images hold NaN or inf in {_samples(bad)}")
+
+
+def check_scored(instr_mask: torch.Tensor) -> None:
+    """Raise ValueError naming the samples whose instruction has no real token (all pads, or L = 0).
+
+    The LLR and the instruction NLLs average log p(l_j | ...) over the real tokens (Eq. 7); over none, a
+    sample's mean reads exactly 0, the symptom of the public code's silent-zero LLR. Acting never scores
+    the instruction, so a blank one stays a legitimate input of `act`.
+    """
+    empty = ~instr_mask.any(1)
+    if empty.any():
+        raise ValueError(f"no real instruction token in {_samples(empty)} (instr_mask all False"
+                         f"{', L = 0' if instr_mask.shape[1] == 0 else ''}): the LLR and the instruction NLLs "
+                         f"average over the real tokens (Eq. 7); give every sample of a loss batch its words")
+
+
+# -----------------------------------------------------------------------------
 # the backbone interface
 
 @dataclass
@@ -94,8 +128,9 @@ class Backbone(nn.Module):
 
     def forward_branch(self, images: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
                        queries: torch.Tensor | None, order: str) -> BranchOutput:
-        """images (B, 3, H, W) floats in [0, 1]; instr_ids, instr_mask (B, L) right-padded; queries (K, D)
-        or None; order 'prior' [v, Q, l], 'posterior' [v, l, Q] or 'plain' [v, l]."""
+        """images (B, 3, H, W) floats in [0, 1] (refused with check_images if not finite); instr_ids,
+        instr_mask (B, L) right-padded, the ids in pad slots ignored; queries (K, D) or None; order 'prior'
+        [v, Q, l], 'posterior' [v, l, Q] or 'plain' [v, l]."""
         raise NotImplementedError
 
 
@@ -138,6 +173,7 @@ class LangForcePolicy(nn.Module):
     def llr(self, prior: BranchOutput, post: BranchOutput) -> torch.Tensor:
         """Eq. 7 per sample: mean-token log p(l | v, H_Q^prior) - sg(mean-token log p(l | v)), (B,)."""
         mask = prior.instr_mask
+        check_scored(mask)
         lp_post = post.instr_logp.detach()
         if self.cfg.hard_token_k:
             # keep, per sample, the k real tokens that the posterior finds hardest to predict from v
@@ -159,8 +195,10 @@ class LangForcePolicy(nn.Module):
     def loss(self, images, instr_ids, instr_mask, actions, state=None) -> dict[str, torch.Tensor]:
         """Every term of Eq. 9 separately, plus the two instruction NLLs (nats/token) and the total.
 
-        Terms a mode does not compute are NaN, so a log can never mistake 'absent' for 'zero'.
+        Terms a mode does not compute are NaN, so a log can never mistake 'absent' for 'zero'. Every
+        sample needs a real instruction token (check_scored), in every mode: each logs the NLL of l.
         """
+        check_scored(instr_mask)
         B, T, A = actions.shape
         nan = torch.tensor(float("nan"))
         post = self.branch(images, instr_ids, instr_mask, self.acting_order)

@@ -167,7 +167,8 @@ def instruction_logprobs(hidden: torch.Tensor, layout: Layout, instr_ids: torch.
 def mean_token(logp: torch.Tensor, instr_mask: torch.Tensor) -> torch.Tensor:
     """Mean over the real tokens of each instruction (nats per token), (B, L) -> (B,).
 
-    NOTE: an empty instruction (used only when acting with a blank instruction) averages to 0.
+    NOTE: an empty instruction averages to 0 here; langforce.check_scored refuses one before a loss
+    reaches this, since 0 would read as a real score.
     """
     n = instr_mask.sum(1).clamp(min=1)
     return (logp * instr_mask).sum(1) / n

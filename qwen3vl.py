@@ -23,6 +23,7 @@ Conventions
 - The queries Q are owned by the policy and written into `inputs_embeds` (their input ids are placeholder
   pads); the M-RoPE position ids come from the model's own `get_rope_index` and are passed explicitly,
   because with `inputs_embeds` alone the model silently falls back to 1-D positions (no 2-D image grid).
+- Images holding NaN or inf raise naming the samples (langforce.check_images), before the vision tower.
 - The LM head runs only at the positions that predict a real instruction token; the log-softmax is in float32
   (the logits' matmul runs in the model's dtype, bf16 on a GPU). Outputs are returned in float32.
 - `tiny_random` builds a ~0.19M-parameter Qwen3-VL from a config (no network, no files) for tests and CI;
@@ -46,7 +47,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-from langforce import Backbone, BranchOutput
+from langforce import Backbone, BranchOutput, check_images
 from queries import ORDERS, LatentActionQueries, check_instruction
 
 IMAGE_MEAN, IMAGE_STD = 0.5, 0.5         # Qwen3-VL's image processor: the same for all three channels
@@ -203,6 +204,7 @@ class Qwen3VLBackbone(Backbone):
         if images.dim() != 4 or images.shape[1] != 3 or not images.is_floating_point():
             raise ValueError(f"images must be a float tensor of shape (B, 3, H, W), got shape "
                              f"{tuple(images.shape)} dtype {images.dtype}")
+        check_images(images)
         if self.cfg.resize_to is not None:  # bicubic, as Qwen's image processor resizes
             size = (self.cfg.resize_to, self.cfg.resize_to)
             images = F.interpolate(images, size=size, mode="bicubic", antialias=True).clamp(0, 1)

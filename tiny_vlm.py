@@ -17,6 +17,9 @@ Conventions
 - Positions are a learned absolute table indexed by role (queries.py): v_i -> i, l_j -> N_v + j,
   Q_k -> N_v + L_max + k, in every branch.
 - Pre-LN transformer blocks whose attention obeys the layout's boolean (B, S, S) mask (causal, minus pads).
+- Bad input: images of any float dtype are computed in the weights' dtype; NaN or inf in them raises
+  naming the samples (langforce.check_images); an id in a pad slot is ignored, whatever its value.
+- NOTE: each image is standardised per channel before the patch embedding (embed_images says why).
 
 `build_policy` puts a LangForcePolicy on it; the demo below trains every mode briefly on one random batch.
 """
@@ -28,7 +31,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from dit import DiTConfig
-from langforce import MODES, Backbone, BranchOutput, LangForceConfig, LangForcePolicy
+from langforce import MODES, Backbone, BranchOutput, LangForceConfig, LangForcePolicy, check_images
 from queries import assemble, build_layout, check_instruction, gather_queries, instruction_logprobs
 
 
@@ -113,6 +116,8 @@ class TinyVLM(Backbone):
         if images.dim() != 4 or tuple(images.shape[1:]) != (3, s, s) or not images.is_floating_point():
             raise ValueError(f"images must be a float tensor of shape (B, 3, {s}, {s}), got shape "
                              f"{tuple(images.shape)} dtype {images.dtype}")
+        check_images(images)
+        images = images.to(self.patch.weight.dtype)  # any float precision: the convolution needs the weights'
         # NOTE: each image is standardised per channel first. A uniform background fills most of every
         # patch; unnormalised, its constant colour swamped the vision tokens and the toy's policies
         # learned to ignore the image (shuffling the images changed their loss by less than 1e-6).
@@ -121,6 +126,9 @@ class TinyVLM(Backbone):
 
     def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
         check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
+        # pads are ignored everywhere, their ids too: any id of the vocabulary serves the embedding lookup and
+        # the log-prob gather, and both are masked out (attention, instr_logp)
+        instr_ids = instr_ids.masked_fill(~instr_mask, 0)
         vision = self.embed_images(images)  # (B, N_v, D)
         B, N_v, D = vision.shape
         if instr_ids.shape[0] != B:

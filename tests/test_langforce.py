@@ -296,6 +296,56 @@ def test_bad_input_raises_value_error_naming_the_value(case):
         policy.loss((images * 255).to(torch.uint8), ids, mask, actions)
 
 
+@pytest.mark.parametrize("mode", ["langforce", "baseline"])
+def test_an_instruction_without_a_real_token_is_refused_where_it_is_scored(case, mode):
+    policy = case.policy(mode)
+    images, ids, mask, actions = case.batch()
+    blank = mask.clone()
+    blank[2] = False                                        # sample 2: all pads
+    with pytest.raises(ValueError, match="sample 2 "):
+        policy.loss(images, ids.masked_fill(~blank, 0), blank, actions)
+    with pytest.raises(ValueError, match="samples 0, 1, 2, 3 "):  # L = 0
+        policy.loss(images, ids[:, :0], mask[:, :0], actions)
+    if mode == "langforce":
+        run = lambda order: policy.branch(images, ids, blank, order)
+        with pytest.raises(ValueError, match="sample 2 "):
+            policy.llr(run("prior"), run("posterior"))
+    # acting with a blank instruction is legitimate (the 'blank' evaluation override does it)
+    chunk = policy.act(images, torch.zeros_like(ids), torch.zeros_like(mask), generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (4, case.head.horizon, case.head.action_dim) and torch.isfinite(chunk).all()
+
+
+def test_float64_images_give_what_float32_images_give(case):
+    policy = case.policy()
+    images, ids, mask, _ = case.batch()
+    want = policy.branch(images, ids, mask, "posterior")
+    got = policy.branch(images.double(), ids, mask, "posterior")
+    assert got.h_q.dtype == torch.float32
+    assert torch.allclose(got.h_q, want.h_q, atol=1e-5) and torch.allclose(got.instr_logp, want.instr_logp, atol=1e-5)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_images_are_named_by_the_backbone(case, bad):
+    policy = case.policy()
+    images, ids, mask, actions = case.batch()
+    images[1, 0, 3, 5] = bad
+    with pytest.raises(ValueError, match=r"images .*NaN or inf.*sample 1\b"):
+        policy.backbone.forward_branch(images, ids, mask, None, "plain")
+    with pytest.raises(ValueError, match="images"):
+        policy.act(images, ids, mask)
+
+
+@pytest.mark.parametrize("pad_id", [999, -5])
+def test_an_out_of_vocabulary_id_in_a_pad_slot_is_ignored_like_every_pad(case, pad_id):
+    policy = case.policy()
+    images, ids, mask, actions = case.batch()
+    for order in ("prior", "posterior", "plain"):
+        want = policy.branch(images, ids, mask, order)
+        got = policy.branch(images, ids.masked_fill(~mask, pad_id), mask, order)
+        assert torch.equal(got.hidden[got.valid], want.hidden[want.valid])
+        assert torch.equal(got.instr_logp, want.instr_logp)
+
+
 def test_nll_terms_are_nan_where_a_mode_does_not_compute_them():
     images, ids, mask, actions = TINY.batch()
     terms = TINY.policy("queries").loss(images, ids, mask, actions)
