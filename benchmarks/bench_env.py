@@ -1,6 +1,9 @@
 """Speed of the toy world on one thread: physics steps/s, env steps/s with rendering, renderer frames/s,
 expert demos/s through generate_dataset, and resets/s.
 
+The speed target of data generation lives here, not in a test (a loaded machine is not a bug): 100 demos
+in under 6 s, i.e. at least DEMOS_PER_S_TARGET demos/s; the last line says whether it is met.
+
     python benchmarks/bench_env.py
 """
 import os
@@ -16,6 +19,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import toy_env  # noqa: E402
+
+DEMOS_PER_S_TARGET = 100 / 6.0
 
 
 def rate(fn, n, repeats=3):
@@ -53,6 +58,8 @@ def main():
         dt = time.perf_counter() - t
     print(f"expert demos/s (generate_dataset, {n_demos} demos, {len(data['task'])} samples):    "
           f"{n_demos / dt:10.0f}   ({dt:.1f} s in all, {len(data['task']) / n_demos:.1f} steps/demo)")
+    print(f"target >= {DEMOS_PER_S_TARGET:.1f} demos/s (100 demos in 6 s): "
+          f"{'met' if n_demos / dt >= DEMOS_PER_S_TARGET else 'NOT MET'}")
 
 
 if __name__ == "__main__":

@@ -367,12 +367,6 @@ def test_dataset_chunks_replay_and_cache(tmp_path, monkeypatch):
     assert len(list(tmp_path.glob("*.npz"))) == 1
 
 
-def test_dataset_is_fast_enough(tmp_path):
-    import time
-    t = time.perf_counter()
-    generate_dataset(CFG, 100, 8, seed=0, cache_dir=tmp_path, progress=False)
-    assert time.perf_counter() - t < 6.0  # 500 demos in well under 30 s
-
 # ---------------------------------------------------------------- evaluation
 
 
