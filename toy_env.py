@@ -10,8 +10,21 @@ substep and move only while pushed; friction on the shapes). A walled square are
 `n_blocks` square blocks of distinct colours, `n_goals` round goal zones named by where they lie (left,
 right, top, bottom). The agent is a dynamic body pulled to a kinematic target by a force-bounded pivot
 joint, so it cannot cross a wall nor squeeze a block through one. Control 10 Hz, physics 100 Hz. An
-action in [-1, 1]^2 moves the target by up to `max_step_size` per axis; it is cast to float32 inside the
-env, so a float32 dataset replays bit-exactly. World y points down, like image rows.
+action is 2 numbers, clipped to [-1, 1] and cast to float32 inside the env (so a float32 dataset replays
+bit-exactly), read by `EnvConfig.action`:
+  "delta"   the agent's target moves by action * max_step_size (per axis) from the agent;
+  "target"  the action is an absolute target position, arena coordinates scaled to [-1, 1] like the
+            "agent" observation; the target moves towards it by at most max_step_size per axis. The two
+            give the same physics for the same intended target (the expert's episodes are identical);
+            "target" is what Diffusion Policy predicts on Push-T (absolute positions, normalised), and
+            what the training code uses: a chunk of positions does not drift as a chunk of steps does.
+World y points down, like image rows.
+
+Observations: the rendered RGB image, and `object_features`, one row per object (agent, blocks, goals,
+the cue mark): kind, position, the block's angle as (cos 4 theta, sin 4 theta) (a square looks the same
+every quarter turn), and the RGB colour as drawn (the cue blended over the floor by cue_strength, as in
+the image). The rows are what a perfect detector would report: the cue is exactly as visible as in the
+image (its colour, nothing more), and the words still have to be bound to the objects by the model.
 
 Tasks: t = block * n_goals + goal, instructed by one of three templates of different lengths over the
 fixed VOCAB ("red block to left goal", "push the red block to the left goal", ...), as token ids padded
@@ -82,10 +95,13 @@ CUE_COLOURS = [(255, 140, 0), (0, 190, 190), (170, 60, 220), (250, 110, 180),
 NOVEL_CUE_COLOUR = (110, 110, 110)  # achromatic: unlike every training cue colour
 
 REGIMES = ("deterministic", "ambiguous", "graded")
+ACTIONS = ("delta", "target")
+OBJECT_KINDS = ("agent", "block", "goal", "cue")
+OBJECT_DIM = len(OBJECT_KINDS) + 7  # kind one-hot, x, y, cos 4 theta, sin 4 theta, r, g, b
 SPLITS = ("train", "cf_block", "cf_goal", "cf_both", "ood_nocue", "ood_novel")
 EVAL_SEED_OFFSET = 10**9  # demo seeds are < 10**9, evaluation seeds >= 10**9: disjoint by construction
 _SEEDS_PER_BASE = 10**6   # episode i of base seed s has seed s * 10**6 + i (+ the offset for evaluation)
-DATA_VERSION = 2          # bump when the data-generating code changes, to invalidate cached datasets
+DATA_VERSION = 3          # bump when the data-generating code changes, to invalidate cached datasets
 
 
 def tokenize(text):
@@ -149,13 +165,14 @@ class EnvConfig:
     block_size: float = 32.0        # side of a square block
     goal_radius: float = 40.0       # large zones make pushing forgiving for a learned policy
     max_step_size: float = 16.0     # displacement of an action of 1, per axis, per control step
+    action: str = "delta"           # one of ACTIONS: the action moves the target ("delta") or is the target
     control_hz: int = 10            # actions per simulated second
     substeps: int = 10              # physics steps per control step
     friction: float = 0.5           # on every shape; a contact uses the product of the two
     agent_max_force: float = 1e5    # pivot-joint force bound: pushes two blocks, squeezes none through a wall
 
     def __post_init__(self):
-        for name, allowed in (("regime", REGIMES), ("split", SPLITS)):
+        for name, allowed in (("regime", REGIMES), ("split", SPLITS), ("action", ACTIONS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}, expected one of {allowed}")
         for name, lo, hi in (("rho", 0, 1), ("cue_strength", 0, 1), ("n_blocks", 1, len(BLOCK_NAMES)),
@@ -174,6 +191,11 @@ class EnvConfig:
     @property
     def n_tasks(self):
         return self.n_blocks * self.n_goals
+
+    @property
+    def n_objects(self):
+        """Rows of object_features: the agent, the blocks, the goals and the cue mark."""
+        return 1 + self.n_blocks + self.n_goals + 1
 
 
 def task_names(cfg):
@@ -342,13 +364,39 @@ def render(state, cfg, size):
     paint(*state.agent, cfg.agent_radius, disc(cfg.agent_radius), AGENT_COLOUR)
     return np.rint(img).astype(np.uint8)
 
+def object_features(state, cfg):
+    """(n_objects, OBJECT_DIM) float32, rows: agent, blocks (BLOCK_NAMES order), goals (GOAL_NAMES order),
+    cue mark. Columns: kind one-hot (OBJECT_KINDS), x, y in [-1, 1], cos 4 theta, sin 4 theta (blocks;
+    0 otherwise), RGB in [0, 1] as rendered. A cue that is not drawn (ood_nocue, cue_strength 0) is a row
+    of zeros: no object there, as no mark is in the image."""
+    f = np.zeros((cfg.n_objects, OBJECT_DIM), np.float32)
+    K, s = len(OBJECT_KINDS), 2.0 / cfg.arena
+
+    def put(row, kind, xy, colour, angle=None):
+        f[row, kind] = 1.0
+        f[row, K:K + 2] = np.asarray(xy, np.float64) * s - 1.0
+        if angle is not None:
+            f[row, K + 2:K + 4] = math.cos(4 * angle), math.sin(4 * angle)
+        f[row, K + 4:] = np.asarray(colour, np.float64) / 255.0
+
+    put(0, 0, state.agent, AGENT_COLOUR)
+    for i, (x, y, angle) in enumerate(state.blocks):
+        put(1 + i, 1, (x, y), BLOCK_COLOURS[i], angle)
+    for j, xy in enumerate(state.goals):
+        put(1 + cfg.n_blocks + j, 2, xy, GOAL_COLOUR)
+    if state.cue_colour is not None and cfg.cue_strength > 0:
+        floor = np.asarray(FLOOR, np.float64)
+        put(cfg.n_objects - 1, 3, state.cue_pos, floor + cfg.cue_strength * (np.asarray(state.cue_colour) - floor))
+    return f
+
 # -----------------------------------------------------------------------------
 # the environment
 
 
 class PushEnv(gymnasium.Env):
-    """Observation {"image": uint8 (S, S, 3), "agent": float32 (2,) in [-1, 1], "instruction": int64
-    (MAX_INSTR_LEN,)}; action float32 (2,) in [-1, 1]. info: task (instructed), cue_task (task the cue
+    """Observation {"image": uint8 (S, S, 3), "objects": float32 (n_objects, OBJECT_DIM), "agent": float32
+    (2,) in [-1, 1], "instruction": int64 (MAX_INSTR_LEN,)}; action float32 (2,), clipped to [-1, 1], a
+    step or an absolute target by cfg.action. info: task (instructed), cue_task (task the cue
     implies, -1 if none), satisfied (task the scene satisfies now: the instructed one if it is, else the
     lowest index, else -1), success, paraphrase, split. reset options: "split" (overrides cfg.split),
     "task" (forces the instructed task). Keyword overrides of cfg fields: PushEnv(regime="ambiguous")."""
@@ -361,6 +409,7 @@ class PushEnv(gymnasium.Env):
         S, spaces = self.cfg.image_size, gymnasium.spaces
         self.observation_space = spaces.Dict({
             "image": spaces.Box(0, 255, (S, S, 3), np.uint8),
+            "objects": spaces.Box(-1.0, 1.0, (self.cfg.n_objects, OBJECT_DIM), np.float32),
             "agent": spaces.Box(-1.0, 1.0, (2,), np.float32),
             "instruction": spaces.MultiDiscrete(np.full(MAX_INSTR_LEN, len(VOCAB)), dtype=np.int64)})
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -397,18 +446,26 @@ class PushEnv(gymnasium.Env):
         self.space = space
 
     def _physics_step(self, action):
-        """One control step: the agent's target moves by action * max_step_size, clipped to the arena."""
+        """One control step: the agent's target moves by up to max_step_size per axis (cfg.action says how
+        the action names it), clipped to the arena."""
         try:
             a = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as e:
             raise ValueError(f"action {action!r} is not numeric") from e
-        if a.shape != (2,) or np.isnan(a).any():
-            raise ValueError(f"action {a} must be 2 numbers, not NaN (shape {a.shape})")
+        if a.shape != (2,):
+            raise ValueError(f"action must have shape (2,), got shape {a.shape}: {a}")
+        if np.isnan(a).any():
+            raise ValueError(f"action {a} contains NaN")
         a = np.clip(a, -1.0, 1.0).astype(np.float32)  # clip-then-cast == cast-then-clip, without overflow
         cfg, (x, y) = self.cfg, self.agent.position
         lo, hi = cfg.agent_radius, cfg.arena - cfg.agent_radius
-        self.control.position = (min(max(x + float(a[0]) * cfg.max_step_size, lo), hi),
-                                 min(max(y + float(a[1]) * cfg.max_step_size, lo), hi))
+        if cfg.action == "delta":
+            dx, dy = float(a[0]) * cfg.max_step_size, float(a[1]) * cfg.max_step_size
+        else:  # an absolute target in [-1, 1], approached by at most max_step_size per axis
+            m, half = cfg.max_step_size, cfg.arena / 2
+            dx = min(max((float(a[0]) + 1.0) * half - x, -m), m)
+            dy = min(max((float(a[1]) + 1.0) * half - y, -m), m)
+        self.control.position = (min(max(x + dx, lo), hi), min(max(y + dy, lo), hi))
         for _ in range(cfg.substeps):
             self.space.step(1.0 / (cfg.control_hz * cfg.substeps))
 
@@ -427,7 +484,8 @@ class PushEnv(gymnasium.Env):
 
     def _obs(self):
         agent = np.clip(np.array(self.agent.position) * (2.0 / self.cfg.arena) - 1.0, -1.0, 1.0)
-        return {"image": render(self.get_state(), self.cfg, self.cfg.image_size),
+        state = self.get_state()
+        return {"image": render(state, self.cfg, self.cfg.image_size), "objects": object_features(state, self.cfg),
                 "agent": agent.astype(np.float32), "instruction": self.instruction.copy()}
 
     def _info(self, sat):
@@ -502,7 +560,8 @@ def _around(p, target, c, radius, turn=0.6):
 def expert_action(env, rng=None, noise=0.0, task=None):
     """Scripted pusher for the instructed task (or `task`): go behind the block on the block-to-goal
     line (around it and the other blocks), push along the line, and when the contact drifts off the
-    line step back and re-approach. Adds N(0, noise^2) to the action (then needs rng). float32 (2,)."""
+    line step back and re-approach. Adds N(0, noise^2) to the step (then needs rng). float32 (2,), in the
+    env's action semantics: the step, or the target it reaches (cfg.action "target")."""
     cfg = env.cfg
     bi, gi = divmod(env.task if task is None else task, cfg.n_goals)
     h, r = cfg.block_size / 2, cfg.agent_radius
@@ -525,6 +584,9 @@ def expert_action(env, rng=None, noise=0.0, task=None):
     a = a / max(1.0, np.abs(a).max())
     if noise > 0:
         a = np.clip(a + noise * rng.standard_normal(2), -1.0, 1.0)
+    if cfg.action == "target":  # the point the step reaches, in the observation's [-1, 1] coordinates
+        lo, hi = cfg.agent_radius, cfg.arena - cfg.agent_radius
+        a = np.clip(p + a * cfg.max_step_size, lo, hi) * (2.0 / cfg.arena) - 1.0
     return a.astype(np.float32)
 
 # -----------------------------------------------------------------------------
@@ -544,10 +606,11 @@ def eval_seeds(seed, n):
 
 def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0, progress=None):
     """n_demos successful expert episodes on demo_seeds(seed, ...), one row per visited state (terminal
-    state excluded): images uint8 (N, S, S, 3), agent float32 (N, 2), instruction int64 (N, L), task,
-    cue_task, episode int64 (N,), actions float32 (N, T, 2) = the actions executed from that state on
-    (the expert's, noise included, so they replay exactly), zero-padded (zero = stand still) past the
-    episode's end, action_is_pad bool (N, T); and episode_seed int64 (n_demos,). An episode the expert
+    state excluded): images uint8 (N, S, S, 3), objects float32 (N, n_objects, OBJECT_DIM), agent float32
+    (N, 2), instruction int64 (N, L), task, cue_task, episode int64 (N,), actions float32 (N, T, 2) = the
+    actions executed from that state on (the expert's, noise included, so they replay exactly), padded
+    past the episode's end with "stand still" (a zero step, or the last target again), action_is_pad
+    bool (N, T); and episode_seed int64 (n_demos,). An episode the expert
     fails is skipped for the next seed. Cached in cache_dir as .npz keyed by a hash of all arguments;
     progress=None shows a tqdm bar only on a tty."""
     if n_demos < 1 or horizon < 1:
@@ -574,8 +637,10 @@ def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0,
                 continue
             L = len(acts)
             idx = np.arange(L)[:, None] + np.arange(horizon)                               # (L, T)
-            padded = np.concatenate([np.stack(acts), np.zeros((horizon, 2), np.float32)])  # (L + T, 2)
+            still = np.zeros(2, np.float32) if cfg.action == "delta" else acts[-1]
+            padded = np.concatenate([np.stack(acts), np.tile(still, (horizon, 1))])         # (L + T, 2)
             episodes.append({"images": np.stack([f["image"] for f in frames]),
+                             "objects": np.stack([f["objects"] for f in frames]),
                              "agent": np.stack([f["agent"] for f in frames]),
                              "instruction": np.repeat(obs["instruction"][None], L, 0),
                              "task": np.full(L, info["task"], np.int64),
@@ -593,14 +658,17 @@ def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0,
     return data
 
 
-def evaluate(policy, cfg, n_episodes, seed=0, n_action_steps=1, instruction_override=None):
+def evaluate(policy, cfg, n_episodes, seed=0, n_action_steps=1, instruction_override=None, observation="image"):
     """Closed loop on the fixed scenes eval_seeds(seed, n_episodes), all envs in lockstep.
-    policy(images uint8 (m, S, S, 3), agent float32 (m, 2), instruction int64 (m, L)) -> (m, T, 2) is
-    called on the m envs still running (in episode order); the first n_action_steps of each chunk run.
+    policy(vision (m, ...), agent float32 (m, 2), instruction int64 (m, L)) -> (m, T, 2) is called on the
+    m envs still running (in episode order), vision being the `observation` entry ("image", uint8
+    (m, S, S, 3), or "objects"); the first n_action_steps of each chunk run.
     instruction_override changes what the policy reads (success is still judged on the env's task):
     "blank" (all PAD_ID), "shuffled" (a seeded cyclic shift across episodes: no episode keeps its own),
     or a function (M, L) -> (M, L). Returns per episode a dict: seed, task, cue_task, policy_task (task
     the read instruction names, -1 if none), completed (first task satisfied, or -1), success, steps."""
+    if observation not in ("image", "objects"):
+        raise ValueError(f"observation={observation!r}: not 'image' or 'objects'")
     seeds = eval_seeds(seed, n_episodes)
     envs = [PushEnv(cfg) for _ in seeds]
     obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
@@ -617,7 +685,7 @@ def evaluate(policy, cfg, n_episodes, seed=0, n_action_steps=1, instruction_over
             "completed": -1, "success": False, "steps": 0} for s, env, i in zip(seeds, envs, instr)]
     active = list(range(M))
     while active:
-        chunk = np.asarray(policy(np.stack([obs[i]["image"] for i in active]),
+        chunk = np.asarray(policy(np.stack([obs[i][observation] for i in active]),
                                   np.stack([obs[i]["agent"] for i in active]), instr[active]))
         m = len(active)
         if chunk.ndim != 3 or chunk.shape[0] != m or chunk.shape[1] < n_action_steps or chunk.shape[2] != 2:

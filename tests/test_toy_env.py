@@ -147,12 +147,68 @@ def test_block_cannot_be_pushed_through_a_wall(target):
     assert min(x, y, env.cfg.arena - x, env.cfg.arena - y) < env.cfg.block_size
 
 
-@pytest.mark.parametrize("action", [[np.nan, 0.0], [0.0, 0.0, 0.0], [[0.0, 0.0]], 0.5, ["a", "b"]])
-def test_bad_actions_raise(action):
+@pytest.mark.parametrize("action, words", [([np.nan, 0.0], "NaN"), ([0.0, 0.0, 0.0], r"shape \(3,\)"),
+                                           ([[0.0, 0.0]], r"shape \(1, 2\)"), (0.5, r"shape \(\)"),
+                                           (["a", "b"], "not numeric")])
+def test_bad_actions_raise_naming_the_fault(action, words):
     env = PushEnv()
     env.reset(seed=0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=words):
         env.step(action)
+
+
+def test_target_actions_reproduce_the_delta_physics():
+    """The expert in "target" semantics reaches the same states as in "delta" (up to float32 rounding of
+    the target), and an action beyond one step's reach moves the agent by exactly max_step_size."""
+    for seed in eval_seeds(3, 12):
+        runs = []
+        for action in ("delta", "target"):
+            env = PushEnv(EnvConfig(regime="ambiguous", action=action))
+            env.reset(seed=seed)
+            path, done = [], False
+            while not done:
+                _, _, term, trunc, info = env.step(expert_action(env))
+                path.append(np.array(env.agent.position))
+                done = term or trunc
+            runs.append((np.stack(path), info["success"]))
+        (p_delta, ok_delta), (p_target, ok_target) = runs
+        assert ok_delta and ok_target and p_delta.shape == p_target.shape
+        assert np.abs(p_delta - p_target).max() < 1e-2
+    env = PushEnv(EnvConfig(action="target"))
+    env.reset(seed=0)
+    x, y = env.agent.position
+    target = np.array([x, y]) * (2 / env.cfg.arena) - 1 + [0.5, 0.0]   # 64 units to the right: 4 steps away
+    env.step(target)
+    assert env.control.position.x == pytest.approx(x + env.cfg.max_step_size)
+    assert env.control.position.y == pytest.approx(y)
+
+
+def test_object_features_describe_the_drawn_scene():
+    """Each row against the state and the image: positions and angle from the bodies, the cue's colour as
+    read back from the rendered pixel at its centre, and no cue row where no mark is drawn."""
+    K = len(toy_env.OBJECT_KINDS)
+    for split, strength in (("train", 1.0), ("train", 0.4), ("ood_novel", 1.0), ("ood_nocue", 1.0)):
+        env = PushEnv(EnvConfig(split=split, cue_strength=strength))
+        obs, _ = env.reset(seed=eval_seeds(0, 1)[0])
+        f, n_b = obs["objects"], env.cfg.n_blocks
+        assert f.shape == (env.cfg.n_objects, toy_env.OBJECT_DIM) and f.dtype == np.float32
+        assert env.observation_space["objects"].contains(f)
+        assert [int(np.argmax(r[:K])) for r in f[:-1]] == [0] + [1] * n_b + [2] * env.cfg.n_goals
+        xy = lambda p: np.asarray(p) * 2 / env.cfg.arena - 1
+        assert np.allclose(f[0, K:K + 2], obs["agent"], atol=1e-6)
+        for i, body in enumerate(env.blocks):
+            assert np.allclose(f[1 + i, K:K + 2], xy(body.position), atol=1e-6)
+            assert np.allclose(f[1 + i, K + 2:K + 4], [math.cos(4 * body.angle), math.sin(4 * body.angle)], atol=1e-6)
+            assert np.allclose(f[1 + i, K + 4:] * 255, BLOCK_COLOURS[i], atol=1e-3)
+        for j, g in enumerate(env.goals):
+            assert np.allclose(f[1 + n_b + j, K:K + 2], xy(g), atol=1e-6)
+        big = render(env.get_state(), env.cfg, env.cfg.render_size)
+        cx, cy = (env.cue_pos * env.cfg.render_size / env.cfg.arena).astype(int)
+        if split == "ood_nocue":
+            assert not f[-1].any() and tuple(big[cy, cx]) == FLOOR
+        else:
+            assert f[-1, 3] == 1 and np.allclose(f[-1, K:K + 2], xy(env.cue_pos), atol=1e-6)
+            assert np.abs(f[-1, K + 4:] * 255 - big[cy, cx]).max() <= 0.5 + 1e-3   # the pixel is rounded
 
 
 def test_success_predicate_on_hand_built_scenes():
@@ -352,7 +408,7 @@ def test_dataset_chunks_replay_and_cache(tmp_path, monkeypatch):
         acts, imgs = data["actions"][rows], data["images"][rows]
         assert np.array_equal(acts[1:, :-1], acts[:-1, 1:])          # chunks are shifted windows
         assert np.array_equal(data["action_is_pad"][rows], np.arange(len(rows))[:, None] + np.arange(T) >= len(rows))
-        assert not acts[data["action_is_pad"][rows]].any()           # padded with zeros
+        assert not acts[data["action_is_pad"][rows]].any()           # padded with zeros (stand still)
         env = PushEnv(cfg)
         obs, info = env.reset(seed=int(seed))
         assert np.array_equal(obs["image"], imgs[0]) and info["task"] == data["task"][rows[0]]
@@ -366,6 +422,22 @@ def test_dataset_chunks_replay_and_cache(tmp_path, monkeypatch):
     assert all(np.array_equal(again[k], data[k]) for k in data)
     assert len(list(tmp_path.glob("*.npz"))) == 1
 
+
+def test_target_dataset_pads_with_the_last_target_and_replays(tmp_path):
+    cfg, T = EnvConfig(regime="ambiguous", action="target"), 6
+    data = generate_dataset(cfg, 3, T, seed=5, cache_dir=tmp_path, progress=False)
+    assert data["objects"].shape == (len(data["task"]), cfg.n_objects, toy_env.OBJECT_DIM)
+    for e, seed in enumerate(data["episode_seed"]):
+        rows = np.flatnonzero(data["episode"] == e)
+        acts, pad = data["actions"][rows], data["action_is_pad"][rows]
+        last = acts[-1, 0]                                            # the last real target
+        assert np.array_equal(acts[pad], np.broadcast_to(last, acts[pad].shape))
+        env = PushEnv(cfg)
+        obs, _ = env.reset(seed=int(seed))
+        for t, a in enumerate(acts[:, 0]):
+            assert np.array_equal(obs["objects"], data["objects"][rows[t]])
+            obs, _, term, trunc, info = env.step(a)
+        assert info["success"]
 
 # ---------------------------------------------------------------- evaluation
 
@@ -435,3 +507,9 @@ def test_evaluate_fixed_scenes_zero_policy_and_overrides():
     assert np.array_equal(seen[0], orig[::-1])
     with pytest.raises(ValueError, match="reverse"):
         evaluate(still, cfg, M, seed=1, instruction_override="reverse")
+    shown = []
+    evaluate(lambda v, agent, i: shown.append(v) or np.zeros((len(v), 1, 2)), cfg, 3, seed=1, observation="objects")
+    first = [PushEnv(cfg).reset(seed=s)[0]["objects"] for s in eval_seeds(1, 3)]
+    assert np.array_equal(shown[0], np.stack(first))
+    with pytest.raises(ValueError, match="pixels"):
+        evaluate(still, cfg, M, seed=1, observation="pixels")
