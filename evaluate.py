@@ -46,6 +46,7 @@ train.RunConfig extends it with the model and the training budget. This file imp
 world, never train.py.
 """
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -65,6 +66,8 @@ class EvalConfig:
     regime: str = "deterministic"  # toy_env regime of the training data
     rho: float = 0.0            # ambiguous fraction for regime 'graded'
     cue_strength: float = 1.0   # how visible the scene's task cue is (toy_env; set by claims.py --calibrate)
+    obs: str = "objects"        # what the policy sees of v: "objects" (toy_env.object_features) or "pixels"
+    action: str = "target"      # toy_env action semantics of the chunks: "target" positions or "delta" steps
     horizon: int = 8            # T, action chunk length
     n_action_steps: int = 4     # actions executed per chunk in closed loop
     eval_episodes: int = 40     # episodes (scenes) per evaluation split
@@ -73,22 +76,37 @@ class EvalConfig:
     device: str = "cpu"         # torch device ('cuda' for a real Qwen3-VL)
 
     def __post_init__(self):
+        if self.obs not in ("objects", "pixels"):
+            raise ValueError(f"obs must be 'objects' or 'pixels', got {self.obs!r}")
         for name in ("horizon", "n_action_steps", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_action_steps > self.horizon:
             raise ValueError(f"n_action_steps {self.n_action_steps} exceeds the horizon {self.horizon}")
 
+    @property
+    def obs_key(self) -> str:
+        """The entry of toy_env's observation that the policy reads as v."""
+        return "image" if self.obs == "pixels" else "objects"
+
+    @property
+    def data_key(self) -> str:
+        """The same in toy_env.generate_dataset's arrays."""
+        return "images" if self.obs == "pixels" else "objects"
+
     def env_config(self, split: str = "train") -> "toy_env.EnvConfig":
-        return toy_env.EnvConfig(regime=self.regime, rho=self.rho, cue_strength=self.cue_strength, split=split)
+        return toy_env.EnvConfig(regime=self.regime, rho=self.rho, cue_strength=self.cue_strength, split=split,
+                                 action=self.action)
 
 
 # -----------------------------------------------------------------------------
 # helpers: the world's arrays as the policy's tensors, datasets, the policy as the world's callable
 
-def to_model_inputs(images: np.ndarray, instr: np.ndarray, agent: np.ndarray | None = None, device="cpu"):
-    """uint8 (B, H, W, 3), int (B, L), float (B, 2) -> the policy's tensors."""
-    x = torch.as_tensor(images, device=device).permute(0, 3, 1, 2).float().div(255.0)  # (B, 3, H, W)
+def to_model_inputs(vision: np.ndarray, instr: np.ndarray, agent: np.ndarray | None = None, device="cpu"):
+    """v as images uint8 (B, H, W, 3) or object rows float32 (B, N_v, F); int (B, L); float (B, 2) -> the
+    policy's tensors."""
+    x = torch.as_tensor(vision, device=device)
+    x = x.permute(0, 3, 1, 2).float().div(255.0) if x.dtype == torch.uint8 else x.float()  # (B, 3, H, W) / (B, N_v, F)
     ids = torch.as_tensor(instr, dtype=torch.long, device=device)
     state = None if agent is None else torch.as_tensor(agent, dtype=torch.float32, device=device)
     return x, ids, ids != toy_env.PAD_ID, state
@@ -99,9 +117,10 @@ def load_data(cfg: EvalConfig, n_demos: int, seed: int) -> dict:
                                     cache_dir="data", progress=False)
 
 
-def caption_dataset(env_cfg, n_scenes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Scenes and true captions, e.g. "the blue block right the red block left": each block, in random
-    order, with the goal zone it lies nearest to. The cue is drawn but no word describes it."""
+def caption_dataset(env_cfg, n_scenes: int, seed: int, obs_key: str = "objects") -> tuple[np.ndarray, np.ndarray]:
+    """Scenes (their `obs_key` observation) and true captions, e.g. "the blue block right the red block
+    left": each block, in random order, with the goal zone it lies nearest to. The cue is drawn but no
+    word describes it."""
     env, rng = toy_env.PushEnv(env_cfg), np.random.default_rng(seed)
     names = [b for b, _ in toy_env.task_names(env_cfg)[::env_cfg.n_goals]]
     images, captions = [], []
@@ -112,7 +131,7 @@ def caption_dataset(env_cfg, n_scenes: int, seed: int) -> tuple[np.ndarray, np.n
         for b in rng.permutation(env_cfg.n_blocks):
             g = int(np.argmin(np.linalg.norm(st.goals - st.blocks[b, :2], axis=1)))
             words += ["the", names[b], "block", toy_env.GOAL_NAMES[g]]
-        images.append(obs["image"])
+        images.append(obs[obs_key])
         captions.append(toy_env.encode_instruction(" ".join(words)))
     return np.stack(images), np.stack(captions)
 
@@ -122,19 +141,22 @@ def policy_fn(policy: LangForcePolicy, seed: int, guidance: float | None = None)
     device = next(policy.parameters()).device
     gen = torch.Generator(device).manual_seed(seed)
 
-    def act(images, agent, instr):
-        x, ids, mask, state = to_model_inputs(images, instr, agent, device)
+    def act(vision, agent, instr):
+        x, ids, mask, state = to_model_inputs(vision, instr, agent, device)
         return policy.act(x, ids, mask, state=state, generator=gen, guidance=guidance).cpu().numpy()
     return act
 
 
 def expert_chunk(env, seed: int, task: int, T: int) -> np.ndarray:
-    """The expert's first T actions for `task` from the scene of `seed` (zero-padded past its end)."""
+    """The expert's first T actions for `task` from the scene of `seed`, padded past its end with "stand
+    still" as the datasets are (a zero step, or the last target again)."""
     env.reset(seed=seed, options={"task": task})
     chunk = np.zeros((T, 2), np.float32)
     for k in range(T):
         chunk[k] = toy_env.expert_action(env)
         if any(env.step(chunk[k])[2:4]):
+            if env.cfg.action == "target":
+                chunk[k + 1:] = chunk[k]
             break
     return chunk
 
@@ -145,7 +167,7 @@ def expert_chunk(env, seed: int, task: int, T: int) -> np.ndarray:
 def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=None, seed: int = 0) -> list[dict]:
     return toy_env.evaluate(policy_fn(policy, seed=seed + 1, guidance=guidance), cfg.env_config(split),
                             n_episodes=cfg.eval_episodes, seed=seed,
-                            n_action_steps=cfg.n_action_steps, instruction_override=override)
+                            n_action_steps=cfg.n_action_steps, instruction_override=override, observation=cfg.obs_key)
 
 
 def rate(episodes, key) -> float:
@@ -164,14 +186,17 @@ def intent(act, cfg: EvalConfig, split: str, seed: int = 0, min_gap: float = 0.2
     """
     env_cfg = cfg.env_config(split)
     env = toy_env.PushEnv(env_cfg)
+    # min_gap is in units of one control step: target positions ([-1, 1] over the arena) are scaled to it
+    scale = 1.0 if env_cfg.action == "delta" else env_cfg.arena / 2 / env_cfg.max_step_size
     seeds = toy_env.eval_seeds(seed, cfg.eval_episodes)
     first = [env.reset(seed=s) for s in seeds]
     obs = [o for o, _ in first]
-    chunks = act(np.stack([o["image"] for o in obs]), np.stack([o["agent"] for o in obs]),
+    chunks = act(np.stack([o[cfg.obs_key] for o in obs]), np.stack([o["agent"] for o in obs]),
                  np.stack([o["instruction"] for o in obs]))  # act: the batched policy callable (policy_fn)
     words, scene = [], []
     for (_, info), s, chunk in zip(first, seeds, chunks):
         experts = np.stack([expert_chunk(env, s, t, cfg.horizon) for t in range(env_cfg.n_tasks)])  # (n, T, 2)
+        experts, chunk = experts * scale, chunk * scale
         dist = ((experts - chunk) ** 2).mean((1, 2))                                                  # (n,)
         task, cue = info["task"], info["cue_task"]
         for other in range(env_cfg.n_tasks):
@@ -190,7 +215,7 @@ def instruction_nll(policy, cfg: EvalConfig) -> dict:
     """NLL of the instruction given v and given v, Q^prior (nats per token and per instruction)."""
     data = load_data(cfg, n_demos=40, seed=999)  # held-out demos: no training seed reaches 999
     idx = np.arange(min(512, len(data["task"])))
-    x, ids, mask, _ = to_model_inputs(data["images"][idx], data["instruction"][idx], device=cfg.device)
+    x, ids, mask, _ = to_model_inputs(data[cfg.data_key][idx], data["instruction"][idx], device=cfg.device)
     out = {}
     orders = [("post", policy.acting_order)]
     if policy.cfg.mode == "langforce":
@@ -206,10 +231,10 @@ def instruction_nll(policy, cfg: EvalConfig) -> dict:
 def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = 0, ode_steps: int = 8) -> dict:
     """I(l; a | v) of the policy on ambiguous scenes with a uniform instruction, by Bayes inversion:
     mean over states and l of log pi(a | v, l) - log mean_l' pi(a | v, l'), with a ~ pi(. | v, l)."""
-    env_cfg = toy_env.EnvConfig(regime="ambiguous", cue_strength=cfg.cue_strength)
+    env_cfg = dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0)
     env = toy_env.PushEnv(env_cfg)
     first = [env.reset(seed=s)[0] for s in toy_env.eval_seeds(9, n_states)]
-    images, agent = np.stack([o["image"] for o in first]), np.stack([o["agent"] for o in first])
+    images, agent = np.stack([o[cfg.obs_key] for o in first]), np.stack([o["agent"] for o in first])
     instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(t, 1)) for t in toy_env.task_names(env_cfg)])
     n_l = len(instr)
     # every (state, instruction) pair: (n_states * n_l, ...)
@@ -230,10 +255,10 @@ def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = 0, ode_st
     return dict(cmi_nats=cmi, cmi_frac=cmi / math.log(n_l))
 
 
-def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0) -> float:
+def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0, obs_key: str = "objects") -> float:
     """Held-out caption NLL (nats/token): how much of its 'pretrained' language a backbone kept (C8)."""
     images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cue_strength),
-                                       n_scenes, seed=778)  # other scenes than pretraining's
+                                       n_scenes, seed=778, obs_key=obs_key)  # other scenes than pretraining's
     with torch.no_grad():
         x, ids, mask, _ = to_model_inputs(images, captions)
         out = backbone.forward_branch(x, ids, mask, None, "plain")
@@ -269,7 +294,7 @@ def evaluate(policy, cfg: EvalConfig) -> dict:
             m[f"guided_w{w:g}_cf_both_words"] = rate(closed_loop(policy, cfg, "cf_both", guidance=w),
                                                      lambda e: e["completed"] == e["task"])
     if isinstance(policy.backbone, TinyVLM):  # the captioning stand-in for pretraining exists for it only
-        m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength)
+        m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength, obs_key=cfg.obs_key)
     return m
 
 

@@ -10,8 +10,12 @@ interface. One branch is one pass over the sequence that queries.build_layout la
 and returns the last-layer hidden states, H_Q and log p(l_j | what precedes l_j) (Eq. 7).
 
 Conventions
-- v: images (B, 3, H, W), floats in [0, 1], cut into (H / patch)^2 = N_v patches, each embedded by one
-  convolution into a vision token of width D.
+- v, one of two vision towers (`VLMConfig.vision`):
+  "pixels"   images (B, 3, H, W), floats in [0, 1], cut into (H / patch)^2 = N_v patches, each embedded by
+             one convolution into a vision token of width D;
+  "objects"  object rows (B, N_v, F) (toy_env.object_features: kind, position, angle, colour), each
+             embedded by a two-layer MLP into one vision token: a perfect detector standing in for the
+             vision tower. The words must still be bound to the objects by the transformer.
 - l: right-padded instruction ids (B, L) in a small vocabulary, pad id 0, with instr_mask True on real
   tokens; word embeddings, tied to the LM head as in GPT-2.
 - Positions are a learned absolute table indexed by role (queries.py): v_i -> i, l_j -> N_v + j,
@@ -20,6 +24,12 @@ Conventions
 - Bad input: images of any float dtype are computed in the weights' dtype; NaN or inf in them raises
   naming the samples (langforce.check_images); an id in a pad slot is ignored, whatever its value.
 - NOTE: each image is standardised per channel before the patch embedding (embed_images says why).
+- NOTE: the output projection of every residual branch (attention and MLP) starts at zero, so each block
+  starts as the identity (as DiT's adaLN-Zero, or the zero-init residuals of Goyal et al. 2017). With
+  GPT-2's N(0, 0.02) there, the blocks' random mixing of the tokens made a from-scratch policy slow to
+  act on object positions: the closed-loop success of a vision-only policy with the instructed task
+  marked in its object rows was 0.07-0.17 after 750 steps against 0.45 with zero-init, and 0.62 with no
+  blocks at all.
 
 `build_policy` puts a LangForcePolicy on it; the demo below trains every mode briefly on one random batch.
 """
@@ -42,6 +52,9 @@ from queries import assemble, build_layout, check_instruction, gather_queries, i
 class VLMConfig:
     image_size: int = 32      # H = W of the input image
     patch_size: int = 8       # side of a square patch; N_v = (H / patch)^2 vision tokens
+    vision: str = "pixels"    # the vision tower: "pixels" (patches of an image) or "objects" (one token per object)
+    n_objects: int = 6        # "objects": N_v, rows per observation
+    object_dim: int = 11      # "objects": F, features per row
     vocab_size: int = 32      # instruction vocabulary, pad (id 0) included
     max_instr_len: int = 16   # L, the longest instruction the position table holds
     max_queries: int = 64     # the largest K the position table holds
@@ -49,19 +62,22 @@ class VLMConfig:
     n_layers: int = 2         # transformer blocks
     n_heads: int = 4          # attention heads
     mlp_ratio: float = 4.0    # MLP width / D
+    zero_init: bool = True    # residual branches' output projections start at 0 (NOTE in the module docstring)
 
     def __post_init__(self):
+        if self.vision not in ("pixels", "objects"):
+            raise ValueError(f"vision must be 'pixels' or 'objects', got {self.vision!r}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
-        for name in ("vocab_size", "max_instr_len", "max_queries", "n_layers"):
+        for name in ("vocab_size", "max_instr_len", "max_queries", "n_layers", "n_objects", "object_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
     @property
     def n_vision(self) -> int:  # N_v
-        return (self.image_size // self.patch_size) ** 2
+        return self.n_objects if self.vision == "objects" else (self.image_size // self.patch_size) ** 2
 
 
 # -----------------------------------------------------------------------------
@@ -90,11 +106,17 @@ class Block(nn.Module):
 # the stand-in VLM
 
 class TinyVLM(Backbone):
+    """A small causal transformer VLM (vision tower, word embeddings, pre-LN blocks, tied LM head) that runs
+    the three branch orders of queries.build_layout; see the module docstring for its conventions."""
+
     def __init__(self, cfg: VLMConfig):
         super().__init__()
         self.cfg, self.d_model = cfg, cfg.d_model
         D = cfg.d_model
-        self.patch = nn.Conv2d(3, D, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        if cfg.vision == "pixels":
+            self.patch = nn.Conv2d(3, D, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        else:
+            self.objects = nn.Sequential(nn.Linear(cfg.object_dim, D), nn.GELU(), nn.Linear(D, D))
         self.words = nn.Embedding(cfg.vocab_size, D)
         self.pos = nn.Embedding(cfg.n_vision + cfg.max_queries + cfg.max_instr_len, D)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
@@ -102,6 +124,9 @@ class TinyVLM(Backbone):
         self.lm_head = nn.Linear(D, cfg.vocab_size, bias=False)
         self.lm_head.weight = self.words.weight  # tied, as in GPT-2
         self.apply(self._init)
+        for block in self.blocks if cfg.zero_init else ():  # NOTE: zero-init residual branches (docstring)
+            nn.init.zeros_(block.proj.weight)
+            nn.init.zeros_(block.mlp[-1].weight)
 
     @staticmethod
     def _init(m: nn.Module):
@@ -111,7 +136,14 @@ class TinyVLM(Backbone):
                 nn.init.zeros_(m.bias)
 
     def embed_images(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) -> (B, N_v, D) vision token embeddings."""
+        """(B, 3, H, W) images, or (B, N_v, F) object rows, -> (B, N_v, D) vision token embeddings."""
+        if self.cfg.vision == "objects":
+            shape = (self.cfg.n_objects, self.cfg.object_dim)
+            if images.dim() != 3 or tuple(images.shape[1:]) != shape or not images.is_floating_point():
+                raise ValueError(f"object rows must be a float tensor of shape (B, {shape[0]}, {shape[1]}), got "
+                                 f"shape {tuple(images.shape)} dtype {images.dtype}")
+            check_images(images)
+            return self.objects(images.to(self.objects[0].weight.dtype))
         s = self.cfg.image_size
         if images.dim() != 4 or tuple(images.shape[1:]) != (3, s, s) or not images.is_floating_point():
             raise ValueError(f"images must be a float tensor of shape (B, 3, {s}, {s}), got shape "

@@ -33,7 +33,7 @@ import torch
 
 import toy_env
 from dit import DiTConfig
-from evaluate import EvalConfig, caption_dataset, evaluate, load_data, policy_fn, to_model_inputs
+from evaluate import EvalConfig, caption_dataset, closed_loop, evaluate, load_data, policy_fn, rate, to_model_inputs
 from langforce import MODES, LangForceConfig, LangForcePolicy
 from tiny_vlm import TinyVLM, VLMConfig
 
@@ -57,10 +57,12 @@ class RunConfig(EvalConfig):
     beta: float = 0.1           # beta (Eq. 9)
     d_model: int = 64           # D of the stand-in VLM
     head_depth: int = 2         # DiT blocks (cross- and self-attention alternate)
+    head_repeats: int = 1       # fresh (eps, t) draws per sample in the head's loss (public code: 4)
     n_layers: int = 2           # layers of the stand-in VLM
     backbone: str = "tiny"      # 'tiny' (tiny_vlm.TinyVLM), 'qwen3vl-tiny' or 'qwen3vl'
     model_id: str = ""          # Hugging Face id or local directory for backbone 'qwen3vl'
     resize_to: int = 0          # backbone 'qwen3vl': resize images to this side first (0: keep 32; 4B needs 32k)
+    eval_every: int = 0         # closed-loop ID success every this many steps, into the log (0: only at the end)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -69,9 +71,11 @@ class RunConfig(EvalConfig):
             raise ValueError(f"backbone must be 'tiny', 'qwen3vl-tiny' or 'qwen3vl', got {self.backbone!r}")
         if self.backbone == "qwen3vl" and not self.model_id:
             raise ValueError("backbone 'qwen3vl' needs --model-id (a Hugging Face id or a local directory)")
+        if self.backbone != "tiny" and self.obs != "pixels":
+            raise ValueError(f"backbone {self.backbone!r} sees images: it needs obs 'pixels', got {self.obs!r}")
         if self.pretrain and self.backbone != "tiny":
             raise ValueError(f"pretraining is the stand-in for a pretrained VLM; backbone {self.backbone!r} is one")
-        for name in ("steps", "batch_size", "n_demos"):
+        for name in ("steps", "batch_size", "n_demos", "head_repeats"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         super().__post_init__()  # the evaluation budget and the chunk length
@@ -117,7 +121,9 @@ def config_hash(obj) -> str:
 
 def make_backbone(cfg: RunConfig):
     if cfg.backbone == "tiny":
-        return TinyVLM(VLMConfig(image_size=32, patch_size=8, vocab_size=len(toy_env.VOCAB),
+        env_cfg = cfg.env_config()
+        return TinyVLM(VLMConfig(vision=cfg.obs, n_objects=env_cfg.n_objects, object_dim=toy_env.OBJECT_DIM,
+                                 image_size=env_cfg.image_size, patch_size=8, vocab_size=len(toy_env.VOCAB),
                                  max_instr_len=toy_env.MAX_INSTR_LEN, max_queries=max(64, cfg.n_queries),
                                  d_model=cfg.d_model, n_layers=cfg.n_layers))
     from qwen3vl import Qwen3VLBackbone  # optional dependency: transformers
@@ -132,7 +138,7 @@ def make_policy(cfg: RunConfig) -> LangForcePolicy:
     torch.manual_seed(cfg.seed)
     backbone = make_backbone(cfg)
     head = DiTConfig(action_dim=2, horizon=cfg.horizon, cond_dim=backbone.d_model, state_dim=2,
-                     width=64, depth=cfg.head_depth, n_heads=4, repeats=1)
+                     width=64, depth=cfg.head_depth, n_heads=4, repeats=cfg.head_repeats)
     return LangForcePolicy(backbone, LangForceConfig(mode=cfg.mode, n_queries=cfg.n_queries,
                                                      lam=cfg.lam, beta=cfg.beta), head).to(cfg.device)
 
@@ -147,13 +153,14 @@ def pretrain_backbone(cfg: RunConfig, cache_dir: str = "runs/cache", steps: int 
     backbone learns to ground the words -- what a pretrained Qwen3-VL brings to VLA post-training.
     Returns the path of the cached checkpoint, shared by every method of a comparison.
     """
-    key = config_hash(dict(d=cfg.d_model, n=cfg.n_layers, cue=cfg.cue_strength, steps=steps, scenes=n_scenes, v=1))
+    key = config_hash(dict(d=cfg.d_model, n=cfg.n_layers, cue=cfg.cue_strength, steps=steps, scenes=n_scenes,
+                           obs=cfg.obs, v=2))
     path = os.path.join(cache_dir, f"pretrain_{key}.pt")
     if os.path.exists(path):
         return path
     torch.manual_seed(12345)
     images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cfg.cue_strength),
-                                       n_scenes, seed=777)
+                                       n_scenes, seed=777, obs_key=cfg.obs_key)
     backbone = make_backbone(dataclasses.replace(cfg, backbone="tiny"))
     opt = torch.optim.AdamW(backbone.parameters(), lr=1e-3)
     gen = torch.Generator().manual_seed(0)
@@ -213,7 +220,7 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
     t0 = time.time()
     while step < min(cfg.steps, stop_after or cfg.steps):
         idx = torch.randint(0, N, (cfg.batch_size,), generator=gen).numpy()
-        x, ids, mask, state = to_model_inputs(data["images"][idx], data["instruction"][idx], data["agent"][idx],
+        x, ids, mask, state = to_model_inputs(data[cfg.data_key][idx], data["instruction"][idx], data["agent"][idx],
                                               cfg.device)
         actions = torch.as_tensor(data["actions"][idx], device=cfg.device)
         for g in opt.param_groups:
@@ -233,6 +240,10 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
             n = step - (log[-1]["step"] if log else 0)
             log.append(dict(step=step, **{k: v / n for k, v in acc.items()}))
             acc = {}
+            if cfg.eval_every and step % cfg.eval_every == 0:
+                policy.eval()  # the learning curve: closed-loop success on the fixed ID scenes
+                log[-1]["id_success"] = rate(closed_loop(policy, cfg, "train"), lambda e: e["success"])
+                policy.train()
             if step % (log_every * 20) == 0:
                 print(f"  {cfg.name} step {step}/{cfg.steps} " + " ".join(
                     f"{k} {v:.3f}" for k, v in log[-1].items() if k != "step") + f" ({time.time() - t0:.0f}s)",
@@ -351,6 +362,19 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
 
+    if any("id_success" in e for r in results for e in r["log"]):  # --eval-every: the learning curves
+        fig, ax = plt.subplots(figsize=(5, 3.4))
+        for r in results:
+            pts = [(e["step"], e["id_success"]) for e in r["log"] if "id_success" in e]
+            ax.plot(*zip(*pts), marker="o", ms=3, color=colors[r["config"]["mode"]],
+                    label=f"{r['config']['mode']} seed {r['config']['seed']}")
+        ax.set(xlabel="step", ylabel="closed-loop ID success", ylim=(0, 1), title="Learning curves")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        paths.append(os.path.join(out_dir, "success_curves.png"))
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+
     summary = summarise(results)
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), sharey=True)
     for ax, s in zip(axes, ("cf_block", "cf_goal", "cf_both")):
@@ -372,8 +396,9 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
     return paths
 
 
-def filmstrip(out_dir: str, run_dirs: dict, cfg: RunConfig, n_frames: int = 6) -> str | None:
-    """One counterfactual episode, baseline beside langforce, from their final checkpoints."""
+def filmstrip(out_dir: str, run_dirs: dict, cfg: RunConfig, split: str, n_frames: int = 6) -> str:
+    """One episode of `split` (the same scene and words for every policy), one row per run directory in
+    `run_dirs` {mode: dir}, from their final checkpoints."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -383,11 +408,11 @@ def filmstrip(out_dir: str, run_dirs: dict, cfg: RunConfig, n_frames: int = 6) -
         policy.load_state_dict(torch.load(os.path.join(d, "checkpoint.pt"), weights_only=True)["model"])
         policy.eval()
         act = policy_fn(policy, seed=1)
-        env = toy_env.PushEnv(cfg.env_config("cf_both"), render_mode="rgb_array")
+        env = toy_env.PushEnv(cfg.env_config(split), render_mode="rgb_array")
         obs, info = env.reset(seed=toy_env.eval_seeds(0, 1)[0])
         frames, done = [env.render()], False
         while not done:
-            chunk = act(obs["image"][None], obs["agent"][None], obs["instruction"][None])[0]
+            chunk = act(obs[cfg.obs_key][None], obs["agent"][None], obs["instruction"][None])[0]
             for a in chunk[:cfg.n_action_steps]:
                 obs, _, term, trunc, info = env.step(a)
                 frames.append(env.render())
@@ -401,11 +426,14 @@ def filmstrip(out_dir: str, run_dirs: dict, cfg: RunConfig, n_frames: int = 6) -
             axes[r, c].imshow(frames[i])
             axes[r, c].set_xticks([]), axes[r, c].set_yticks([])
             axes[r, c].set_title(f"t={i}", fontsize=8)
-        axes[r, 0].set_ylabel(mode)
+        outcome = "success" if info["success"] else "another task" if info["satisfied"] >= 0 else "no task done"
+        axes[r, 0].set_ylabel(f"{mode}\n{outcome}", fontsize=9)
     inst, cue = toy_env.detokenize(env.instruction), toy_env.task_names(env.cfg)[rows[0][2]["cue_task"]]
-    fig.suptitle(f'Counterfactual episode: the words say "{inst}", the cue says {cue[0]} block to {cue[1]} goal')
+    what = f"the cue says {cue[0]} block to {cue[1]} goal" if split.startswith("cf_") else \
+        f"regime {cfg.regime}: the cue {'tells' if cfg.regime == 'deterministic' else 'does not tell'} the task"
+    fig.suptitle(f'Episode of split {split}: the words say "{inst}"; {what}', fontsize=10)
     fig.tight_layout()
-    path = os.path.join(out_dir, "counterfactual_filmstrip.png")
+    path = os.path.join(out_dir, f"{split}_filmstrip.png")
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
@@ -449,6 +477,10 @@ def parse_args(argv=None):
     p.add_argument("--beta", type=float, default=d.beta, help="beta, weight of the LLR")
     p.add_argument("--cue-strength", type=float, default=d.cue_strength, help="visibility of the scene's task cue")
     p.add_argument("--pretrain", action="store_true", help="start from the captioning-pretrained backbone")
+    p.add_argument("--obs", default=d.obs, choices=("objects", "pixels"),
+                   help="what the stand-in VLM sees: one token per object, or 8x8 patches of the 32x32 image")
+    p.add_argument("--eval-every", type=int, default=d.eval_every,
+                   help="closed-loop ID success every N steps, logged and plotted as a learning curve (0: off)")
     p.add_argument("--backbone", default=d.backbone, help="tiny, qwen3vl-tiny or qwen3vl")
     p.add_argument("--model-id", default=d.model_id, help="Hugging Face id or directory for --backbone qwen3vl")
     p.add_argument("--resize-to", type=int, default=d.resize_to, help="--backbone qwen3vl: image side fed to the model")
@@ -482,7 +514,8 @@ def main(argv=None):
     base = RunConfig(regime=regime, rho=rho, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                      n_demos=args.n_demos, eval_episodes=args.eval_episodes, n_queries=args.n_queries,
                      lam=args.lam, beta=args.beta, cue_strength=args.cue_strength, pretrain=args.pretrain,
-                     backbone=args.backbone, model_id=args.model_id, resize_to=args.resize_to, device=args.device)
+                     backbone=args.backbone, model_id=args.model_id, resize_to=args.resize_to, device=args.device,
+                     obs=args.obs, eval_every=args.eval_every)
     if args.quick:
         base = dataclasses.replace(base, steps=60, n_demos=40, eval_episodes=8)
     methods, seeds = args.methods.split(","), args.seed_list
@@ -494,10 +527,13 @@ def main(argv=None):
     cfgs = [dataclasses.replace(base, mode=m, seed=s) for m in methods for s in seeds]
     results = run_many(cfgs, out, args.resume, workers=args.workers)
     table = report(results, out, base, f"LangForce on the toy world: {name} data", time.time() - t0)
-    if {"baseline", "langforce"} <= set(methods):
-        run_dir = lambda m: os.path.join(out, ("pre_" if base.pretrain else "") + f"{regime}_rho{rho:g}",
-                                         dataclasses.replace(base, mode=m, seed=seeds[0]).name)
-        filmstrip(out, {m: run_dir(m) for m in ("baseline", "langforce")}, base)
+    run_dir = lambda m: os.path.join(out, ("pre_" if base.pretrain else "") + f"{regime}_rho{rho:g}",
+                                     dataclasses.replace(base, mode=m, seed=seeds[0]).name)
+    # the collapse on ambiguous scenes (the words are all there is), the shortcut on counterfactual ones
+    pair, split = (("baseline", "vision_only"), "train") if regime == "ambiguous" else \
+        (("baseline", "langforce"), "cf_both")
+    if set(pair) <= set(methods):
+        filmstrip(out, {m: run_dir(m) for m in pair}, base, split)
     print(f"\n{table}\n\nwrote {out}/metrics.json, {out}/results.md and plots ({time.time() - t0:.0f} s)")
 
 

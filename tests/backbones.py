@@ -95,7 +95,9 @@ class QwenCase(Case):
         return b, self.first_instr_pos(mask, order)[b] + j
 
 
-_VLM = VLMConfig(image_size=16, patch_size=8, vocab_size=20, max_instr_len=6, d_model=32, n_layers=2, n_heads=4)
+# random residual weights (not the zero-init of training): a leak through any attention path must show at init
+_VLM = VLMConfig(image_size=16, patch_size=8, vocab_size=20, max_instr_len=6, d_model=32, n_layers=2, n_heads=4,
+                 zero_init=False)
 TINY = TinyCase(name="tiny", vocab_size=_VLM.vocab_size, image_size=_VLM.image_size, n_vision=_VLM.n_vision,
                 head=DiTConfig(action_dim=2, horizon=4, width=32, depth=2, n_heads=4, repeats=8),
                 lengths=(6, 4, 2, 5), vlm=_VLM)
