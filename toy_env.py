@@ -64,6 +64,9 @@ import json
 import math
 import os
 import sys
+import warnings
+import zipfile
+import zlib
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -611,16 +614,21 @@ def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0,
     actions executed from that state on (the expert's, noise included, so they replay exactly), padded
     past the episode's end with "stand still" (a zero step, or the last target again), action_is_pad
     bool (N, T); and episode_seed int64 (n_demos,). An episode the expert
-    fails is skipped for the next seed. Cached in cache_dir as .npz keyed by a hash of all arguments;
-    progress=None shows a tqdm bar only on a tty."""
+    fails is skipped for the next seed. Cached in cache_dir as .npz keyed by a hash of all arguments (an
+    unreadable cache file, e.g. truncated, is generated again with a warning naming it); progress=None shows a
+    tqdm bar only on a tty."""
     if n_demos < 1 or horizon < 1:
         raise ValueError(f"n_demos={n_demos} and horizon={horizon} must be >= 1")
     key = json.dumps({"cfg": asdict(cfg), "n": n_demos, "T": horizon, "seed": seed, "noise": noise,
                       "v": DATA_VERSION}, sort_keys=True)
     path = Path(cache_dir) / f"push_{hashlib.sha1(key.encode()).hexdigest()[:16]}.npz"
     if path.exists():
-        with np.load(path) as f:
-            return {k: f[k] for k in f.files}
+        try:
+            with np.load(path) as f:
+                return {k: f[k] for k in f.files}
+        except (zipfile.BadZipFile, EOFError, ValueError, zlib.error) as e:  # a cache: made again, not mended
+            warnings.warn(f"dataset cache {path} is unreadable ({type(e).__name__}: {e}); generating it again",
+                          stacklevel=2)
     env, episodes, ep_seeds = PushEnv(cfg), [], []
     with tqdm(total=n_demos, disable=None if progress is None else not progress, desc="demos") as bar:
         for s in demo_seeds(seed, _SEEDS_PER_BASE):

@@ -1,5 +1,6 @@
 """Tests of toy_env: determinism, physics bounds, the expert, the H(l|v) knob, the splits, data, evaluation."""
 import math
+import re
 import warnings
 from collections import Counter
 from dataclasses import replace
@@ -421,6 +422,22 @@ def test_dataset_chunks_replay_and_cache(tmp_path, monkeypatch):
     again = generate_dataset(cfg, 4, T, seed=3, cache_dir=tmp_path, noise=0.1, progress=False)
     assert all(np.array_equal(again[k], data[k]) for k in data)
     assert len(list(tmp_path.glob("*.npz"))) == 1
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.0])
+def test_a_truncated_dataset_cache_is_generated_again_with_a_warning_naming_it(tmp_path, keep):
+    cfg = EnvConfig(regime="ambiguous")
+    fresh = generate_dataset(cfg, 2, 4, seed=1, cache_dir=tmp_path / "a", progress=False)
+    (path,) = (tmp_path / "a").glob("*.npz")
+    whole = path.read_bytes()
+    path.write_bytes(whole[:int(len(whole) * keep)])                 # an interrupted copy, or a full disk
+    with pytest.warns(UserWarning, match=f"dataset cache {re.escape(str(path))} is unreadable"):
+        again = generate_dataset(cfg, 2, 4, seed=1, cache_dir=tmp_path / "a", progress=False)
+    assert fresh.keys() == again.keys() and all(np.array_equal(again[k], fresh[k]) for k in fresh)
+    with warnings.catch_warnings():                                  # and the cache is whole again
+        warnings.simplefilter("error")
+        cached = generate_dataset(cfg, 2, 4, seed=1, cache_dir=tmp_path / "a", progress=False)
+    assert all(np.array_equal(cached[k], fresh[k]) for k in fresh)
 
 
 def test_target_dataset_pads_with_the_last_target_and_replays(tmp_path):
