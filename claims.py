@@ -121,7 +121,7 @@ def judge(results: list[dict]) -> list[dict]:
     det = dict(regime="deterministic", rho=0.0, pretrain=False)
     amb = dict(regime="ambiguous", rho=0.0, pretrain=False)
     pre = dict(regime="graded", **ABLATION_CELL)
-    fmt = lambda xs: "{:.2f} ± {:.2f}".format(*train.mean_ci(xs))
+    fmt = lambda xs: " ± ".join(map(train.num, train.mean_ci(xs)))
     out = []
 
     def claim(cid, text, paper, toy, verdict, detail, needs=()):
@@ -309,11 +309,13 @@ def study(out: str = "runs/claims", workers: int = 2) -> list[dict]:
 # command line
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="claims.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--calibrate", action="store_true", help="only calibrate the cue against the words")
     p.add_argument("--out", default=None, help="output directory (default runs/claims, or runs/calibration)")
-    p.add_argument("--workers", type=int, default=2, choices=(1, 2), help="parallel one-thread processes (default 2)")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="parallel one-thread processes, at most the machine's cores (default: 2 where there are 2)")
     args = p.parse_args(argv)
+    train.check_workers(p, args.workers)
     torch.set_num_threads(1)
     if args.calibrate:
         calibrate(out=args.out or "runs/calibration", workers=args.workers)

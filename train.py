@@ -3,7 +3,7 @@
     python train.py                  goal-driven data (deterministic regime, H(l|v) = 0)
     python train.py --ambiguous      ambiguous data (H(l|v) = log #tasks)
     python train.py --rho 0.1        graded: a fraction rho of the scenes is ambiguous
-    python train.py --quick          the same path in under a minute (CI)
+    python train.py --quick          the same path on tiny budgets (CI; --help says what it sets)
 
 (The claims study and the cue calibration sit on top of this file: `python claims.py [--calibrate]`.)
 
@@ -25,6 +25,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 
@@ -37,6 +38,7 @@ from evaluate import EvalConfig, caption_dataset, closed_loop, evaluate, load_da
 from langforce import MODES, LangForceConfig, LangForcePolicy
 from tiny_vlm import TinyVLM, VLMConfig
 
+QWEN3VL_PATCH_MERGE = 32  # an image side Qwen3-VL takes is a multiple of patch 16 x merge 2
 T_95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
@@ -78,7 +80,42 @@ class RunConfig(EvalConfig):
         for name in ("steps", "batch_size", "n_demos", "head_repeats"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.seed < 999:  # base seed 999 holds evaluate.instruction_nll's held-out demonstrations
+            raise ValueError(f"seed must be in [0, 999), got {self.seed}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be finite and > 0, got {self.lr}")
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0 (0: off), got {self.eval_every}")
+        self._check_model_source()
         super().__post_init__()  # the evaluation budget and the chunk length
+        # every config the run builds, built here, so that a bad value is refused before anything starts
+        self.env_config()
+        method_config(self)
+        head_config(self, cond_dim=self.d_model)
+        if self.backbone == "tiny":
+            vlm_config(self)
+        try:
+            torch.device(self.device)
+        except RuntimeError as e:
+            raise ValueError(f"device {self.device!r} is not a torch device: {e}") from e
+
+    def _check_model_source(self):
+        """model_id and resize_to mean something for backbone 'qwen3vl' only, and there they must be usable."""
+        if self.backbone != "qwen3vl":
+            for name, off in (("model_id", ""), ("resize_to", 0)):
+                if getattr(self, name) != off:
+                    raise ValueError(f"{name} applies to backbone 'qwen3vl' only, got {getattr(self, name)!r} "
+                                     f"with backbone {self.backbone!r}")
+            return
+        # a path that exists, or reads as one, is a folder of save_pretrained; 'org/name' may be a hub id
+        if self.model_id.startswith(("/", ".")) or os.path.exists(self.model_id):
+            if not os.path.isdir(self.model_id):
+                what = "is a file, not" if os.path.exists(self.model_id) else "names no folder: expected"
+                raise ValueError(f"model_id {self.model_id!r} {what} a folder written by save_pretrained "
+                                 f"(a hub id reads 'org/name')")
+        if self.resize_to < 0 or self.resize_to % QWEN3VL_PATCH_MERGE:
+            raise ValueError(f"resize_to must be a positive multiple of {QWEN3VL_PATCH_MERGE} (Qwen3-VL's patch 16 x "
+                             f"merge 2), or 0 to keep the images' side, got {self.resize_to}")
 
     @property
     def name(self) -> str:
@@ -116,16 +153,73 @@ def config_hash(obj) -> str:
     return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
+def num(x: float, digits: int = 2) -> str:
+    """x with `digits` decimals, and no minus sign on a value that rounds to zero ("-0.00" reads as a sign)."""
+    s = f"{x:.{digits}f}"
+    return s[1:] if s.startswith("-") and float(s) == 0 else s
+
+
+def check_writable(out_dir: str) -> None:
+    """Create `out_dir` and write a file in it, so that a folder which cannot hold the results fails now,
+    not at the first checkpoint (raises OSError)."""
+    os.makedirs(out_dir, exist_ok=True)
+    fd, probe = tempfile.mkstemp(dir=out_dir, prefix=".write_probe")
+    os.close(fd)
+    os.remove(probe)
+
+
+def load_stored(path: str, cfg: "RunConfig"):
+    """A run's metrics.json or checkpoint.pt, for --resume: refused (ValueError) if it cannot be read, or
+    if it was made with settings other than `cfg` (the whole config is compared, field by field)."""
+    try:
+        stored = json.load(open(path)) if path.endswith(".json") else \
+            torch.load(path, weights_only=True, map_location=cfg.device)
+    except (OSError, EOFError, RuntimeError, ValueError) as e:  # torch's "file is corrupted" names no path
+        said = str(e).splitlines()[0] if str(e) else "no data"
+        raise ValueError(f"{path} cannot be read ({type(e).__name__}: {said}); it is truncated or corrupt: "
+                         f"delete it to redo that run, or run without --resume") from e
+    want = json.loads(json.dumps(dataclasses.asdict(cfg)))  # as metrics.json holds it (tuples as lists)
+    have = stored.get("config", {})
+    diff = [f"{k} {have.get(k, '(absent)')!r} there, {want.get(k, '(absent)')!r} now"
+            for k in sorted(want.keys() | have.keys()) if have.get(k, "(absent)") != want.get(k, "(absent)")]
+    if diff:
+        raise ValueError(f"--resume: {path} was made with other settings: {'; '.join(diff)}. Give another --out, "
+                         f"or run without --resume to redo it")
+    return stored
+
+
+def check_resumable(cfg: "RunConfig", run_dir: str) -> None:
+    """Refuse (ValueError) stored results in `run_dir` that --resume could not use as they are."""
+    for name in ("metrics.json", "checkpoint.pt"):
+        if os.path.exists(os.path.join(run_dir, name)):
+            load_stored(os.path.join(run_dir, name), cfg)
+
+
 # -----------------------------------------------------------------------------
 # model
 
+def vlm_config(cfg: RunConfig) -> VLMConfig:
+    """The stand-in VLM of backbone 'tiny'."""
+    env_cfg = cfg.env_config()
+    return VLMConfig(vision=cfg.obs, n_objects=env_cfg.n_objects, object_dim=toy_env.OBJECT_DIM,
+                     image_size=env_cfg.image_size, patch_size=8, vocab_size=len(toy_env.VOCAB),
+                     max_instr_len=toy_env.MAX_INSTR_LEN, max_queries=max(64, cfg.n_queries),
+                     d_model=cfg.d_model, n_layers=cfg.n_layers)
+
+
+def method_config(cfg: RunConfig) -> LangForceConfig:
+    return LangForceConfig(mode=cfg.mode, n_queries=cfg.n_queries, lam=cfg.lam, beta=cfg.beta)
+
+
+def head_config(cfg: RunConfig, cond_dim: int) -> DiTConfig:
+    """The action head on a backbone of width `cond_dim`."""
+    return DiTConfig(action_dim=2, horizon=cfg.horizon, cond_dim=cond_dim, state_dim=2,
+                     width=64, depth=cfg.head_depth, n_heads=4, repeats=cfg.head_repeats)
+
+
 def make_backbone(cfg: RunConfig):
     if cfg.backbone == "tiny":
-        env_cfg = cfg.env_config()
-        return TinyVLM(VLMConfig(vision=cfg.obs, n_objects=env_cfg.n_objects, object_dim=toy_env.OBJECT_DIM,
-                                 image_size=env_cfg.image_size, patch_size=8, vocab_size=len(toy_env.VOCAB),
-                                 max_instr_len=toy_env.MAX_INSTR_LEN, max_queries=max(64, cfg.n_queries),
-                                 d_model=cfg.d_model, n_layers=cfg.n_layers))
+        return TinyVLM(vlm_config(cfg))
     from qwen3vl import Qwen3VLBackbone  # optional dependency: transformers
     if cfg.backbone == "qwen3vl-tiny":
         return Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=32, seed=cfg.seed)
@@ -137,10 +231,7 @@ def make_backbone(cfg: RunConfig):
 def make_policy(cfg: RunConfig) -> LangForcePolicy:
     torch.manual_seed(cfg.seed)
     backbone = make_backbone(cfg)
-    head = DiTConfig(action_dim=2, horizon=cfg.horizon, cond_dim=backbone.d_model, state_dim=2,
-                     width=64, depth=cfg.head_depth, n_heads=4, repeats=cfg.head_repeats)
-    return LangForcePolicy(backbone, LangForceConfig(mode=cfg.mode, n_queries=cfg.n_queries,
-                                                     lam=cfg.lam, beta=cfg.beta), head).to(cfg.device)
+    return LangForcePolicy(backbone, method_config(cfg), head_config(cfg, backbone.d_model)).to(cfg.device)
 
 
 # -----------------------------------------------------------------------------
@@ -203,7 +294,7 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     step, log, acc = 0, [], {}
     if resume and os.path.exists(ckpt_path):
-        ck = torch.load(ckpt_path, weights_only=True, map_location=cfg.device)
+        ck = load_stored(ckpt_path, cfg)
         policy.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         step, log, acc = ck["step"], ck["log"], ck["acc"]
@@ -214,6 +305,10 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
         ck = dict(model=policy.state_dict(), opt=opt.state_dict(), step=step, log=log, acc=acc,
                   rng=torch.get_rng_state(), gen=gen.get_state(), config=dataclasses.asdict(cfg))
         atomic_write(ckpt_path, lambda p: torch.save(ck, p))
+
+    def diverged(what: str, value: torch.Tensor):
+        raise FloatingPointError(f"{cfg.name}: {what} is {value.item()} at step {step}: "
+                                 + ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items()))
 
     N = len(data["task"])
     policy.train()
@@ -227,11 +322,12 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
             g["lr"] = lr_at(step, cfg)
         terms = policy.loss(x, ids, mask, actions, state=state)
         if not torch.isfinite(terms["total"]):
-            raise FloatingPointError(f"{cfg.name}: loss is {terms['total'].item()} at step {step}: "
-                                     + ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items()))
+            diverged("loss", terms["total"])
         opt.zero_grad(set_to_none=True)
         terms["total"].backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        if not torch.isfinite(grad_norm):  # stop before the step: its NaN weights would fail far from here
+            diverged("gradient norm", grad_norm)
         opt.step()
         step += 1
         for k, v in terms.items():
@@ -257,22 +353,29 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
 # -----------------------------------------------------------------------------
 # one run, and many in parallel
 
+def run_folder(cfg: RunConfig, out_dir: str) -> str:
+    """One run's folder: it names the regime, rho, pretraining and cfg.name; --resume compares the rest."""
+    return os.path.join(out_dir, ("pre_" if cfg.pretrain else "") + f"{cfg.regime}_rho{cfg.rho:g}", cfg.name)
+
+
 def run_one(args: tuple) -> dict:
     """Train (or resume) and evaluate one config in its own directory; returns its metrics."""
     cfg, out_dir, resume, pretrained = args
     torch.set_num_threads(1)
     metrics_path = os.path.join(out_dir, "metrics.json")
     if resume and os.path.exists(metrics_path):
-        return json.load(open(metrics_path))
+        return load_stored(metrics_path, cfg)
     t0 = time.time()
     policy = train(cfg, out_dir, resume=resume, pretrained=pretrained if cfg.pretrain else None)
     log = torch.load(os.path.join(out_dir, "checkpoint.pt"), weights_only=True)["log"]
     metrics = dict(config=dataclasses.asdict(cfg), log=log, **evaluate(policy, cfg),
                    fm_post_final=float(np.mean([e["fm_post"] for e in log[-4:]])))
     save_json(metrics, metrics_path)
+    why = divergence(metrics)
     print(f"  done {cfg.name} ({cfg.regime}, rho {cfg.rho:g}{', pretrained' if cfg.pretrain else ''}) in "
           f"{time.time() - t0:.0f}s: ID choice {metrics['intent_train_words']:.2f}, words score "
-          f"{metrics['words_score']:.2f}, ID success {metrics['id_success']:.2f}", flush=True)
+          f"{metrics['words_score']:.2f}, ID success {metrics['id_success']:.2f}"
+          + (f"; DIVERGED ({why}): left out of the means" if why else ""), flush=True)
     return metrics
 
 
@@ -281,8 +384,7 @@ def run_many(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2
     """Run configs in parallel one-thread processes (processes x threads <= 2 cores), in order. With a
     `deadline` (time.time() value) no run is waited for past it: the results of the finished runs return."""
     pretrained = pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
-    jobs = [(c, os.path.join(out_dir, ("pre_" if c.pretrain else "") + f"{c.regime}_rho{c.rho:g}", c.name),
-             resume, pretrained) for c in cfgs]
+    jobs = [(c, run_folder(c, out_dir), resume, pretrained) for c in cfgs]
     print(f"{len(jobs)} runs on {workers} worker(s)", flush=True)
     if workers == 1 or len(jobs) == 1:
         return [run_one(j) for j in jobs]
@@ -314,24 +416,45 @@ TABLE = [("intent_train_words", "ID choice"), ("intent_cf_both_words", "CF choic
          ("cmi_frac", "I(l;a|v)/log n")]
 
 
+CMI_FLOOR = -0.1  # I(l; a | v) / log n lies in [0, 1]; below this it is negative beyond the estimator's error
+FM_GROWTH = 2.0   # a final FM loss above this multiple of its first logged value: training went the wrong way
+
+
+def divergence(metrics: dict) -> str:
+    """Why a finished run's figures are impossible for a run that trained ('' if they are not)."""
+    why = []
+    if metrics.get("cmi_frac", float("nan")) < CMI_FLOOR:
+        why.append(f"I(l;a|v)/log n = {metrics['cmi_frac']:.4g} < {CMI_FLOOR:g}")
+    first = metrics["log"][0]["fm_post"]
+    if metrics["fm_post_final"] > FM_GROWTH * first:
+        why.append(f"final FM {metrics['fm_post_final']:.4g} > {FM_GROWTH:g} x the first logged {first:.4g}")
+    return "; ".join(why)
+
+
 def summarise(results: list[dict]) -> dict:
-    """{method: {metric: (mean, ci)}} over seeds."""
+    """{method: {metric: (mean, ci)}} over the seeds whose run did not diverge (`divergence`); n_seeds counts
+    those, n_diverged the others."""
     by = {}
     for r in results:
         c = r["config"]
         key = c["mode"] + ("" if (c["lam"], c["beta"], c["n_queries"]) == (0.3, 0.1, 8)
                            else f" (lam {c['lam']}, beta {c['beta']}, K {c['n_queries']})")
         by.setdefault(key, []).append(r)
-    return {k: {m: mean_ci([r.get(m, float("nan")) for r in rs]) for m in rs[0] if m not in ("config", "log")}
-            | {"n_seeds": (len(rs), 0.0)} for k, rs in by.items()}
+    out = {}
+    for k, rs in by.items():
+        ok = [r for r in rs if not divergence(r)]
+        out[k] = {m: mean_ci([r.get(m, float("nan")) for r in ok]) for m in rs[0] if m not in ("config", "log")} \
+            | {"n_seeds": (len(ok), 0.0), "n_diverged": (len(rs) - len(ok), 0.0)}
+    return out
 
 
 def results_table(summary: dict) -> str:
-    fmt = lambda mc: f"{mc[0]:.2f}" + ("" if math.isnan(mc[1]) else f" ± {mc[1]:.2f}")
-    lines = ["| method | seeds | " + " | ".join(n for _, n in TABLE) + " |", "|---" * (len(TABLE) + 2) + "|"]
+    fmt = lambda mc: num(mc[0]) + ("" if math.isnan(mc[1]) else f" ± {num(mc[1])}")
+    names = [n.replace("|", "\\|") for _, n in TABLE]  # a bare | inside a cell would split it in markdown
+    lines = ["| method | seeds | diverged | " + " | ".join(names) + " |", "|---" * (len(TABLE) + 3) + "|"]
     for method, s in summary.items():
-        lines.append(f"| {method} | {s['n_seeds'][0]} | " + " | ".join(fmt(s.get(k, (float('nan'),) * 2))
-                                                                     for k, _ in TABLE) + " |")
+        lines.append(f"| {method} | {s['n_seeds'][0]} | {s['n_diverged'][0]} | "
+                     + " | ".join(fmt(s.get(k, (float('nan'),) * 2)) for k, _ in TABLE) + " |")
     return "\n".join(lines)
 
 
@@ -446,8 +569,10 @@ def report(results: list[dict], out_dir: str, cfg: RunConfig, title: str, wall: 
     plots = plot_results(results, out_dir)
     table = results_table(summary)
     text = (f"# {title}\n\nRegime {cfg.regime} (rho {cfg.rho}), exact H(l|v) = "
-            f"{results[0]['H_l_given_v']:.3f} nats; {cfg.steps} steps, {cfg.eval_episodes} episodes per split; "
-            f"wall time {wall:.0f} s.\n\n{table}\n\nMean ± 95% interval over seeds. 'choice' columns: open-loop "
+            f"{num(results[0]['H_l_given_v'], 3)} nats; {cfg.steps} steps, {cfg.eval_episodes} episodes per split; "
+            f"wall time {wall:.0f} s.\n\n{table}\n\nMean ± 95% interval over the seeds that did not diverge ('diverged': runs "
+            f"whose I(l;a|v)/log n fell below {CMI_FLOOR:g} or whose final FM loss exceeds {FM_GROWTH:g}x its first "
+            f"logged value, left out). 'choice' columns: open-loop "
             f"task choice of the first chunk (evaluate.intent), pairwise, chance 0.5: ID = instructed task in "
             f"distribution; CF = counterfactual scenes whose cue contradicts both block and goal of the words "
             f"(words: the instructed task chosen; scene: the cue's task chosen); no-cue / novel-cue = out of "
@@ -460,8 +585,22 @@ def report(results: list[dict], out_dir: str, cfg: RunConfig, title: str, wall: 
 # -----------------------------------------------------------------------------
 # command line
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+# What --quick sets, where a flag does not say otherwise; QUICK_SECONDS: its wall time, measured with
+# `time python train.py --quick --out /tmp/x --workers 1` on the busy 2-core machine (warm data cache).
+QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce")
+QUICK_SECONDS = "46 s"
+
+
+def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
+    """A usage error unless 1 <= workers <= the machine's cores (one-thread processes: one per core)."""
+    cores = os.cpu_count() or 1
+    if not 1 <= workers <= cores:
+        parser.error(f"--workers must be between 1 and {cores} (the cores of this machine), got {workers}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     d = RunConfig()
     p.add_argument("--ambiguous", action="store_true", help="train on ambiguous data (H(l|v) = log #tasks)")
     p.add_argument("--rho", type=float, default=None, help="graded regime with this ambiguous fraction (0..1)")
@@ -485,30 +624,19 @@ def parse_args(argv=None):
     p.add_argument("--model-id", default=d.model_id, help="Hugging Face id or directory for --backbone qwen3vl")
     p.add_argument("--resize-to", type=int, default=d.resize_to, help="--backbone qwen3vl: image side fed to the model")
     p.add_argument("--device", default=d.device, help="torch device, e.g. cuda for a real Qwen3-VL")
-    p.add_argument("--workers", type=int, default=2, help="parallel one-thread processes")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="parallel one-thread processes, at most the machine's cores")
     p.add_argument("--out", default=None, help="output directory (default runs/<name>)")
     p.add_argument("--resume", action="store_true", help="continue interrupted runs from their checkpoints")
-    p.add_argument("--quick", action="store_true", help="tiny budgets: the same path in under a minute (CI)")
-    args = p.parse_args(argv)
-    if args.rho is not None and not 0.0 <= args.rho <= 1.0:
-        p.error(f"--rho must lie in [0, 1], got {args.rho}")
-    if args.ambiguous and args.rho is not None:
-        p.error("--ambiguous and --rho are exclusive")
-    if args.workers < 1 or args.workers > 2:
-        p.error(f"--workers must be 1 or 2 on this 2-core machine, got {args.workers}")
-    for m in args.methods.split(","):
-        if m not in MODES:
-            p.error(f"unknown method {m!r} in --methods; choose from {', '.join(MODES)}")
-    try:
-        args.seed_list = [int(s) for s in args.seeds.split(",")]
-    except ValueError:
-        p.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
-    return args
+    quick = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items())
+    p.add_argument("--quick", action="store_true",
+                   help=f"a smoke test of the whole path (CI): sets {quick}, except the flags given explicitly; "
+                        f"takes {QUICK_SECONDS} with --workers 1 on a busy 2-core machine")
+    return p
 
 
-def main(argv=None):
-    args = parse_args(argv)
-    torch.set_num_threads(1)
+def run_configs(args) -> tuple[RunConfig, list[RunConfig]]:
+    """The base config of the command line and one config per (method, seed); RunConfig validates each."""
     regime, rho = ("ambiguous", 0.0) if args.ambiguous else ("graded", args.rho) if args.rho is not None \
         else ("deterministic", 0.0)
     base = RunConfig(regime=regime, rho=rho, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
@@ -516,19 +644,68 @@ def main(argv=None):
                      lam=args.lam, beta=args.beta, cue_strength=args.cue_strength, pretrain=args.pretrain,
                      backbone=args.backbone, model_id=args.model_id, resize_to=args.resize_to, device=args.device,
                      obs=args.obs, eval_every=args.eval_every)
-    if args.quick:
-        base = dataclasses.replace(base, steps=60, n_demos=40, eval_episodes=8)
-    methods, seeds = args.methods.split(","), args.seed_list
-    if args.quick:
-        methods, seeds = [m for m in methods if m in ("baseline", "langforce")] or methods[:1], seeds[:1]
-    name = regime if regime != "graded" else f"rho{rho:g}"
-    out = args.out or os.path.join("runs", name + ("_quick" if args.quick else ""))
+    return base, [dataclasses.replace(base, mode=m, seed=s) for m in args.methods.split(",") for s in args.seed_list]
+
+
+def parse_args(argv=None):
+    """The command line, checked before anything starts: --quick's budgets where no flag was given for them,
+    every run's config built, the output folder writable and, under --resume, the stored runs made with the
+    same settings. A bad value is a usage error (one line naming it, exit status 2)."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    if args.quick:  # a second parse that fills in no default tells the flags that were given
+        bare = build_parser()
+        for action in bare._actions:
+            action.default = argparse.SUPPRESS
+        given = vars(bare.parse_args(argv))
+        for k, v in QUICK.items():
+            if k not in given:
+                setattr(args, k, v)
+    if args.rho is not None and not 0.0 <= args.rho <= 1.0:
+        p.error(f"--rho must lie in [0, 1], got {args.rho}")
+    if args.ambiguous and args.rho is not None:
+        p.error("--ambiguous and --rho are exclusive")
+    check_workers(p, args.workers)
+    methods = args.methods.split(",")
+    for m in methods:
+        if m not in MODES:
+            p.error(f"unknown method {m!r} in --methods; choose from {', '.join(MODES)}")
+    try:
+        args.seed_list = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        p.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    for flag, items in (("--methods", methods), ("--seeds", args.seed_list)):
+        repeated = sorted({str(x) for x in items if items.count(x) > 1})
+        if repeated:  # a repeated run is not another sample, and two processes would write one folder
+            p.error(f"{flag} {getattr(args, flag[2:])} repeats {', '.join(repeated)}")
+    try:
+        args.base, args.cfgs = run_configs(args)
+    except ValueError as e:
+        p.error(str(e))
+    args.name = args.base.regime if args.base.regime != "graded" else f"rho{args.base.rho:g}"
+    args.out = args.out or os.path.join("runs", args.name + ("_quick" if args.quick else ""))
+    try:
+        check_writable(args.out)
+    except OSError as e:
+        p.error(f"--out {args.out} cannot hold the results: {e}")
+    if args.resume:
+        try:
+            for c in args.cfgs:
+                check_resumable(c, run_folder(c, args.out))
+        except ValueError as e:
+            p.error(str(e))
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    base, methods, seeds, name, out = args.base, args.methods.split(","), args.seed_list, args.name, args.out
+    regime = base.regime
     t0 = time.time()
-    cfgs = [dataclasses.replace(base, mode=m, seed=s) for m in methods for s in seeds]
-    results = run_many(cfgs, out, args.resume, workers=args.workers)
+    results = run_many(args.cfgs, out, args.resume, workers=args.workers)
     table = report(results, out, base, f"LangForce on the toy world: {name} data", time.time() - t0)
-    run_dir = lambda m: os.path.join(out, ("pre_" if base.pretrain else "") + f"{regime}_rho{rho:g}",
-                                     dataclasses.replace(base, mode=m, seed=seeds[0]).name)
+    run_dir = lambda m: run_folder(dataclasses.replace(base, mode=m, seed=seeds[0]), out)
     # the collapse on ambiguous scenes (the words are all there is), the shortcut on counterfactual ones
     pair, split = (("baseline", "vision_only"), "train") if regime == "ambiguous" else \
         (("baseline", "langforce"), "cf_both")

@@ -1,15 +1,19 @@
 """claims.py: its entry point parses and names a bad flag; the rules give the verdicts they state."""
 import math
+import os
 
 import pytest
 
 import claims
 
 
-def test_bad_flag_names_the_bad_value(capsys):
-    with pytest.raises(SystemExit):
+def test_workers_are_capped_at_the_machines_cores(capsys, monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 3)
+    with pytest.raises(SystemExit) as e:
         claims.main(["--workers", "4"])
-    assert "4" in capsys.readouterr().err
+    assert e.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1] == \
+        "claims.py: error: --workers must be between 1 and 3 (the cores of this machine), got 4"
 
 
 def test_rules_on_paired_differences():

@@ -51,8 +51,7 @@ def test_mean_ci_is_the_t_interval():
 
 
 @pytest.mark.parametrize("argv,needle", [(["--rho", "1.5"], "1.5"), (["--methods", "baseline,magic"], "magic"),
-                                         (["--workers", "4"], "4"), (["--seeds", "a,b"], "a,b"),
-                                         (["--ambiguous", "--rho", "0.1"], "exclusive")])
+                                         (["--seeds", "a,b"], "a,b"), (["--ambiguous", "--rho", "0.1"], "exclusive")])
 def test_bad_flags_name_the_bad_value(argv, needle, capsys):
     with pytest.raises(SystemExit):
         train.parse_args(argv)

@@ -1,0 +1,190 @@
+"""The command line of train.py: bad input refused before anything starts, as a one-line usage
+error naming it (exit status 2); --resume only with the same settings; --quick's budgets yield to explicit
+flags; a diverged run stopped, or left out of the means; tables without "-0.00"."""
+import dataclasses
+import math
+import os
+import re
+
+import numpy as np
+import pytest
+
+import train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# the smallest budget that runs the whole path; lr and cue strength given, as the resume test changes them
+TINY = ["--steps", "2", "--n-demos", "2", "--eval-episodes", "2", "--methods", "baseline", "--seeds", "0",
+        "--workers", "1", "--lr", "0.001", "--cue-strength", "1.0"]
+
+
+@pytest.fixture(autouse=True)
+def in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # data/ and runs/ stay inside the test's folder
+
+
+def usage_error(argv, capsys, parse=train.parse_args) -> str:
+    """The one line of a refused command line (after argparse's usage), checking that it exits with 2."""
+    with pytest.raises(SystemExit) as e:
+        parse(argv)
+    assert e.value.code == 2
+    return capsys.readouterr().err.strip().splitlines()[-1]
+
+
+# -----------------------------------------------------------------------------
+# bad values: usage errors before anything starts
+
+@pytest.mark.parametrize("argv, message", [
+    (["--steps", "0"], "steps must be >= 1, got 0"),
+    (["--batch-size", "0"], "batch_size must be >= 1, got 0"),
+    (["--n-demos", "0"], "n_demos must be >= 1, got 0"),
+    (["--eval-episodes", "0"], "eval_episodes must be >= 1, got 0"),
+    (["--n-queries", "0"], "n_queries (K) must be an integer >= 1, got 0"),
+    (["--cue-strength", "-1"], "cue_strength=-1.0 must be in [0, 1]"),
+    (["--lam", "2"], "lam (lambda) must lie in [0, 1], got 2.0"),
+    (["--beta", "nan"], "beta must be finite and >= 0, got nan"),
+    (["--backbone", "foo"], "backbone must be 'tiny', 'qwen3vl-tiny' or 'qwen3vl', got 'foo'"),
+    (["--seeds", "-1"], "seed must be in [0, 999), got -1"),
+    (["--lr", "0"], "lr must be finite and > 0, got 0.0"),
+    (["--eval-every", "-1"], "eval_every must be >= 0 (0: off), got -1"),
+    (["--seeds", "0,0"], "--seeds 0,0 repeats 0"),
+    (["--seeds", "1,2,1,2,3"], "--seeds 1,2,1,2,3 repeats 1, 2"),
+    (["--methods", "baseline,baseline"], "--methods baseline,baseline repeats baseline"),
+    (["--backbone", "qwen3vl", "--obs", "pixels", "--model-id", "/nonexistent"],
+     "model_id '/nonexistent' names no folder: expected a folder written by save_pretrained (a hub id reads 'org/name')"),
+    (["--backbone", "qwen3vl", "--obs", "pixels", "--model-id", "./weights"],
+     "model_id './weights' names no folder: expected a folder written by save_pretrained (a hub id reads 'org/name')"),
+    (["--backbone", "qwen3vl", "--obs", "pixels", "--model-id", "Qwen/Qwen3-VL-4B-Instruct", "--resize-to", "-3"],
+     "resize_to must be a positive multiple of 32 (Qwen3-VL's patch 16 x merge 2), or 0 to keep the images' side, "
+     "got -3"),
+    (["--backbone", "qwen3vl", "--obs", "pixels", "--model-id", "Qwen/Qwen3-VL-4B-Instruct", "--resize-to", "48"],
+     "resize_to must be a positive multiple of 32 (Qwen3-VL's patch 16 x merge 2), or 0 to keep the images' side, "
+     "got 48"),
+    (["--resize-to", "-3"], "resize_to applies to backbone 'qwen3vl' only, got -3 with backbone 'tiny'"),
+])
+def test_a_bad_value_is_a_usage_error_before_anything_starts(argv, message, capsys):
+    assert usage_error(argv, capsys) == f"train.py: error: {message}"
+    assert os.listdir(".") == []  # no data, no run folder: nothing started
+
+
+def test_model_id_reads_a_path_as_a_folder_and_org_name_as_a_hub_id(capsys):
+    open("weights.bin", "w").close()
+    assert usage_error(["--backbone", "qwen3vl", "--obs", "pixels", "--model-id", "weights.bin"], capsys) == \
+        ("train.py: error: model_id 'weights.bin' is a file, not a folder written by save_pretrained "
+         "(a hub id reads 'org/name')")
+    os.mkdir("saved")
+    for model_id in ("saved", "Qwen/Qwen3-VL-4B-Instruct"):  # accepted; nothing is loaded while parsing
+        args = train.parse_args(["--backbone", "qwen3vl", "--obs", "pixels", "--model-id", model_id, "--resize-to", "64"])
+        assert args.base.model_id == model_id and args.base.resize_to == 64
+
+
+def test_an_unwritable_out_is_refused_before_anything_starts(capsys):
+    open("file", "w").close()
+    assert usage_error(["--out", "file/out"], capsys) == \
+        "train.py: error: --out file/out cannot hold the results: [Errno 20] Not a directory: 'file/out'"
+    assert os.listdir(".") == ["file"]
+
+
+def test_workers_are_capped_at_the_machines_cores(monkeypatch, capsys):
+    monkeypatch.setattr(os, "cpu_count", lambda: 3)
+    assert train.parse_args(["--workers", "3"]).workers == 3
+    assert usage_error(["--workers", "4"], capsys) == \
+        "train.py: error: --workers must be between 1 and 3 (the cores of this machine), got 4"
+    assert usage_error(["--workers", "0"], capsys) == \
+        "train.py: error: --workers must be between 1 and 3 (the cores of this machine), got 0"
+
+
+# -----------------------------------------------------------------------------
+# --quick
+
+def test_quick_sets_its_budgets_only_where_no_flag_was_given():
+    runs = lambda args: [(c.mode, c.seed) for c in args.cfgs]
+    q = train.parse_args(["--quick"])
+    assert (q.base.steps, q.base.n_demos, q.base.eval_episodes) == (60, 40, 8)
+    assert runs(q) == [("baseline", 0), ("langforce", 0)]
+    q = train.parse_args(["--quick", "--steps", "5", "--seeds", "3,4", "--eval-episodes", "3"])
+    assert (q.base.steps, q.base.n_demos, q.base.eval_episodes) == (5, 40, 3)
+    assert runs(q) == [("baseline", 3), ("baseline", 4), ("langforce", 3), ("langforce", 4)]
+    q = train.parse_args(["--quick", "--methods", "vision_only", "--n-demos", "7"])
+    assert (q.base.steps, q.base.n_demos) == (60, 7) and runs(q) == [("vision_only", 0)]
+
+
+def test_help_states_what_quick_sets_and_how_long_it_takes(capsys):
+    with pytest.raises(SystemExit) as e:
+        train.parse_args(["--help"])
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps the lines
+    assert ("sets --steps 60, --n-demos 40, --eval-episodes 8, --seeds 0, --methods baseline,langforce, except "
+            "the flags given explicitly; takes") in text
+    assert f"takes {train.QUICK_SECONDS} with --workers 1 on a busy 2-core machine" in text
+
+
+# -----------------------------------------------------------------------------
+# --resume, end to end on the smallest run
+
+def test_resume_refuses_stored_runs_made_with_other_settings(capsys):
+    train.main(TINY + ["--out", "x"])
+    first = capsys.readouterr().out
+    assert "exact H(l|v) = 0.000 nats" in open("x/results.md").read()  # deterministic: no "-0.000"
+    train.main(TINY + ["--out", "x", "--resume"])  # the same settings: the stored results
+    table = lambda out: [line for line in out.splitlines() if line.startswith("|")]
+    assert table(capsys.readouterr().out) == table(first)
+
+    run = "x/deterministic_rho0/baseline_s0"
+    assert usage_error(TINY + ["--out", "x", "--resume", "--lr", "0.5", "--cue-strength", "0.5"], capsys) == (
+        f"train.py: error: --resume: {run}/metrics.json was made with other settings: cue_strength 1.0 there, "
+        "0.5 now; lr 0.001 there, 0.5 now. Give another --out, or run without --resume to redo it")
+    os.remove(f"{run}/metrics.json")  # as if interrupted: only the checkpoint is left
+    assert usage_error(TINY + ["--out", "x", "--resume", "--eval-every", "1"], capsys) == (
+        f"train.py: error: --resume: {run}/checkpoint.pt was made with other settings: eval_every 0 there, "
+        "1 now. Give another --out, or run without --resume to redo it")
+
+    data = open(f"{run}/checkpoint.pt", "rb").read()
+    open(f"{run}/checkpoint.pt", "wb").write(data[:len(data) // 2])
+    line = usage_error(TINY + ["--out", "x", "--resume"], capsys)
+    assert line.startswith(f"train.py: error: {run}/checkpoint.pt cannot be read (RuntimeError: ")
+    assert line.endswith("it is truncated or corrupt: delete it to redo that run, or run without --resume")
+
+
+# -----------------------------------------------------------------------------
+# divergence
+
+def test_a_diverging_run_stops_with_train_py_naming_the_step_and_every_term():
+    # lr 1e6: the loss at step 1 is still finite, its gradient is not; unchecked, the NaN weights of that
+    # step ended the run in the head's "cond contains NaN or inf"
+    with pytest.raises(FloatingPointError, match=r"^baseline_s0: gradient norm is inf at step 1: total=[-0-9.e+]+, "
+                                                 r"fm_post=[-0-9.e+]+, fm_prior=nan, llr=nan, nll_post="):
+        train.main(TINY + ["--lr", "1e6", "--steps", "3"])
+
+
+def fake_run(seed, cmi_frac=0.1, fm_final=0.5, fm_first=1.0, **metrics):
+    return dict(config=dataclasses.asdict(train.RunConfig(mode="baseline", seed=seed)), log=[dict(fm_post=fm_first)],
+                fm_post_final=fm_final, cmi_frac=cmi_frac, **metrics)
+
+
+def test_impossible_figures_mark_a_run_diverged_and_out_of_the_means():
+    assert train.divergence(fake_run(0)) == ""
+    assert train.divergence(fake_run(0, cmi_frac=-0.09)) == ""  # within the estimator's error
+    assert train.divergence(fake_run(0, cmi_frac=float("nan"))) == ""  # not measured
+    assert train.divergence(fake_run(0, cmi_frac=-22783.0, fm_final=1.7e11)) == \
+        "I(l;a|v)/log n = -2.278e+04 < -0.1; final FM 1.7e+11 > 2 x the first logged 1"
+    runs = [fake_run(0, id_success=0.2), fake_run(1, id_success=0.4), fake_run(2, cmi_frac=-0.5, id_success=0.9),
+            fake_run(3, fm_final=2.5, id_success=0.9)]
+    s = train.summarise(runs)["baseline"]
+    assert s["n_seeds"][0] == 2 and s["n_diverged"][0] == 2
+    assert s["id_success"][0] == pytest.approx(0.3)
+    assert s["id_success"][1] == pytest.approx(12.706 * np.std([0.2, 0.4], ddof=1) / math.sqrt(2))
+    header, rule, row = train.results_table(train.summarise(runs)).splitlines()
+    assert header.startswith("| method | seeds | diverged | ID choice |") and row.startswith("| baseline | 2 | 2 | ")
+    cells = lambda line: re.split(r"(?<!\\)\|", line)[1:-1]  # markdown: an escaped \| stays inside its cell
+    assert len(cells(header)) == len(cells(rule)) == len(cells(row)) == 3 + len(train.TABLE)
+    assert cells(header)[-2:] == [" NLL l\\|v ", " I(l;a\\|v)/log n "]
+
+
+def test_tables_print_zero_without_a_sign():
+    assert [train.num(x) for x in (-0.0, -0.004, 0.004, -0.006, 1.5)] == ["0.00", "0.00", "0.00", "-0.01", "1.50"]
+    assert train.num(-0.0004, 3) == "0.000"
+    s = train.summarise([fake_run(0, id_success=-0.003), fake_run(1, id_success=0.001)])  # mean -0.001
+    row = train.results_table(s).splitlines()[-1]
+    cells = [c.strip() for c in row.strip("|").split("|")]  # (the values hold no |)
+    assert cells[3 + [k for k, _ in train.TABLE].index("id_success")] == "0.00 ± 0.03"
+    assert "-0.00" not in row
