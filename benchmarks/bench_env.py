@@ -35,6 +35,8 @@ def rate(fn, n, repeats=3):
 
 
 def main():
+    sys.stdout.reconfigure(line_buffering=True)  # each line as it is measured, through a pipe (| tee) too
+    print("bench_env: one thread; each figure is the best of 3 timed runs, printed as it is measured")
     cfg = toy_env.EnvConfig(terminate_on_any=False, max_steps=10**9)
     env = toy_env.PushEnv(cfg)
     env.reset(seed=0)
@@ -54,7 +56,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         data = toy_env.generate_dataset(toy_env.EnvConfig(), n_demos, horizon=8, seed=0, cache_dir=tmp,
-                                        progress=False)
+                                        progress=True)  # a bar on stderr while the demos are generated
         dt = time.perf_counter() - t
     print(f"expert demos/s (generate_dataset, {n_demos} demos, {len(data['task'])} samples):    "
           f"{n_demos / dt:10.0f}   ({dt:.1f} s in all, {len(data['task']) / n_demos:.1f} steps/demo)")

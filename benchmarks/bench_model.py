@@ -15,12 +15,15 @@ from langforce import MODES, LangForceConfig  # noqa: E402
 from tiny_vlm import VLMConfig, build_policy  # noqa: E402
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="bench_model.py", description=__doc__.split("\n")[0])
     p.add_argument("--threads", type=int, default=1, help="torch threads (processes x threads <= cores)")
     p.add_argument("--batch", type=int, default=64, help="batch size B")
     p.add_argument("--steps", type=int, default=20, help="timed steps after 3 warm-up steps")
-    args = p.parse_args()
+    args = p.parse_args(argv)
+    for flag in ("threads", "batch", "steps"):  # an empty budget times nothing (and has no median)
+        if getattr(args, flag) < 1:
+            p.error(f"--{flag} must be >= 1, got {getattr(args, flag)}")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     vlm, head = VLMConfig(vocab_size=20, max_instr_len=12), DiTConfig(state_dim=2, depth=2)

@@ -1,10 +1,14 @@
-"""The command line of train.py: bad input refused before anything starts, as a one-line usage
+"""The command lines (train.py, benchmarks/): bad input refused before anything starts, as a one-line usage
 error naming it (exit status 2); --resume only with the same settings; --quick's budgets yield to explicit
 flags; a diverged run stopped, or left out of the means; tables without "-0.00"."""
 import dataclasses
 import math
 import os
 import re
+import selectors
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -188,3 +192,36 @@ def test_tables_print_zero_without_a_sign():
     cells = [c.strip() for c in row.strip("|").split("|")]  # (the values hold no |)
     assert cells[3 + [k for k, _ in train.TABLE].index("id_success")] == "0.00 ± 0.03"
     assert "-0.00" not in row
+
+
+# -----------------------------------------------------------------------------
+# benchmarks
+
+def load_bench(name):
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, "benchmarks", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("argv, message", [(["--steps", "0"], "--steps must be >= 1, got 0"),
+                                           (["--batch", "0"], "--batch must be >= 1, got 0"),
+                                           (["--threads", "0"], "--threads must be >= 1, got 0")])
+def test_bench_model_refuses_empty_budgets(argv, message, capsys):
+    assert usage_error(argv, capsys, parse=load_bench("bench_model").main) == f"bench_model.py: error: {message}"
+
+
+def test_bench_env_shows_progress_at_once_even_through_a_pipe():
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "benchmarks", "bench_env.py")],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        sel = selectors.DefaultSelector()
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        t0 = time.time()
+        assert sel.select(timeout=20), "bench_env.py printed nothing in 20 s"
+        first = proc.stdout.readline()
+        assert first.startswith("bench_env:") and time.time() - t0 < 20
+    finally:
+        proc.kill()
+        proc.wait()
