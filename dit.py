@@ -38,6 +38,9 @@ import torch.nn.functional as F
 
 @dataclass
 class DiTConfig:
+    """Size of the flow-matching action head (FlowMatchingHead): the action chunk (T x A), the width of the
+    condition tokens (cond_dim = the backbone's d_model), the optional state token and the DiT itself.
+    Validated on construction."""
     action_dim: int = 2        # A, size of one action
     horizon: int = 8           # T, action chunk length
     cond_dim: int = 64         # D_c, width of the condition tokens C (the VLM's hidden size)

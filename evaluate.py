@@ -63,6 +63,9 @@ from tiny_vlm import TinyVLM
 
 @dataclass
 class EvalConfig:
+    """What the measures need: the world (regime, rho, cue, what the policy sees, action semantics), the chunk
+    length T and how many of its actions run in closed loop, and the evaluation budget. train.RunConfig
+    extends it with the model and the training budget. Validated on construction."""
     regime: str = "deterministic"  # toy_env regime of the training data
     rho: float = 0.0            # ambiguous fraction for regime 'graded'
     cue_strength: float = 1.0   # how visible the scene's task cue is (toy_env; set by claims.py --calibrate)

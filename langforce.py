@@ -49,6 +49,8 @@ MODES = ("baseline", "queries", "vision_only", "langforce")
 
 @dataclass
 class LangForceConfig:
+    """The method's settings: the mode, K and the weights lambda, beta of Eq. 9, and the public code's
+    optional LLR extras (off by default). Validated on construction."""
     mode: str = "langforce"   # one of MODES
     n_queries: int = 8        # K, the number of Latent Action Queries (paper: 64)
     lam: float = 0.3          # lambda, weight of the prior-branch FM loss (Eq. 9)
@@ -138,6 +140,15 @@ class Backbone(nn.Module):
 # the method
 
 class LangForcePolicy(nn.Module):
+    """A VLA policy pi(a | v, l): a VLM backbone (any `Backbone`), the Latent Action Queries (modes 'queries'
+    and 'langforce') and the flow-matching action head, in one of MODES.
+
+    `loss` gives every term of Eq. 9 for a batch of demonstrations; `act` samples action chunks from the
+    acting branch (one backbone pass); `condition` is the head's condition C, `branch` one pass of a branch.
+
+        policy = LangForcePolicy(backbone, LangForceConfig(mode="langforce"), DiTConfig(cond_dim=backbone.d_model))
+    """
+
     def __init__(self, backbone: Backbone, cfg: LangForceConfig, head_cfg: DiTConfig):
         super().__init__()
         if head_cfg.cond_dim != backbone.d_model:
@@ -220,6 +231,9 @@ class LangForcePolicy(nn.Module):
     def act(self, images, instr_ids, instr_mask, state=None, steps: int = 4, generator=None,
             guidance: float | None = None) -> torch.Tensor:
         """Sample an action chunk (B, T, A) from the acting branch (one backbone pass).
+
+        The actions come unclipped, as the head's ODE leaves them; toy_env.PushEnv clips each to [-1, 1]
+        when it executes it (a real robot needs its own limits).
 
         guidance=w (langforce only) also runs the prior branch and samples with
         v = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)); w = 1 is plain posterior sampling.

@@ -59,6 +59,8 @@ TINY_WORD_OFFSET = 8
 
 @dataclass
 class AdapterConfig:
+    """How the project's words map to the backbone's tokens (saved beside the model by save_pretrained),
+    and the adapter's runtime options (not saved)."""
     words: list[str]       # the project's vocabulary; words[0] is its pad
     token_ids: list[int]   # backbone token id of each project id (token_ids[0] = pad_id)
     pad_id: int            # backbone id of the left pads and of the query placeholders (never attended / replaced)
@@ -127,6 +129,10 @@ def token_ids_from_tokenizer(tokenizer, words: list[str]) -> list[int]:
 # the adapter
 
 class Qwen3VLBackbone(Backbone):
+    """langforce.Backbone on Hugging Face's Qwen3VLForConditionalGeneration (conventions in the module
+    docstring). Build it with `tiny_random` (random weights, no files: tests and CI) or `from_pretrained`
+    (a hub id, or a folder written by `save_pretrained`)."""
+
     def __init__(self, model: Qwen3VLForConditionalGeneration, cfg: AdapterConfig):
         super().__init__()
         self.model, self.cfg = model, cfg

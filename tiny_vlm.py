@@ -50,6 +50,7 @@ from queries import assemble, build_layout, check_instruction, gather_queries, i
 
 @dataclass
 class VLMConfig:
+    """Size and vision tower of the stand-in VLM (TinyVLM). Validated on construction."""
     image_size: int = 32      # H = W of the input image
     patch_size: int = 8       # side of a square patch; N_v = (H / patch)^2 vision tokens
     vision: str = "pixels"    # the vision tower: "pixels" (patches of an image) or "objects" (one token per object)

@@ -47,6 +47,10 @@ T_95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8
 
 @dataclass
 class RunConfig(EvalConfig):
+    """One training run: evaluate.EvalConfig plus the method, the model and the training budget; `name` names
+    its folder. Validated on construction, with every config the run builds (toy_env.EnvConfig,
+    LangForceConfig, DiTConfig and, for backbone 'tiny', VLMConfig), so a bad value is refused before
+    anything starts."""
     mode: str = "langforce"     # one of langforce.MODES
     seed: int = 0               # seeds data order, initialisation, noise; evaluation scenes are fixed separately
     pretrain: bool = False      # start from the captioning-pretrained backbone
