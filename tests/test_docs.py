@@ -1,4 +1,8 @@
-"""What a reader has besides the code: docstrings on the public classes, and the files of docs/."""
+"""What a reader has besides the code: docstrings on the public classes, the snippets of docs/install.md
+(run here), the license and the citation files."""
+import os
+import re
+
 import pytest
 
 import dit
@@ -8,6 +12,8 @@ import queries
 import tiny_vlm
 import train
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PAPER_TITLE = "LangForce: Bayesian Decomposition of Vision Language Action Models via Latent Action Queries"
 PUBLIC = [langforce.LangForcePolicy, langforce.LangForceConfig, langforce.Backbone, langforce.BranchOutput,
           tiny_vlm.TinyVLM, tiny_vlm.VLMConfig, dit.DiTConfig, dit.FlowMatchingHead, evaluate.EvalConfig,
           train.RunConfig, queries.LatentActionQueries]
@@ -30,3 +36,30 @@ def test_the_qwen3vl_classes_have_docstrings_of_their_own():
 def test_act_says_its_actions_are_unclipped():
     doc = " ".join(langforce.LangForcePolicy.act.__doc__.split())
     assert "unclipped" in doc and "clips each to [-1, 1]" in doc
+
+
+def python_blocks(path: str) -> list[str]:
+    return re.findall(r"^```python\n(.*?)^```", open(os.path.join(ROOT, path)).read(), re.S | re.M)
+
+
+@pytest.mark.parametrize("i", range(len(python_blocks("docs/install.md"))))
+def test_the_snippets_of_install_md_run(i, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # the data cache of a snippet stays in the test's folder
+    exec(compile(python_blocks("docs/install.md")[i], f"docs/install.md, python block {i}", "exec"),
+         {"__name__": "__main__"})
+    assert capsys.readouterr().out  # each block shows what it does
+
+
+def test_license_and_citation():
+    assert open(os.path.join(ROOT, "LICENSE")).read().startswith(
+        "MIT License\n\nCopyright (c) 2026 the LangForce reference implementation authors\n")
+    yaml = pytest.importorskip("yaml")
+    cff = yaml.safe_load(open(os.path.join(ROOT, "CITATION.cff")))
+    assert cff["cff-version"] == "1.2.0" and cff["type"] == "software" and cff["license"] == "MIT"
+    (paper,) = cff["references"]
+    assert paper["title"] == PAPER_TITLE and paper["year"] == 2026
+    assert [a["family-names"] for a in paper["authors"][:3]] == ["Lian", "Yu", "Lin"]
+    assert {"type": "other", "value": "arXiv:2601.15197"}.items() <= paper["identifiers"][0].items()
+    bib = " ".join(open(os.path.join(ROOT, "docs", "paper.bib")).read().split())
+    assert "title = {{LangForce}: Bayesian Decomposition" in bib and "eprint = {2601.15197}" in bib
+    assert "author = {Lian, Shijie and Yu, Bin and Lin, Xiaopeng and" in bib and "year = {2026}" in bib
