@@ -225,3 +225,11 @@ def test_bench_env_shows_progress_at_once_even_through_a_pipe():
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_the_command_lines_of_ci_are_valid():
+    lines = [line.split("#")[0].split() for line in open(os.path.join(ROOT, ".ci", "run"))]
+    runs = [words[2:] for words in lines if words[:2] == ["python", "train.py"]]
+    assert len(runs) == 2
+    for argv in runs:
+        train.parse_args(argv)  # exits with a usage error if CI's run would fail at once
