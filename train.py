@@ -631,7 +631,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="parallel one-thread processes, at most the machine's cores")
     p.add_argument("--out", default=None, help="output directory (default runs/<name>)")
-    p.add_argument("--resume", action="store_true", help="continue interrupted runs from their checkpoints")
+    p.add_argument("--resume", action="store_true",
+                   help="continue interrupted runs from their checkpoints, and reuse finished ones; refused if a "
+                        "stored run was made with other settings")
     quick = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items())
     p.add_argument("--quick", action="store_true",
                    help=f"a smoke test of the whole path (CI): sets {quick}, except the flags given explicitly; "
