@@ -590,9 +590,9 @@ def report(results: list[dict], out_dir: str, cfg: RunConfig, title: str, wall: 
 # command line
 
 # What --quick sets, where a flag does not say otherwise; QUICK_SECONDS: its wall time, measured with
-# `time python train.py --quick --out /tmp/x --workers 1` on the busy 2-core machine (warm data cache).
+# `time python train.py --quick --out /tmp/x --workers 1` on the busy 2-core machine (cold or warm data cache).
 QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce")
-QUICK_SECONDS = "46 s"
+QUICK_SECONDS = "38-47 s"  # four runs
 
 
 def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
