@@ -1,7 +1,7 @@
 """claims.py: the claims study, and the calibration of the cue against the words that comes before it.
 
     python claims.py                 every claim of the paper, with a verdict (calibrates first if needed)
-    python claims.py --calibrate     the cue against the words only (NOTES.md section 7)
+    python claims.py --calibrate     the cue against the words only (docs/notes.md section 6)
 
 For every claim of the paper: the toy's number (mean and 95% interval over seeds), the paper's figure, and a
 verdict by a rule that is written here, before any run. The rules compare paired per-seed differences
@@ -37,7 +37,7 @@ import evaluate
 import train
 from train import RunConfig
 
-RHOS = (0.0, 0.1, 0.3)  # NOTE: the issue asks for 0, 0.05, 0.1, 0.2, 0.3; three fit the hour
+RHOS = (0.0, 0.1, 0.3)  # NOTE: docs/notes.md section 6 sweeps 0, 0.05, 0.1, 0.2, 0.3; three fit the hour
 SEEDS = (0, 1, 2)
 ABLATION_CELL = dict(rho=0.1, pretrain=True)
 EQUIV = 0.15            # "about equal" band for success rates
@@ -216,7 +216,7 @@ def judge(results: list[dict]) -> list[dict]:
         mean, lo, hi = paired(*zeros[-2:])
         parts.append(("reproduced" if hi < 0.1 else "not reproduced" if lo > 0 else "inconclusive",
                       f"{'pre' if pretrain else 'scratch'}: diff {mean:+.3f} [{lo:+.3f}, {hi:+.3f}]"))
-    claim("C9", "with rho = 0 there is no headroom: no gain", "(theory, NOTES.md section 4)",
+    claim("C9", "with rho = 0 there is no headroom: no gain", "(theory, docs/notes.md section 4)",
           "; ".join(p[1] for p in parts), both(*parts), "reproduced if the gain's upper bound < 0.1 in both arms",
           needs=zeros)
     return out
