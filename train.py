@@ -19,6 +19,7 @@ the training budget.
 """
 
 import argparse
+import copy
 import dataclasses
 import hashlib
 import json
@@ -63,7 +64,8 @@ class RunConfig(EvalConfig):
     beta: float = 0.1           # beta (Eq. 9)
     d_model: int = 64           # D of the stand-in VLM
     head_depth: int = 2         # DiT blocks (cross- and self-attention alternate)
-    head_repeats: int = 1       # fresh (eps, t) draws per sample in the head's loss (public code: 4)
+    head_repeats: int = 4       # fresh (eps, t) draws per sample in the head's loss (public code: 4)
+    ema: float = 0.0            # largest decay of the weights' EMA that is evaluated (0: none; Diffusion Policy: 0.9999)
     n_layers: int = 2           # layers of the stand-in VLM
     backbone: str = "tiny"      # 'tiny' (tiny_vlm.TinyVLM), 'qwen3vl-tiny' or 'qwen3vl'
     model_id: str = ""          # Hugging Face id or local directory for backbone 'qwen3vl'
@@ -88,6 +90,8 @@ class RunConfig(EvalConfig):
             raise ValueError(f"seed must be in [0, 999), got {self.seed}")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be finite and > 0, got {self.lr}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"ema must lie in [0, 1) (0: no EMA), got {self.ema}")
         if self.eval_every < 0:
             raise ValueError(f"eval_every must be >= 0 (0: off), got {self.eval_every}")
         self._check_model_source()
@@ -294,12 +298,16 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
     if pretrained:
         policy.backbone.load_state_dict(torch.load(pretrained, weights_only=True, map_location=cfg.device))
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=0.01)
+    # the evaluated weights: an EMA (Diffusion Policy's schedule, decay 1 - (1 + step)^-0.75 up to cfg.ema)
+    ema = copy.deepcopy(policy).requires_grad_(False) if cfg.ema else None
     gen = torch.Generator().manual_seed(cfg.seed)
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     step, log, acc = 0, [], {}
     if resume and os.path.exists(ckpt_path):
         ck = load_stored(ckpt_path, cfg)
         policy.load_state_dict(ck["model"])
+        if ema is not None:
+            ema.load_state_dict(ck["ema"])
         opt.load_state_dict(ck["opt"])
         step, log, acc = ck["step"], ck["log"], ck["acc"]
         torch.set_rng_state(ck["rng"].cpu())
@@ -308,6 +316,8 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
     def checkpoint():
         ck = dict(model=policy.state_dict(), opt=opt.state_dict(), step=step, log=log, acc=acc,
                   rng=torch.get_rng_state(), gen=gen.get_state(), config=dataclasses.asdict(cfg))
+        if ema is not None:
+            ck["ema"] = ema.state_dict()
         atomic_write(ckpt_path, lambda p: torch.save(ck, p))
 
     def diverged(what: str, value: torch.Tensor):
@@ -334,6 +344,11 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
             diverged("gradient norm", grad_norm)
         opt.step()
         step += 1
+        if ema is not None:
+            decay = min(cfg.ema, 1.0 - (1.0 + step) ** -0.75)
+            with torch.no_grad():
+                for e, p in zip(ema.parameters(), policy.parameters()):
+                    e.lerp_(p, 1.0 - decay)
         for k, v in terms.items():
             acc[k] = acc.get(k, 0.0) + v.item()
         if step % log_every == 0 or step == cfg.steps:
@@ -342,7 +357,7 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
             acc = {}
             if cfg.eval_every and step % cfg.eval_every == 0:
                 policy.eval()  # the learning curve: closed-loop success on the fixed ID scenes
-                log[-1]["id_success"] = rate(closed_loop(policy, cfg, "train"), lambda e: e["success"])
+                log[-1]["id_success"] = rate(closed_loop(ema or policy, cfg, "train"), lambda e: e["success"])
                 policy.train()
             if step % (log_every * 20) == 0:
                 print(f"  {cfg.name} step {step}/{cfg.steps} " + " ".join(
@@ -351,7 +366,7 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
         if step % ckpt_every == 0 or step == cfg.steps or step == stop_after:
             checkpoint()
     policy.eval()
-    return policy
+    return policy if ema is None else ema.eval()
 
 
 # -----------------------------------------------------------------------------
@@ -370,11 +385,17 @@ def run_one(args: tuple) -> dict:
     if resume and os.path.exists(metrics_path):
         return load_stored(metrics_path, cfg)
     t0 = time.time()
+    load_data(cfg, cfg.n_demos, seed=cfg.seed)  # generated (or read from the cache) here, to time it apart
+    t_data = time.time()
     policy = train(cfg, out_dir, resume=resume, pretrained=pretrained if cfg.pretrain else None)
+    t_train = time.time()
     log = torch.load(os.path.join(out_dir, "checkpoint.pt"), weights_only=True)["log"]
     metrics = dict(config=dataclasses.asdict(cfg), log=log, **evaluate(policy, cfg),
                    fm_post_final=float(np.mean([e["fm_post"] for e in log[-4:]])))
     save_json(metrics, metrics_path)
+    # wall times apart from the metrics, which stay bit-identical for the same seed
+    save_json(dict(data=t_data - t0, train=t_train - t_data, evaluate=time.time() - t_train),
+              os.path.join(out_dir, "seconds.json"))
     why = divergence(metrics)
     print(f"  done {cfg.name} ({cfg.regime}, rho {cfg.rho:g}{', pretrained' if cfg.pretrain else ''}) in "
           f"{time.time() - t0:.0f}s: ID choice {metrics['intent_train_words']:.2f}, words score "
@@ -532,7 +553,8 @@ def filmstrip(out_dir: str, run_dirs: dict, cfg: RunConfig, split: str, n_frames
     rows = []
     for mode, d in run_dirs.items():
         policy = make_policy(dataclasses.replace(cfg, mode=mode))
-        policy.load_state_dict(torch.load(os.path.join(d, "checkpoint.pt"), weights_only=True)["model"])
+        ck = torch.load(os.path.join(d, "checkpoint.pt"), weights_only=True)
+        policy.load_state_dict(ck.get("ema", ck["model"]))
         policy.eval()
         act = policy_fn(policy, seed=1)
         env = toy_env.PushEnv(cfg.env_config(split), render_mode="rgb_array")
@@ -566,6 +588,24 @@ def filmstrip(out_dir: str, run_dirs: dict, cfg: RunConfig, split: str, n_frames
     return path
 
 
+def time_breakdown(results: list[dict], out_dir: str) -> str:
+    """Seconds per stage summed over the runs this invocation timed (seconds.json of each run folder), and
+    per run on average by method: where the wall time went."""
+    per = {}
+    for r in results:
+        path = os.path.join(run_folder(RunConfig(**r["config"]), out_dir), "seconds.json")
+        if os.path.exists(path):
+            per.setdefault(r["config"]["mode"], []).append(json.load(open(path)))
+    if not per:
+        return "no run was timed (all resumed from earlier results)"
+    total = {k: sum(t[k] for ts in per.values() for t in ts) for k in ("data", "train", "evaluate")}
+    lines = [f"summed over the runs (process-seconds): data {total['data']:.0f} s, training {total['train']:.0f} s, "
+             f"evaluation {total['evaluate']:.0f} s"]
+    lines += [f"{m}: per run {np.mean([t['train'] for t in ts]):.0f} s training, "
+              f"{np.mean([t['evaluate'] for t in ts]):.0f} s evaluation ({len(ts)} runs)" for m, ts in per.items()]
+    return "; ".join(lines)
+
+
 def report(results: list[dict], out_dir: str, cfg: RunConfig, title: str, wall: float) -> str:
     summary = summarise(results)
     save_json(dict(summary=summary, runs=[{k: v for k, v in r.items() if k != "log"} for r in results]),
@@ -574,7 +614,7 @@ def report(results: list[dict], out_dir: str, cfg: RunConfig, title: str, wall: 
     table = results_table(summary)
     text = (f"# {title}\n\nRegime {cfg.regime} (rho {cfg.rho}), exact H(l|v) = "
             f"{num(results[0]['H_l_given_v'], 3)} nats; {cfg.steps} steps, {cfg.eval_episodes} episodes per split; "
-            f"wall time {wall:.0f} s.\n\n{table}\n\nMean ± 95% interval over the seeds that did not diverge ('diverged': runs "
+            f"wall time {wall:.0f} s ({time_breakdown(results, out_dir)}).\n\n{table}\n\nMean ± 95% interval over the seeds that did not diverge ('diverged': runs "
             f"whose I(l;a|v)/log n fell below {CMI_FLOOR:g} or whose final FM loss exceeds {FM_GROWTH:g}x its first "
             f"logged value, left out). 'choice' columns: open-loop "
             f"task choice of the first chunk (evaluate.intent), pairwise, chance 0.5: ID = instructed task in "
