@@ -10,8 +10,17 @@ verdict by a rule that is written here, before any run. The rules compare paired
     "A > B"   reproduced if lo > 0; not reproduced if the mean difference is <= 0; else inconclusive.
     "A ~ B"   reproduced if [lo, hi] lies inside +-EQUIV; not reproduced if it lies outside; else inconclusive.
 
-Measures. Closed-loop success on this toy stays near the floor at a CPU budget (measured: 5-15% after
-1500 steps, for every method), so the verdicts use the open-loop task choice of evaluate.intent: which task's
+The competence gate, applied before any rule: a comparison between policies that cannot do the task says
+nothing about which signal they act on. So a claim is decided only where every arm it compares reaches a
+mean closed-loop in-distribution success of at least COMPETENCE on the data it was trained on (C2's
+vision-only arm is the exception the claim is about: it is gated on goal-driven data, where the scene
+tells it the task); elsewhere the verdict is "not decidable: below competence", naming the arms and their
+success. C4's cells are gated one by one.
+
+Measures. On 32 x 32 pixels, closed-loop success stayed near the floor at a CPU budget (5-15% after 1500
+steps, for every method); on object tokens (the default observation) the baseline needs about 3000-4000
+steps to reach 0.7-0.85 (README), more than GRID_BUDGET gives a run, so the competence gate below is what
+decides whether a verdict is drawn. The verdicts use the open-loop task choice of evaluate.intent: which task's
 expert chunk the policy's first sampled chunk is nearer to, pairwise (chance 1/2). The closed-loop numbers are
 reported beside them. The "words score" is the mean of the task-choice accuracy with no cue (ood_nocue)
 and the rate of choosing the instructed task when block and goal both contradict the cue (cf_both).
@@ -41,6 +50,7 @@ RHOS = (0.0, 0.1, 0.3)  # NOTE: docs/notes.md section 6 sweeps 0, 0.05, 0.1, 0.2
 SEEDS = (0, 1, 2)
 ABLATION_CELL = dict(rho=0.1, pretrain=True)
 EQUIV = 0.15            # "about equal" band for success rates
+COMPETENCE = 0.8        # the gate: mean closed-loop ID success every compared arm must reach
 GRID_BUDGET = dict(steps=1000, n_demos=1000, eval_episodes=40, cmi_states=0, guidance=False)
 STUDY_MINUTES = 45      # no run is waited for past this; claims without their runs are reported "not run"
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
@@ -124,13 +134,23 @@ def judge(results: list[dict]) -> list[dict]:
     fmt = lambda xs: " ± ".join(map(train.num, train.mean_ci(xs)))
     out = []
 
-    def claim(cid, text, paper, toy, verdict, detail, needs=()):
-        if any(len(x) == 0 for x in needs):
-            verdict, toy = "not run", "the study's deadline came before its runs"
-        out.append(dict(id=cid, claim=text, paper=paper, toy=toy, verdict=verdict, rule=detail))
-
     def get(metric, mode, **want):
         return values(results, metric, mode=mode, **want)
+
+    def claim(cid, text, paper, toy, verdict, detail, needs=(), arms=()):
+        """arms: (label, mode, selector) of every policy the claim compares, for the competence gate."""
+        if any(len(x) == 0 for x in needs):
+            verdict, toy = "not run", "the study's deadline came before its runs"
+        elif (low := below_competence(arms)):
+            verdict = f"not decidable: below competence ({low})"
+        out.append(dict(id=cid, claim=text, paper=paper, toy=toy, verdict=verdict, rule=detail))
+
+    def below_competence(arms) -> str:
+        """'' if every arm's mean ID success reaches COMPETENCE, else the arms that do not, with theirs."""
+        low = [(label, np.mean(s)) for label, mode, want in arms
+               if (s := [r["id_success"] for r in select(results, mode=mode, **want)])
+               and np.mean(s) < COMPETENCE]
+        return ", ".join(f"{label} {m:.2f} < {COMPETENCE}" for label, m in low)
 
     v, b = get("intent_train_words", "vision_only", **det), get("intent_train_words", "baseline", **det)
     fv, fb = get("fm_post_final", "vision_only", **det), get("fm_post_final", "baseline", **det)
@@ -138,7 +158,8 @@ def judge(results: list[dict]) -> list[dict]:
     verdict, detail = about_equal(v, b)
     claim("C1", "vision-only ~ baseline on goal-driven data", "RoboCasa 44.6 vs 47.8; action loss 0.13 vs 0.08",
           f"task choice {fmt(v)} vs {fmt(b)}; final FM loss {fmt(fv)} vs {fmt(fb)}; success {fmt(sv)} vs {fmt(sb)}",
-          verdict, "task choice: " + detail, needs=(v, b))
+          verdict, "task choice: " + detail, needs=(v, b),
+          arms=(("vision-only", "vision_only", det), ("baseline", "baseline", det)))
 
     v, b = get("intent_train_words", "vision_only", **amb), get("intent_train_words", "baseline", **amb)
     sv, sb = get("id_success", "vision_only", **amb), get("id_success", "baseline", **amb)
@@ -146,7 +167,8 @@ def judge(results: list[dict]) -> list[dict]:
     at_chance = ("reproduced" if v and train.mean_ci(v)[0] <= 0.5 + 0.1 else "not reproduced", "")
     claim("C2", "vision-only falls to chance on ambiguous data, the baseline succeeds", "LIBERO-Goal 9.8 vs 97.4",
           f"task choice {fmt(v)} vs {fmt(b)} (chance 0.5); success {fmt(sv)} vs {fmt(sb)}", both(g, at_chance),
-          "baseline > vision-only: " + g[1] + "; vision-only <= chance + 0.1", needs=(v, b))
+          "baseline > vision-only: " + g[1] + "; vision-only <= chance + 0.1", needs=(v, b),
+          arms=(("baseline (ambiguous)", "baseline", amb), ("vision-only (goal-driven)", "vision_only", det)))
 
     scene, words = get("intent_cf_both_scene", "baseline", **det), get("intent_cf_both_words", "baseline", **det)
     ood, idd = get("intent_ood_nocue_words", "baseline", **det), get("intent_train_words", "baseline", **det)
@@ -154,7 +176,8 @@ def judge(results: list[dict]) -> list[dict]:
     claim("C3", "goal-driven baseline follows the scene on counterfactuals and fails without the cue", "Sec. 2, Exp. 1-3",
           f"CF: scene {fmt(scene)} vs words {fmt(words)}; task choice ID {fmt(idd)} vs no cue {fmt(ood)}; success "
           f"ID {fmt(get('id_success', 'baseline', **det))} vs no cue {fmt(get('ood_nocue_success', 'baseline', **det))}",
-          both(g1, g2), f"scene > words: {g1[1]}; ID > no cue: {g2[1]}", needs=(scene, words))
+          both(g1, g2), f"scene > words: {g1[1]}; ID > no cue: {g2[1]}", needs=(scene, words),
+          arms=(("baseline", "baseline", det),))
 
     cells, band = [], []
     for pretrain in (False, True):
@@ -168,6 +191,8 @@ def judge(results: list[dict]) -> list[dict]:
             kept = paired(li, bi)[1] >= -0.1  # in-distribution task choice kept: lo(langforce - baseline) >= -0.1
             in_band = 0.6 < np.mean(bw) < 0.9
             verdict = g[0] if kept or g[0] != "reproduced" else "not reproduced"
+            if (low := below_competence((("langforce", "langforce", want), ("baseline", "baseline", want)))):
+                verdict, in_band = f"not decidable: below competence ({low})", False
             cells.append(dict(pretrain=pretrain, rho=rho, langforce=fmt(lw), baseline=fmt(bw), verdict=verdict,
                               in_band=bool(in_band), kept=bool(kept), rule=g[1]))
             if in_band:
@@ -185,7 +210,7 @@ def judge(results: list[dict]) -> list[dict]:
     verdict, detail = greater(ln, bn)
     claim("C5", "LangForce keeps the instruction less predictable from vision", "NLL 9.47 vs 8.51 nats/token",
           f"NLL(l|v) {fmt(ln)} vs {fmt(bn)} nats/token (pretrained, rho {ABLATION_CELL['rho']})", verdict, detail,
-          needs=(ln, bn))
+          needs=(ln, bn), arms=(("langforce", "langforce", pre), ("baseline", "baseline", pre)))
 
     bw = get("words_score", "baseline", **pre)
     b0 = [r["words_score"] for r in select(results, mode="langforce", beta=0.0, **pre)]
@@ -193,7 +218,9 @@ def judge(results: list[dict]) -> list[dict]:
     g1, g2 = greater(b0, bw), greater(l0, bw)
     claim("C6", "the dual branch alone (beta = 0) and the LLR alone (lambda = 0) each help", "61.3 and 63.3 vs 55.2",
           f"words score: beta=0 {fmt(b0)}, lambda=0 {fmt(l0)} vs baseline {fmt(bw)}", both(g1, g2),
-          f"beta=0: {g1[1]}; lambda=0: {g2[1]}", needs=(b0, l0, bw))
+          f"beta=0: {g1[1]}; lambda=0: {g2[1]}", needs=(b0, l0, bw),
+          arms=(("beta=0", "langforce", dict(pre, beta=0.0)), ("lambda=0", "langforce", dict(pre, lam=0.0)),
+                ("baseline", "baseline", pre)))
 
     ks = {k: [r["words_score"] for r in select(results, mode="langforce", n_queries=k, **pre)] for k in (2, 8, 32)}
     g = greater(ks[8], ks[2])
@@ -201,13 +228,13 @@ def judge(results: list[dict]) -> list[dict]:
     claim("C7", "more queries help up to a point", "K 16: 49.7 ... 64: 57.5, 128: 57.5",
           "words score " + ", ".join(f"K={k} {fmt(v)}" for k, v in ks.items()),
           both(g, ("reproduced" if flat else "not reproduced", "")), g[1] + f" (K=8 > K=2); K=32 - K=8 <= 0.05: {flat}",
-          needs=tuple(ks.values()))
+          needs=tuple(ks.values()), arms=tuple((f"K={k}", "langforce", dict(pre, n_queries=k)) for k in ks))
 
     lc, bc = get("caption_nll", "langforce", **pre), get("caption_nll", "baseline", **pre)
     verdict, detail = greater(bc, lc)
     claim("C8", "with pretraining, LangForce keeps the captioning ability better", "text ability preserved",
           f"held-out caption NLL {fmt(lc)} vs baseline {fmt(bc)} nats/token", verdict, detail + " (baseline - langforce)",
-          needs=(lc, bc))
+          needs=(lc, bc), arms=(("langforce", "langforce", pre), ("baseline", "baseline", pre)))
 
     parts, zeros = [], []
     for pretrain in (False, True):
@@ -218,7 +245,8 @@ def judge(results: list[dict]) -> list[dict]:
                       f"{'pre' if pretrain else 'scratch'}: diff {mean:+.3f} [{lo:+.3f}, {hi:+.3f}]"))
     claim("C9", "with rho = 0 there is no headroom: no gain", "(theory, docs/notes.md section 4)",
           "; ".join(p[1] for p in parts), both(*parts), "reproduced if the gain's upper bound < 0.1 in both arms",
-          needs=zeros)
+          needs=zeros, arms=tuple((f"{m} {'pre' if p else 'scratch'}", m, dict(regime="deterministic", rho=0.0, pretrain=p))
+                                  for p in (False, True) for m in ("langforce", "baseline")))
     return out
 
 

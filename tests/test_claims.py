@@ -27,3 +27,23 @@ def test_rules_on_paired_differences():
     assert claims.about_equal(a, b, band=0.1)[0] == "not reproduced"
     assert claims.about_equal(a, a)[0] == "reproduced"
     assert claims.both(("reproduced", ""), ("inconclusive", "")) == "inconclusive"
+
+
+def fake_run(mode, seed, success, regime="deterministic", **metrics):
+    """A result as run_one returns it, with every measure judge() reads set to 0.6 unless given."""
+    names = ("intent_train_words", "fm_post_final", "intent_cf_both_scene", "intent_cf_both_words",
+             "intent_ood_nocue_words", "ood_nocue_success", "words_score", "nll_post_token", "caption_nll")
+    config = dict(mode=mode, seed=seed, regime=regime, rho=0.0, pretrain=False, lam=0.3, beta=0.1, n_queries=8)
+    return dict(config=config, id_success=success, **{n: 0.6 for n in names}, **metrics)
+
+
+def test_competence_gate_decides_only_between_competent_arms():
+    """C1 compares vision-only with the baseline on goal-driven data: with identical task choices it is
+    'reproduced' (the difference lies in the band) when both arms succeed >= 0.8, and not decidable,
+    naming the arm and its success, when one does not."""
+    competent = [fake_run(m, s, 0.9) for m in ("baseline", "vision_only") for s in (0, 1, 2)]
+    c1 = next(c for c in claims.judge(competent) if c["id"] == "C1")
+    assert c1["verdict"] == "reproduced"
+    weak = [fake_run("baseline", s, 0.9) for s in (0, 1, 2)] + [fake_run("vision_only", s, 0.5) for s in (0, 1, 2)]
+    c1 = next(c for c in claims.judge(weak) if c["id"] == "C1")
+    assert c1["verdict"] == f"not decidable: below competence (vision-only 0.50 < {claims.COMPETENCE})"
