@@ -43,7 +43,7 @@ same in every regime. Splits: train; cf_block / cf_goal / cf_both (the instructi
 c in the block only / the goal only / both); ood_nocue (no mark) and ood_novel (a grey mark, a colour
 no training scene has), where the task is uniform and the image does not depend on it.
 
-How the cue was chosen (NOTES section 7: learnable, and about as easy as the words). The words name the
+How the cue was chosen (docs/notes.md section 6: learnable, and about as easy as the words). The words name the
 task by two tokens (a colour and a place word, at positions that depend on the paraphrase), a lookup a
 small encoder learns fast. A mark's colour is its visual analogue: a few pixels whose RGB value indexes
 the task, read by one conv layer and pooling. It lies at a random place (a fixed pixel would be easier
@@ -52,9 +52,9 @@ floor (1 = full contrast; it scales the signal's gradient, hence how fast it is 
 first frames of deterministic scenes (Adam 1e-3, batch 64, steps to 95% held-out task accuracy): a
 2-conv CNN reads the cue in 150 steps at strength 1, 325 at 0.6, 675 at 0.45, 1150 at 0.3; an
 embedding bag reads the task from the words in 450. So the default cue is easier than the words and
-parity lies near 0.5 for these probes; the training issue calibrates it on its own models.
+parity lies near 0.5 for these probes; `python claims.py --calibrate` calibrates it on the policies' own models.
 
-NOTE: the issue ends episodes on success; by default (terminate_on_any) an episode ends when ANY task is
+NOTE: episodes end on success; by default (terminate_on_any) an episode ends when ANY task is
 satisfied, so the first task done is the outcome: "followed the words" (satisfied == task) vs
 "followed the scene" (satisfied == cue_task) is unambiguous.
 """
@@ -147,6 +147,8 @@ def parse_instruction(ids, cfg):
 
 @dataclass(frozen=True)
 class EnvConfig:
+    """Everything that defines the world: the tasks and the knob H(l|v), the cue, the observation and the
+    episode, the geometry and the physics. Validated on construction (a bad value raises naming it)."""
     # tasks and the knob H(l|v)
     n_blocks: int = 2               # blocks, BLOCK_NAMES[:n_blocks]; 3 need arena=320, 4 do not fit
     n_goals: int = 2                # goal zones, GOAL_NAMES[:n_goals]; 3 need arena=320, 4 do not fit
