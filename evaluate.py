@@ -73,7 +73,7 @@ class EvalConfig:
     action: str = "target"      # toy_env action semantics of the chunks: "target" positions or "delta" steps
     horizon: int = 8            # T, action chunk length
     n_action_steps: int = 4     # actions executed per chunk in closed loop
-    eval_episodes: int = 40     # episodes (scenes) per evaluation split
+    eval_episodes: int = 100    # episodes (scenes) per evaluation split
     guidance: bool = True       # langforce: also evaluate guided sampling, w in {0, 1, 2, 3}
     cmi_states: int = 8         # ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)
     device: str = "cpu"         # torch device ('cuda' for a real Qwen3-VL)

@@ -55,7 +55,7 @@ class RunConfig(EvalConfig):
     mode: str = "langforce"     # one of langforce.MODES
     seed: int = 0               # seeds data order, initialisation, noise; evaluation scenes are fixed separately
     pretrain: bool = False      # start from the captioning-pretrained backbone
-    steps: int = 1000           # optimizer steps of post-training
+    steps: int = 4000           # optimizer steps of post-training (closed-loop learning curves: README)
     batch_size: int = 64        # B
     lr: float = 1e-3            # peak AdamW learning rate (linear warm-up, cosine decay to 10%)
     n_demos: int = 1000         # expert demonstrations in the training set
@@ -70,7 +70,7 @@ class RunConfig(EvalConfig):
     backbone: str = "tiny"      # 'tiny' (tiny_vlm.TinyVLM), 'qwen3vl-tiny' or 'qwen3vl'
     model_id: str = ""          # Hugging Face id or local directory for backbone 'qwen3vl'
     resize_to: int = 0          # backbone 'qwen3vl': resize images to this side first (0: keep 32; 4B needs 32k)
-    eval_every: int = 0         # closed-loop ID success every this many steps, into the log (0: only at the end)
+    eval_every: int = 1000      # closed-loop ID success every this many steps, into the log (0: only at the end)
 
     def __post_init__(self):
         if self.mode not in MODES:

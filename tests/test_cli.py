@@ -139,7 +139,7 @@ def test_resume_refuses_stored_runs_made_with_other_settings(capsys):
         "0.5 now; lr 0.001 there, 0.5 now. Give another --out, or run without --resume to redo it")
     os.remove(f"{run}/metrics.json")  # as if interrupted: only the checkpoint is left
     assert usage_error(TINY + ["--out", "x", "--resume", "--eval-every", "1"], capsys) == (
-        f"train.py: error: --resume: {run}/checkpoint.pt was made with other settings: eval_every 0 there, "
+        f"train.py: error: --resume: {run}/checkpoint.pt was made with other settings: eval_every 1000 there, "
         "1 now. Give another --out, or run without --resume to redo it")
 
     data = open(f"{run}/checkpoint.pt", "rb").read()
