@@ -78,3 +78,21 @@ def test_a_nan_loss_stops_training_with_the_terms_named(monkeypatch):
     monkeypatch.setattr(LangForcePolicy, "loss", poisoned)
     with pytest.raises(FloatingPointError, match=r"loss is nan at step 0: .*fm_post="):
         train.train(TINY, "runs/nan")
+
+
+def test_ema_follows_its_schedule_and_resumes_exactly():
+    """The evaluated weights are e_t = d_t e_(t-1) + (1 - d_t) w_t with d_t = min(ema, 1 - (1 + t)^-0.75),
+    e_0 the initial weights: recomputed here from the raw weights of each step's checkpoint. An EMA run
+    resumed after step 2 ends with the EMA of an uninterrupted one, to the bit."""
+    cfg = dataclasses.replace(TINY, steps=3, ema=0.5)
+    ema = {k: v.clone() for k, v in train.make_policy(cfg).state_dict().items()}
+    for t in (1, 2, 3):
+        train.train(cfg, "runs/steps", resume=t > 1, stop_after=t, log_every=1, ckpt_every=100)
+        ck = torch.load("runs/steps/checkpoint.pt", weights_only=True)
+        d = min(0.5, 1.0 - (1.0 + t) ** -0.75)
+        for name, p in dict(train.make_policy(cfg).named_parameters()).items():
+            ema[name] = d * ema[name] + (1 - d) * ck["model"][name]
+            torch.testing.assert_close(ck["ema"][name], ema[name], rtol=1e-6, atol=1e-7, msg=f"step {t} {name}")
+    whole = train.train(cfg, "runs/whole", log_every=1, ckpt_every=100)
+    for (k, p), q in zip(whole.state_dict().items(), ck["ema"].values()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0, equal_nan=True, msg=k)
