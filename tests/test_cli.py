@@ -2,13 +2,11 @@
 error naming it (exit status 2); --resume only with the same settings; --quick's budgets yield to explicit
 flags; a diverged run stopped, or left out of the means; tables without "-0.00"."""
 import dataclasses
+import io
 import math
 import os
 import re
-import selectors
-import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -212,19 +210,22 @@ def test_bench_model_refuses_empty_budgets(argv, message, capsys):
     assert usage_error(argv, capsys, parse=load_bench("bench_model").main) == f"bench_model.py: error: {message}"
 
 
-def test_bench_env_shows_progress_at_once_even_through_a_pipe():
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "benchmarks", "bench_env.py")],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    try:
-        sel = selectors.DefaultSelector()
-        sel.register(proc.stdout, selectors.EVENT_READ)
-        t0 = time.time()
-        assert sel.select(timeout=20), "bench_env.py printed nothing in 20 s"
-        first = proc.stdout.readline()
-        assert first.startswith("bench_env:") and time.time() - t0 < 20
-    finally:
-        proc.kill()
-        proc.wait()
+def test_bench_env_shows_progress_at_once_even_through_a_pipe(monkeypatch):
+    """Through a pipe, stdout is block-buffered: unless the script asks for line buffering, its header
+    would reach the reader only at exit, minutes later. Here stdout is such a buffered stream, and the
+    first measurement checks what has reached the bytes underneath (no clock: the order decides)."""
+    bench, raw = load_bench("bench_env"), io.BytesIO()
+    monkeypatch.setattr(sys, "stdout", io.TextIOWrapper(raw, encoding="utf-8"))
+    seen = []
+
+    def first_measurement(fn, n, repeats=3):
+        seen.append(raw.getvalue().decode())
+        raise KeyboardInterrupt  # stop before any real work
+
+    monkeypatch.setattr(bench, "rate", first_measurement)
+    with pytest.raises(KeyboardInterrupt):
+        bench.main()
+    assert seen and seen[0].startswith("bench_env:"), "the header was still in the buffer"
 
 
 def test_the_command_lines_of_ci_are_valid():
