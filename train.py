@@ -351,11 +351,12 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
                     e.lerp_(p, 1.0 - decay)
         for k, v in terms.items():
             acc[k] = acc.get(k, 0.0) + v.item()
-        if step % log_every == 0 or step == cfg.steps:
+        curve_point = cfg.eval_every and step % cfg.eval_every == 0
+        if step % log_every == 0 or step == cfg.steps or curve_point:
             n = step - (log[-1]["step"] if log else 0)
             log.append(dict(step=step, **{k: v / n for k, v in acc.items()}))
             acc = {}
-            if cfg.eval_every and step % cfg.eval_every == 0:
+            if curve_point:
                 policy.eval()  # the learning curve: closed-loop success on the fixed ID scenes
                 log[-1]["id_success"] = rate(closed_loop(ema or policy, cfg, "train"), lambda e: e["success"])
                 policy.train()

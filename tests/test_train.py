@@ -96,3 +96,18 @@ def test_ema_follows_its_schedule_and_resumes_exactly():
     whole = train.train(cfg, "runs/whole", log_every=1, ckpt_every=100)
     for (k, p), q in zip(whole.state_dict().items(), ck["ema"].values()):
         torch.testing.assert_close(p, q, rtol=0, atol=0, equal_nan=True, msg=k)
+
+
+def test_eval_every_gives_a_curve_point_at_each_multiple_whatever_log_every():
+    """A learning-curve point at every multiple of eval_every, also where it is not a logging step; the
+    logged means still cover every step once (the sums of the per-step terms are the same)."""
+    cfg = dataclasses.replace(TINY, steps=6, eval_every=3)
+    train.train(cfg, "runs/curve", log_every=2, ckpt_every=100)
+    log = torch.load("runs/curve/checkpoint.pt", weights_only=True)["log"]
+    assert [e["step"] for e in log if "id_success" in e] == [3, 6]
+    assert [e["step"] for e in log] == [2, 3, 4, 6]
+    flat = train.train(dataclasses.replace(cfg, eval_every=0), "runs/flat", log_every=1, ckpt_every=100)
+    per_step = [e["fm_post"] for e in torch.load("runs/flat/checkpoint.pt", weights_only=True)["log"]]
+    spans = [(0, 2), (2, 3), (3, 4), (4, 6)]
+    for e, (a, b) in zip(log, spans):
+        assert e["fm_post"] == pytest.approx(np.mean(per_step[a:b]), rel=1e-6)
