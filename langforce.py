@@ -23,7 +23,7 @@ NOTE (deviations, all deliberate):
   the states of [v] alone, and the same pass yields the instruction NLL given v for the collapse meter.
 - The paper extends the VLM vocabulary with K tokens; here Q is a separate parameter (queries.py) written
   into the input embeddings, which is equivalent and leaves the vocabulary alone.
-- NOTE: an instruction without a real token (all pads, L = 0) raises in `loss` and `llr` (check_scored)
+- An instruction without a real token (all pads, L = 0) raises in `loss` and `llr` (check_scored)
   instead of scoring 0; `act` takes it (a blank instruction is an evaluation input).
 - The public code's extras are options, off by default: hard-token LLR (mean over the k instruction tokens
   with the highest posterior NLL) and the shortcut gate LLR_b * sigmoid((tau - NLL_post_b) / temp) with
@@ -130,7 +130,8 @@ class Backbone(nn.Module):
 
     def forward_branch(self, images: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
                        queries: torch.Tensor | None, order: str) -> BranchOutput:
-        """images (B, 3, H, W) floats in [0, 1] (refused with check_images if not finite); instr_ids,
+        """images: v as the backbone takes it, (B, 3, H, W) floats in [0, 1] or, for the stand-in's object
+        tower, object rows (B, N_v, F) (refused with check_images if not finite); instr_ids,
         instr_mask (B, L) right-padded, the ids in pad slots ignored; queries (K, D) or None; order 'prior'
         [v, Q, l], 'posterior' [v, l, Q] or 'plain' [v, l]."""
         raise NotImplementedError
