@@ -60,6 +60,7 @@ class LangForceConfig:
     gate_ratio: float = 0.7   # tau = gate_ratio * EMA(mean posterior NLL)
     gate_momentum: float = 0.99  # EMA momentum of that mean
     gate_temp: float = 0.5    # temperature of the gate's sigmoid
+    shared_prefix: bool = True  # both branches through one pass over v (Backbone.forward_branches); False: two full passes
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -125,7 +126,8 @@ class BranchOutput:
 
 
 class Backbone(nn.Module):
-    """The operations LangForce needs from a VLM. Subclasses set `d_model` and implement forward_branch."""
+    """The operations LangForce needs from a VLM. Subclasses set `d_model` and implement forward_branch;
+    they may override forward_branches to share the vision prefix between branches."""
     d_model: int
 
     def forward_branch(self, images: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
@@ -135,6 +137,18 @@ class Backbone(nn.Module):
         instr_mask (B, L) right-padded, the ids in pad slots ignored; queries (K, D) or None; order 'prior'
         [v, Q, l], 'posterior' [v, l, Q] or 'plain' [v, l]."""
         raise NotImplementedError
+
+    def forward_branches(self, images: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
+                         queries: torch.Tensor, orders: tuple[str, ...]) -> tuple[BranchOutput, ...]:
+        """One BranchOutput per order, for the same batch and queries ('plain' gets none).
+
+        Every order starts with v, and under the causal mask v attends only to v, so the vision prefix's
+        hidden states (and every layer's keys and values over it) are the same in each branch: a backbone
+        may compute them once. This default runs each branch in full: the reference that a shared path
+        must equal (tests/test_shared_prefix.py).
+        """
+        return tuple(self.forward_branch(images, instr_ids, instr_mask, None if o == "plain" else queries, o)
+                     for o in orders)
 
 
 # -----------------------------------------------------------------------------
@@ -164,6 +178,15 @@ class LangForcePolicy(nn.Module):
         """One pass of the backbone over the sequence of `order`, with this policy's queries."""
         q = self.queries() if order != "plain" else None
         return self.backbone.forward_branch(images, instr_ids, instr_mask, q, order)
+
+    def branches(self, images, instr_ids, instr_mask, orders) -> tuple[BranchOutput, ...]:
+        """The branches of `orders` on one batch: over the backbone's shared vision prefix, or with
+        cfg.shared_prefix False each in full (Backbone's reference path, whatever the backbone)."""
+        if len(orders) == 1:
+            return (self.branch(images, instr_ids, instr_mask, orders[0]),)
+        run = self.backbone.forward_branches if self.cfg.shared_prefix else \
+            lambda *a: Backbone.forward_branches(self.backbone, *a)
+        return run(images, instr_ids, instr_mask, self.queries(), tuple(orders))
 
     def _condition(self, out: BranchOutput) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The head's condition C and its mask, read from the acting branch of this mode."""
@@ -213,13 +236,15 @@ class LangForcePolicy(nn.Module):
         check_scored(instr_mask)
         B, T, A = actions.shape
         nan = torch.tensor(float("nan"))
-        post = self.branch(images, instr_ids, instr_mask, self.acting_order)
+        langforce = self.cfg.mode == "langforce"
+        post, *prior = self.branches(images, instr_ids, instr_mask,
+                                     (self.acting_order, "prior") if langforce else (self.acting_order,))
         cond, cond_mask = self._condition(post)
         fm_post = self.head.loss(actions, cond, cond_mask=cond_mask, state=state)
         nll_post = -mean_token(post.instr_logp, instr_mask).mean().detach()
-        if self.cfg.mode != "langforce":
+        if not langforce:
             return dict(total=fm_post, fm_post=fm_post.detach(), fm_prior=nan, llr=nan, nll_post=nll_post, nll_prior=nan)
-        prior = self.branch(images, instr_ids, instr_mask, "prior")
+        prior, = prior
         fm_prior = self.head.loss(actions, prior.h_q.detach(), state=state)   # sg(H_Q^prior): head only
         llr = self.llr(prior, post).mean()
         lam, beta = self.cfg.lam, self.cfg.beta
@@ -239,11 +264,11 @@ class LangForcePolicy(nn.Module):
         guidance=w (langforce only) also runs the prior branch and samples with
         v = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)); w = 1 is plain posterior sampling.
         """
-        cond, cond_mask = self.condition(images, instr_ids, instr_mask)
         if guidance is None:
+            cond, cond_mask = self.condition(images, instr_ids, instr_mask)
             return self.head.sample(cond, cond_mask=cond_mask, state=state, steps=steps, generator=generator)
         if self.cfg.mode != "langforce":
             raise ValueError(f"guidance needs the prior branch of mode 'langforce', not mode {self.cfg.mode!r}")
-        prior = self.branch(images, instr_ids, instr_mask, "prior")
-        return self.head.sample(cond, state=state, steps=steps, generator=generator, cond_neg=prior.h_q, w=guidance)
+        post, prior = self.branches(images, instr_ids, instr_mask, ("posterior", "prior"))
+        return self.head.sample(post.h_q, state=state, steps=steps, generator=generator, cond_neg=prior.h_q, w=guidance)
 

@@ -3,11 +3,13 @@
 `Qwen3VLBackbone` implements langforce.Backbone on `transformers.Qwen3VLForConditionalGeneration`, so the
 same LangForcePolicy trains on a real VLM. One branch is one pass of the model over
 
-    prior      [pad.., vb, Q, l]   (Eq. 5)    vb = <vision_start> <image_pad> x N_v <vision_end>
-    posterior  [pad.., vb, l, Q]   (Eq. 6)
-    plain      [pad.., vb, l]                 (the QwenGR00T baseline)
+    prior      [vb, Q, l, pad..]   (Eq. 5)    vb = <vision_start> <image_pad> x N_v <vision_end>
+    posterior  [vb, l, pad.., Q]   (Eq. 6)
+    plain      [vb, l, pad..]                 (the QwenGR00T baseline)
 
 and returns H_Q from the last layer and log p(l_j | what precedes l_j) under the full LM softmax (Eq. 7).
+`forward_branches` runs the vision tower and the decoder over vb once for both branches (transformers'
+key-value cache) and the two suffixes [Q, l] and [l, Q] side by side against it.
 
 Conventions
 - Images (B, 3, H, W) in [0, 1] (optionally resized first, `AdapterConfig.resize_to`, bicubic as Qwen's
@@ -17,15 +19,17 @@ Conventions
   rows, windows row-major), each row in (channel, time, y, x) order. H and W must be multiples of
   patch x merge (Qwen3-VL-4B: 16 x 2 = 32); there are N_v = (H / patch)(W / patch) / merge^2 vision tokens.
 - Instructions arrive right-padded in the project's small vocabulary. `AdapterConfig.token_ids` maps each
-  project id to one backbone token id (id 0, the project's pad, to the backbone's pad). Inside, each row is
-  re-laid out with LEFT padding, pads masked out by `attention_mask`; instr_logp comes back in the caller's
-  right-padded slot order, 0 on pads.
+  project id to one backbone token id (id 0, the project's pad, to the backbone's pad). The pads stay inside
+  the instruction slot, masked out by `attention_mask` (get_rope_index skips them too, so every real token
+  gets the positions and the hidden state that Hugging Face's left-padded layout gives it; tested).
+  NOTE: not left padding, because then vb would start at a different slot in each row, and the rows would
+  share no prefix that one cache could hold. instr_logp is 0 on pads.
 - The queries Q are owned by the policy and written into `inputs_embeds` (their input ids are placeholder
   pads); the M-RoPE position ids come from the model's own `get_rope_index` and are passed explicitly,
   because with `inputs_embeds` alone the model silently falls back to 1-D positions (no 2-D image grid).
 - Images holding NaN or inf raise naming the samples (langforce.check_images), before the vision tower.
-- The LM head runs only at the positions that predict a real instruction token; the log-softmax is in float32
-  (the logits' matmul runs in the model's dtype, bf16 on a GPU). Outputs are returned in float32.
+- The LM head runs only at the positions that predict a real instruction token, in float32 (weights and
+  logits, also when the model runs in bf16 on a GPU). Outputs are returned in float32.
 - `tiny_random` builds a ~0.19M-parameter Qwen3-VL from a config (no network, no files) for tests and CI;
   `from_pretrained` loads a hub id (e.g. "Qwen/Qwen3-VL-4B-Instruct", needs internet once) or a directory
   written by `save_pretrained` (the HF model, the adapter config and, optionally, the policy's queries).
@@ -59,13 +63,13 @@ TINY_WORD_OFFSET = 8
 
 @dataclass
 class AdapterConfig:
-    """How the project's words map to the backbone's tokens (saved beside the model by save_pretrained),
-    and the adapter's runtime options (not saved)."""
+    """How the project's words map to the backbone's tokens and what size the images are resized to (both
+    saved beside the model by save_pretrained, so a reloaded backbone sees the same tokens and the same N_v),
+    and the adapter's runtime option (not saved)."""
     words: list[str]       # the project's vocabulary; words[0] is its pad
     token_ids: list[int]   # backbone token id of each project id (token_ids[0] = pad_id)
-    pad_id: int            # backbone id of the left pads and of the query placeholders (never attended / replaced)
-    # runtime options, not saved:
-    max_instr_len: int = 32  # L, the longest instruction accepted
+    pad_id: int            # backbone id of the pads and of the query placeholders (never attended / replaced)
+    max_instr_len: int = 32  # L, the longest instruction accepted (runtime option, not saved)
     resize_to: int | None = None  # resize images to resize_to x resize_to (bicubic) first; None: as given
 
     def __post_init__(self):
@@ -77,7 +81,23 @@ class AdapterConfig:
             raise ValueError(f"resize_to must be None or >= 1, got {self.resize_to}")
 
     def saved(self) -> dict:
-        return dict(words=self.words, token_ids=self.token_ids, pad_id=self.pad_id)
+        return dict(words=self.words, token_ids=self.token_ids, pad_id=self.pad_id, resize_to=self.resize_to)
+
+
+@dataclass
+class Sequence:
+    """One branch's inputs to the decoder and where its tokens sit (Qwen3VLBackbone.sequence)."""
+    embeds: torch.Tensor       # (B, S, D) input embeddings, Q written in, the image placeholders not yet encoded
+    valid: torch.Tensor        # (B, S) bool, False on pads
+    positions: torch.Tensor    # (3, B, S) M-RoPE position ids (temporal, height, width)
+    pixels: torch.Tensor       # pixel_values for the vision tower
+    grid: torch.Tensor         # (B, 3) image_grid_thw
+    prefix: int                # P = N_v + 2, the length of the vision block that opens every row
+    vision_pos: torch.Tensor   # (N_v,) slots of the image tokens
+    query_pos: torch.Tensor    # (K,) slots of Q
+    real: tuple                # (b, j) of every real instruction token
+    instr_pos: torch.Tensor    # (N_real,) its slot in the sequence
+    targets: torch.Tensor      # (N_real,) its backbone token id
 
 
 # -----------------------------------------------------------------------------
@@ -167,14 +187,20 @@ class Qwen3VLBackbone(Backbone):
     @classmethod
     def from_pretrained(cls, model_id_or_dir: str, words: list[str], max_instr_len: int = 32,
                         resize_to: int | None = None, **hf_kwargs):
-        """A hub id (the map built from its tokenizer) or a save_pretrained directory (the saved map).
+        """A hub id (the map built from its tokenizer) or a save_pretrained directory (the saved map and
+        resize_to; a resize_to given here must equal the saved one, None takes it).
 
         hf_kwargs go to Qwen3VLForConditionalGeneration.from_pretrained (e.g. dtype=torch.bfloat16)."""
         model = Qwen3VLForConditionalGeneration.from_pretrained(model_id_or_dir, **hf_kwargs)
         saved = os.path.join(str(model_id_or_dir), ADAPTER_FILE)
         if os.path.isfile(saved):
             with open(saved) as f:
-                cfg = AdapterConfig(**json.load(f), max_instr_len=max_instr_len, resize_to=resize_to)
+                stored = json.load(f)
+            stored.setdefault("resize_to", None)  # folders saved before resize_to was
+            if resize_to is not None and resize_to != stored["resize_to"]:
+                raise ValueError(f"{model_id_or_dir} was saved with resize_to {stored['resize_to']}, not {resize_to}: "
+                                 f"its policy was trained on that many vision tokens (pass None to take it)")
+            cfg = AdapterConfig(**stored, max_instr_len=max_instr_len)
             if cfg.words != list(words):
                 raise ValueError(f"{model_id_or_dir} was saved with the words {cfg.words}, not {list(words)}")
             return cls(model, cfg)
@@ -220,7 +246,8 @@ class Qwen3VLBackbone(Backbone):
         pixels, grid = patchify(images, p, m, vc.temporal_patch_size)
         return pixels, grid, (images.shape[2] // p) * (images.shape[3] // p) // (m * m)
 
-    def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
+    def sequence(self, images, instr_ids, instr_mask, queries, order) -> Sequence:
+        """One branch's row layout, input embeddings and M-RoPE positions (the vision block not yet encoded)."""
         check_instruction(instr_ids, instr_mask, len(self.cfg.words))
         if order not in ORDERS:
             raise ValueError(f"order must be one of {ORDERS}, got {order!r}")
@@ -235,49 +262,77 @@ class Qwen3VLBackbone(Backbone):
         K, D = (0, self.d_model) if queries is None else queries.shape
         if D != self.d_model:
             raise ValueError(f"queries have width {D}, the backbone {self.d_model}")
-        dev, cfg, mcfg = instr_ids.device, self.cfg, self.model.config
+        dev, mcfg = instr_ids.device, self.model.config
         ar = lambda n: torch.arange(n, device=dev)
 
-        # Left-padded layout: row b holds L - n_b pads, then the vision block, then Q and l in branch order.
-        n = instr_mask.sum(1)                                 # (B,) real instruction tokens
-        S = L + N_v + 2 + K
-        start = L - n                                         # (B,) first non-pad position
-        rows = ar(B)[:, None]
-        vision_pos = start[:, None] + 1 + ar(N_v)             # (B, N_v)
-        if order == "prior":
-            query_pos, instr_first = start[:, None] + N_v + 2 + ar(K), S - n
-        else:  # the queries (if any) close every row
-            query_pos, instr_first = (S - K + ar(K)).expand(B, K), S - K - n
+        # [vb, Q, l, pad..] (prior) or [vb, l, pad.., Q] (posterior, plain without Q): the same slots in every row
+        P = N_v + 2                                           # the vision block vb, the shared prefix
+        S = P + L + K
+        vision_pos = 1 + ar(N_v)
+        query_pos = P + ar(K) if order == "prior" else P + L + ar(K)
+        instr_first = P + K if order == "prior" else P
         b, j = instr_mask.nonzero(as_tuple=True)              # every real token, in (b, j) order
-        instr_pos = instr_first[b] + j                        # its position in the sequence
+        instr_pos = instr_first + j                           # its position in the sequence
 
-        ids = torch.full((B, S), cfg.pad_id, device=dev)
-        ids[rows, start[:, None]] = mcfg.vision_start_token_id
-        ids[rows, vision_pos] = mcfg.image_token_id
-        ids[rows, start[:, None] + N_v + 1] = mcfg.vision_end_token_id
+        ids = torch.full((B, S), self.cfg.pad_id, device=dev)
+        ids[:, 0], ids[:, vision_pos], ids[:, P - 1] = mcfg.vision_start_token_id, mcfg.image_token_id, mcfg.vision_end_token_id
         targets = self.token_map[instr_ids[b, j]]             # backbone ids of the real tokens
         ids[b, instr_pos] = targets
-        valid = ar(S)[None] >= start[:, None]                 # (B, S) False on the left pads
+        valid = torch.ones(B, S, dtype=torch.bool, device=dev)
+        valid[:, instr_first + ar(L)] = instr_mask            # False on the pads
         mm_types = torch.zeros(B, S, dtype=torch.int, device=dev)
-        mm_types[rows, vision_pos] = 1                        # 1 = image token, 0 = text (Q counts as text)
+        mm_types[:, vision_pos] = 1                           # 1 = image token, 0 = text (Q counts as text)
         position_ids, _ = self.model.model.get_rope_index(ids, mm_types, image_grid_thw=grid,
                                                           attention_mask=valid.long())  # (3, B, S)
         embeds = self.model.get_input_embeddings()(ids)       # (B, S, D)
         if K:
-            is_query = torch.zeros(B, S, dtype=torch.bool, device=dev)
-            is_query[rows, query_pos] = True
-            q = queries.to(embeds.dtype).unsqueeze(0).expand(B, K, D)
-            embeds = embeds.masked_scatter(is_query[..., None], q)  # row-major: query k of row b at its k-th slot
-        hidden = self.model.model(inputs_embeds=embeds, attention_mask=valid.long(), position_ids=position_ids,
-                                  pixel_values=pixels, image_grid_thw=grid).last_hidden_state  # (B, S, D)
+            embeds = torch.cat([embeds[:, :query_pos[0]], queries.to(embeds.dtype).expand(B, K, D),
+                                embeds[:, query_pos[-1] + 1:]], dim=1)
+        return Sequence(embeds, valid, position_ids, pixels, grid, P, vision_pos, query_pos, (b, j), instr_pos, targets)
 
-        logits = self.model.lm_head(hidden[b, instr_pos - 1])  # (N_real, V): the token before predicts it
-        logp = F.log_softmax(logits.float(), dim=-1).gather(1, targets[:, None]).squeeze(1)
-        instr_logp = torch.zeros(B, L, device=dev).index_put((b, j), logp)  # (B, L), 0 on pads
+    def output(self, hidden: torch.Tensor, seq: Sequence, instr_mask: torch.Tensor) -> BranchOutput:
+        """What the method reads from the last layer's hidden states (B, S, D)."""
+        b, j = seq.real
+        # NOTE: the LM head runs in float32 at the positions that predict a real instruction token (the token
+        # before predicts it): in bf16 its logits cost up to ~0.02 nats per token of the logged LLR.
+        logits = F.linear(hidden[b, seq.instr_pos - 1].float(), self.model.lm_head.weight.float())  # (N_real, V)
+        logp = F.log_softmax(logits, dim=-1).gather(1, seq.targets[:, None]).squeeze(1)
+        instr_logp = torch.zeros(instr_mask.shape, device=hidden.device).index_put((b, j), logp)  # (B, L), 0 on pads
         hidden = hidden.float()
-        return BranchOutput(hidden=hidden, valid=valid, vision=hidden[rows, vision_pos],
-                            h_q=hidden[rows, query_pos] if K else None,
+        return BranchOutput(hidden=hidden, valid=seq.valid, vision=hidden[:, seq.vision_pos],
+                            h_q=hidden[:, seq.query_pos] if len(seq.query_pos) else None,
                             instr_logp=instr_logp, instr_mask=instr_mask)
+
+    def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
+        seq = self.sequence(images, instr_ids, instr_mask, queries, order)
+        hidden = self.model.model(inputs_embeds=seq.embeds, attention_mask=seq.valid.long(), position_ids=seq.positions,
+                                  pixel_values=seq.pixels, image_grid_thw=seq.grid).last_hidden_state  # (B, S, D)
+        return self.output(hidden, seq, instr_mask)
+
+    def forward_branches(self, images, instr_ids, instr_mask, queries, orders) -> tuple[BranchOutput, ...]:
+        """The branches of `orders` over one pass of the vision block (Backbone.forward_branches says why that is
+        exact): the vision tower and the decoder run over vb once, with transformers' key-value cache; the
+        suffixes of all branches run side by side in one batch of n x B rows (row b of branch i at b n + i),
+        each attending to the cached keys and values of its image and, causally, to itself."""
+        n = len(orders)
+        seqs = [self.sequence(images, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]
+        if len({seq.embeds.shape[1] for seq in seqs}) > 1:  # 'plain' has no queries: no common suffix length
+            return super().forward_branches(images, instr_ids, instr_mask, queries, orders)
+        first, P = seqs[0], seqs[0].prefix
+        prefix = self.model.model(inputs_embeds=first.embeds[:, :P], attention_mask=first.valid[:, :P].long(),
+                                  position_ids=first.positions[..., :P], pixel_values=first.pixels,
+                                  image_grid_thw=first.grid, use_cache=True)
+        cache = prefix.past_key_values
+        cache.batch_repeat_interleave(n)                      # (n B) rows of keys and values, interleaved
+        side_by_side = lambda xs, dim: torch.stack(xs, dim=dim + 1).flatten(dim, dim + 1)
+        suffix = self.model.model(
+            inputs_embeds=side_by_side([seq.embeds[:, P:] for seq in seqs], 0),        # (n B, S - P, D)
+            attention_mask=side_by_side([seq.valid for seq in seqs], 0).long(),        # (n B, S)
+            position_ids=side_by_side([seq.positions[..., P:] for seq in seqs], 1),    # (3, n B, S - P)
+            past_key_values=cache).last_hidden_state                                  # (n B, S - P, D)
+        suffix = suffix.unflatten(0, (-1, n))                 # (B, n, S - P, D)
+        return tuple(self.output(torch.cat([prefix.last_hidden_state, suffix[:, i]], dim=1), seq, instr_mask)
+                     for i, seq in enumerate(seqs))
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ import torch.nn.functional as F
 
 from dit import DiTConfig
 from langforce import MODES, Backbone, BranchOutput, LangForceConfig, LangForcePolicy, check_images
-from queries import assemble, build_layout, check_instruction, gather_queries, instruction_logprobs
+from queries import Layout, assemble, build_layout, check_instruction, gather_queries, instruction_logprobs
 
 
 # -----------------------------------------------------------------------------
@@ -85,7 +85,8 @@ class VLMConfig:
 # the transformer block
 
 class Block(nn.Module):
-    """Pre-LN transformer block; attention obeys an explicit boolean (B, S, S) mask."""
+    """Pre-LN transformer block; attention obeys an explicit boolean mask. With `past`, the keys and values
+    of P earlier tokens, x attends to them too (the mask is then (B, S, P + S))."""
 
     def __init__(self, cfg: VLMConfig):
         super().__init__()
@@ -95,12 +96,16 @@ class Block(nn.Module):
         self.qkv, self.proj = nn.Linear(D, 3 * D), nn.Linear(D, D)
         self.mlp = nn.Sequential(nn.Linear(D, int(cfg.mlp_ratio * D)), nn.GELU(), nn.Linear(int(cfg.mlp_ratio * D), D))
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor, past: tuple | None = None):
+        """-> the block's output (B, S, D) and the keys and values of x, each (B, H, S, D/H)."""
         B, S, D = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
+        kv = (k, v)
+        if past is not None:
+            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)  # (B, H, P + S, D/H)
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask[:, None])  # (B, H, S, D/H)
         x = x + self.proj(a.transpose(1, 2).reshape(B, S, D))
-        return x + self.mlp(self.ln2(x))
+        return x + self.mlp(self.ln2(x)), kv
 
 
 # -----------------------------------------------------------------------------
@@ -157,7 +162,8 @@ class TinyVLM(Backbone):
         x = (images - images.mean((2, 3), keepdim=True)) / (images.std((2, 3), keepdim=True) + 1e-2)
         return self.patch(x).flatten(2).transpose(1, 2)
 
-    def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
+    def embed(self, images, instr_ids, instr_mask, queries, order):
+        """The layout of one branch and its input embeddings (B, S, D), positions added."""
         check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
         # pads are ignored everywhere, their ids too: any id of the vocabulary serves the embedding lookup and
         # the log-prob gather, and both are masked out (attention, instr_logp)
@@ -173,14 +179,42 @@ class TinyVLM(Backbone):
             raise ValueError(f"K = {K} queries exceed max_queries {self.cfg.max_queries}")
         layout = build_layout(N_v, instr_mask, K, order, self.cfg.max_instr_len)
         x = assemble(layout, vision, self.words(instr_ids), queries) + self.pos(layout.position_ids)  # (B, S, D)
-        for block in self.blocks:
-            x = block(x, layout.attn_mask)
+        return layout, x
+
+    def output(self, x: torch.Tensor, layout: Layout, instr_ids: torch.Tensor) -> BranchOutput:
+        """What the method reads from the last block's output x (B, S, D)."""
         hidden = self.ln_f(x)
         return BranchOutput(
             hidden=hidden, valid=layout.valid, vision=hidden[:, layout.vision_pos],
-            h_q=gather_queries(hidden, layout) if K else None,
-            instr_logp=instruction_logprobs(hidden, layout, instr_ids, self.lm_head),
-            instr_mask=instr_mask)
+            h_q=gather_queries(hidden, layout) if len(layout.query_pos) else None,
+            instr_logp=instruction_logprobs(hidden, layout, instr_ids.masked_fill(~layout.instr_mask, 0), self.lm_head),
+            instr_mask=layout.instr_mask)
+
+    def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
+        layout, x = self.embed(images, instr_ids, instr_mask, queries, order)
+        for block in self.blocks:
+            x, _ = block(x, layout.attn_mask)
+        return self.output(x, layout, instr_ids)
+
+    def forward_branches(self, images, instr_ids, instr_mask, queries, orders) -> tuple[BranchOutput, ...]:
+        """The branches of `orders` over one pass of the vision prefix (Backbone.forward_branches says why
+        that is exact). The prefix v runs through the blocks once; the suffixes of all branches ([Q, l],
+        [l, Q], [l]) run side by side in one batch of n x B rows, each attending to the prefix's cached
+        keys and values and, causally, to itself."""
+        n, N_v = len(orders), self.cfg.n_vision
+        embedded = [self.embed(images, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]
+        if len({x.shape[1] for _, x in embedded}) > 1:  # 'plain' has no queries: no common suffix length
+            return super().forward_branches(images, instr_ids, instr_mask, queries, orders)
+        layouts = [lay for lay, _ in embedded]
+        prefix = embedded[0][1][:, :N_v]                                  # (B, N_v, D): v, the same in every order
+        prefix_mask = layouts[0].attn_mask[:, :N_v, :N_v]
+        suffix = torch.cat([x[:, N_v:] for _, x in embedded])             # (n B, S - N_v, D)
+        suffix_mask = torch.cat([lay.attn_mask[:, N_v:] for lay in layouts])  # (n B, S - N_v, S)
+        for block in self.blocks:
+            prefix, (k, v) = block(prefix, prefix_mask)
+            suffix, _ = block(suffix, suffix_mask, past=(k.repeat(n, 1, 1, 1), v.repeat(n, 1, 1, 1)))
+        suffixes = suffix.chunk(n)
+        return tuple(self.output(torch.cat([prefix, s], dim=1), lay, instr_ids) for s, lay in zip(suffixes, layouts))
 
 
 # -----------------------------------------------------------------------------

@@ -4,7 +4,7 @@ Each case builds a small policy and a padded batch, and states, written out by h
 the code under test, what an independent computation needs: where each row's first instruction token
 sits in the branch's sequence, and which backbone token each project word is.
 - TINY, the stand-in VLM: right-padded rows [v, Q, l, pad..] / [v, l, pad.., Q] / [v, l, pad..].
-- QWEN, a tiny random Qwen3-VL: left-padded rows [pad.., vb, Q, l] / [pad.., vb, l, Q] / [pad.., vb, l],
+- QWEN, a tiny random Qwen3-VL: rows [vb, Q, l, pad..] / [vb, l, pad.., Q] / [vb, l, pad..],
   vb = <vision_start> <image> x N_v <vision_end>; word i is token TINY_WORD_OFFSET + i. Its tests skip
   without transformers.
 """
@@ -48,7 +48,7 @@ class TinyCase(Case):
 
     def policy(self, mode: str = "langforce", seed: int = 0, **kw) -> LangForcePolicy:
         torch.manual_seed(seed)
-        return build_policy(self.vlm, LangForceConfig(mode=mode, n_queries=K, **kw), self.head)
+        return build_policy(self.vlm, LangForceConfig(**{"mode": mode, "n_queries": K, **kw}), self.head)
 
     def first_instr_pos(self, mask: torch.Tensor, order: str) -> torch.Tensor:
         """(B,): the instruction follows Q (prior) or v directly (posterior, plain), in every row."""
@@ -74,14 +74,11 @@ class QwenCase(Case):
         backbone = Qwen3VLBackbone.tiny_random(list(self.words), image_size=self.image_size, seed=seed,
                                                max_instr_len=8)
         torch.manual_seed(seed)
-        return LangForcePolicy(backbone, LangForceConfig(mode=mode, n_queries=K, **kw), self.head)
+        return LangForcePolicy(backbone, LangForceConfig(**{"mode": mode, "n_queries": K, **kw}), self.head)
 
     def first_instr_pos(self, mask: torch.Tensor, order: str) -> torch.Tensor:
-        """(B,): every row is left-padded and ends with l (prior, plain) or with Q (posterior)."""
-        L, n = mask.shape[1], mask.sum(1)
-        q = 0 if order == "plain" else K
-        S = L + self.n_vision + 2 + q
-        return S - n if order != "posterior" else S - K - n
+        """(B,): the instruction follows Q (prior) or the vision block vb directly (posterior, plain)."""
+        return torch.full((mask.shape[0],), self.n_vision + 2 + (K if order == "prior" else 0))
 
     def token_ids(self, ids: torch.Tensor) -> torch.Tensor:
         return 8 + ids  # tiny_random's map (qwen3vl.TINY_WORD_OFFSET = 8), written out

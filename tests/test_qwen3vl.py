@@ -22,7 +22,7 @@ WORDS, SIZE, N_V = list(QWEN.words), QWEN.image_size, QWEN.n_vision
 # --- the embeddings route and M-RoPE ---------------------------------------------------------------
 
 @pytest.mark.parametrize("order", ["prior", "posterior"])
-def test_inputs_embeds_route_equals_input_ids_route_with_queries_as_vocabulary_rows(order):
+def test_inputs_embeds_route_equals_left_padded_input_ids_route_with_queries_as_vocabulary_rows(order):
     policy = QWEN.policy()
     images, ids, mask, _ = QWEN.batch()
     out = policy.backbone.forward_branch(images, ids, mask, policy.queries(), order)
@@ -44,8 +44,9 @@ def test_inputs_embeds_route_equals_input_ids_route_with_queries_as_vocabulary_r
     want = ref.model(input_ids=input_ids, attention_mask=attn, mm_token_type_ids=mm, pixel_values=pixels,
                      image_grid_thw=grid).last_hidden_state  # the model derives M-RoPE from input_ids itself
     valid = attn.bool()
-    assert torch.equal(out.valid, valid)
-    assert torch.allclose(out.hidden[valid], want[valid], atol=1e-5)
+    # the adapter pads inside the instruction slot, the reference on the left: the same real tokens, in order
+    assert torch.equal(out.valid.sum(1), valid.sum(1)) and not torch.equal(out.valid, valid)
+    assert torch.allclose(out.hidden[out.valid], want[valid], atol=1e-5)
     # the trap this guards against: inputs_embeds without explicit position ids gives other hidden states
     ref.model.rope_deltas = None
     blind = ref.model(inputs_embeds=ref.get_input_embeddings()(input_ids), attention_mask=attn,
@@ -91,6 +92,33 @@ def test_save_and_load_round_trips_the_model_and_the_queries_exactly(tmp_path):
     assert torch.equal(a.hidden, b.hidden) and torch.equal(a.instr_logp, b.instr_logp)
     with pytest.raises(ValueError, match="saved with the words"):
         Qwen3VLBackbone.from_pretrained(str(tmp_path), WORDS[:-1])
+
+
+def test_resize_to_is_saved_with_the_model_and_a_different_one_is_refused(tmp_path):
+    small = Qwen3VLBackbone.tiny_random(WORDS, image_size=SIZE)
+    big = Qwen3VLBackbone(small.model, AdapterConfig(WORDS, small.cfg.token_ids, small.cfg.pad_id, resize_to=64))
+    big.save_pretrained(str(tmp_path))
+    loaded = Qwen3VLBackbone.from_pretrained(str(tmp_path), WORDS)  # resize_to not given: the saved one
+    images, ids, mask, _ = QWEN.batch()
+    assert loaded.cfg.resize_to == 64
+    assert loaded.forward_branch(images, ids, mask, None, "plain").vision.shape[1] == (64 // 8) ** 2 // 4
+    with pytest.raises(ValueError, match="saved with resize_to 64, not 32"):
+        Qwen3VLBackbone.from_pretrained(str(tmp_path), WORDS, resize_to=32)
+
+
+def test_instruction_logprobs_come_from_float32_logits_when_the_model_runs_in_bfloat16():
+    backbone = Qwen3VLBackbone.tiny_random(WORDS, image_size=SIZE, max_instr_len=8)
+    backbone.model.to(torch.bfloat16)
+    images, ids, mask, _ = QWEN.batch()
+    out = backbone.forward_branch(images, ids, mask, None, "plain")
+    W = backbone.model.lm_head.weight.float()
+    first = QWEN.first_instr_pos(mask, "plain")
+    for b in range(ids.shape[0]):
+        n = int(mask[b].sum())
+        logits = out.hidden[b, first[b] - 1 + torch.arange(n)] @ W.T  # float32, from the bf16 hidden states
+        want = F.log_softmax(logits, -1).gather(1, QWEN.token_ids(ids[b, :n])[:, None]).squeeze(1)
+        assert torch.allclose(out.instr_logp[b, :n], want, atol=1e-5, rtol=0)
+    assert (out.instr_logp[~mask] == 0).all()
 
 
 def test_tiny_random_is_small_seeded_and_leaves_the_global_rng_alone():

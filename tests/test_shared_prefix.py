@@ -1,0 +1,76 @@
+"""The shared vision prefix (Backbone.forward_branches) against the reference, two full passes.
+
+Both branches start with v, and v attends only to v, so computing v once must change nothing but the cost.
+The reference is Backbone's default forward_branches, which runs each branch through forward_branch in
+full; the shared path must give the same H_Q of both branches, the same instruction log-probs, the same
+loss terms and the same gradient of every parameter, to 1e-5 relative, on a batch of mixed instruction
+lengths (padding), with K = 1 and K = 8, in every mode, on both backbones.
+"""
+import pytest
+import torch
+
+from backbones import BOTH
+from langforce import MODES, Backbone
+
+RTOL = 1e-5
+
+
+@pytest.fixture(params=BOTH, ids=lambda case: case.name)
+def case(request):
+    return request.param
+
+
+def close(got: torch.Tensor, want: torch.Tensor) -> bool:
+    """Relative to the reference's norm: |got - want| <= RTOL |want| (exact where want is zero)."""
+    return bool((got - want).norm() <= RTOL * want.norm())
+
+
+@pytest.mark.parametrize("K", [1, 8])
+@pytest.mark.parametrize("orders", [("posterior", "prior"), ("prior", "posterior")])
+def test_shared_branches_equal_full_passes(case, K, orders):
+    policy = case.policy("langforce", n_queries=K)
+    images, ids, mask, _ = case.batch()
+    assert len(set(mask.sum(1).tolist())) > 1  # mixed lengths: padding in the batch
+    q = policy.queries()
+    shared = policy.backbone.forward_branches(images, ids, mask, q, orders)
+    full = Backbone.forward_branches(policy.backbone, images, ids, mask, q, orders)
+    assert type(policy.backbone).forward_branches is not Backbone.forward_branches  # a shared path to test
+    for s, f in zip(shared, full):
+        assert s.h_q.shape == (len(mask), K, policy.backbone.d_model)
+        assert close(s.h_q, f.h_q) and close(s.vision, f.vision)
+        assert close(s.instr_logp, f.instr_logp) and torch.equal(s.instr_mask, f.instr_mask)
+        assert close(s.hidden[s.valid], f.hidden[f.valid]) and torch.equal(s.valid, f.valid)
+
+
+def loss_and_grads(policy, batch, shared: bool):
+    policy.cfg.shared_prefix = shared
+    policy.zero_grad()
+    torch.manual_seed(3)  # the head's noise (eps, t): the same draws on both paths
+    terms = policy.loss(*batch)
+    terms["total"].backward()
+    return terms, {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.parametrize("K", [1, 8])
+@pytest.mark.parametrize("mode", MODES)
+def test_shared_prefix_gives_the_reference_loss_terms_and_every_gradient(case, mode, K):
+    kw = dict(n_queries=K) if mode in ("queries", "langforce") else {}
+    policy = case.policy(mode, **kw)
+    batch = case.batch()
+    terms, grads = loss_and_grads(policy, batch, shared=True)
+    ref_terms, ref_grads = loss_and_grads(policy, batch, shared=False)
+    for k, v in ref_terms.items():
+        assert torch.isnan(v) if k in ("fm_prior", "llr", "nll_prior") and mode != "langforce" else close(terms[k], v), k
+    assert grads and grads.keys() == ref_grads.keys()
+    bad = [n for n, g in ref_grads.items() if not close(grads[n], g)]
+    assert not bad, f"gradients differ beyond {RTOL} relative: {bad}"
+
+
+def test_guided_acting_runs_the_shared_branches(case):
+    policy = case.policy("langforce")
+    images, ids, mask, _ = case.batch()
+    chunks = []
+    for shared in (True, False):
+        policy.cfg.shared_prefix = shared
+        chunks.append(policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0), guidance=2.0))
+    assert close(*chunks)
