@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+import distributed
 import toy_env
 from dit import DiTConfig
 from evaluate import EvalConfig, caption_dataset, closed_loop, evaluate, load_data, policy_fn, rate, to_model_inputs
@@ -71,6 +72,10 @@ class RunConfig(EvalConfig):
     model_id: str = ""          # Hugging Face id or local directory for backbone 'qwen3vl'
     resize_to: int = 0          # backbone 'qwen3vl': resize images to this side first (0: keep 32; 4B needs 32k)
     eval_every: int = 1000      # closed-loop ID success every this many steps, into the log (0: only at the end)
+    # the scale-out fields (SCALE_DEFAULTS): stored only where they differ from their defaults
+    backbone_lr: float = 0.0    # peak learning rate of the backbone (0: lr, that of the queries and the head)
+    bf16: bool = False          # bf16 autocast over float32 weights (the recipe for a real Qwen3-VL on CUDA)
+    fsdp: bool = False          # shard the model over torchrun's ranks with FSDP2 (a Qwen3-VL backbone)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -90,6 +95,13 @@ class RunConfig(EvalConfig):
             raise ValueError(f"seed must be in [0, 999), got {self.seed}")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be finite and > 0, got {self.lr}")
+        if not (math.isfinite(self.backbone_lr) and self.backbone_lr >= 0):
+            raise ValueError(f"backbone_lr must be finite and >= 0 (0: lr), got {self.backbone_lr}")
+        if self.fsdp and self.backbone == "tiny":
+            raise ValueError("fsdp shards the decoder layers of a Qwen3-VL backbone; backbone 'tiny' has none "
+                             "(train it with DDP: torchrun without --fsdp)")
+        if self.fsdp and self.ema:
+            raise ValueError(f"ema {self.ema} is not kept under fsdp (the EMA would need its own shards): use ema 0")
         if not 0.0 <= self.ema < 1.0:
             raise ValueError(f"ema must lie in [0, 1) (0: no EMA), got {self.ema}")
         if self.eval_every < 0:
@@ -125,11 +137,21 @@ class RunConfig(EvalConfig):
             raise ValueError(f"resize_to must be a positive multiple of {QWEN3VL_PATCH_MERGE} (Qwen3-VL's patch 16 x "
                              f"merge 2), or 0 to keep the images' side, got {self.resize_to}")
 
+    def saved(self) -> dict:
+        """The config as metrics.json and checkpoints store it and --resume compares it: every field, except
+        the scale-out ones at their defaults, so that runs stored before those existed still resume and a
+        run without them writes the same bytes as before."""
+        return {k: v for k, v in dataclasses.asdict(self).items()
+                if k not in SCALE_DEFAULTS or v != SCALE_DEFAULTS[k]}
+
     @property
     def name(self) -> str:
         extra = "" if (self.lam, self.beta, self.n_queries) == (0.3, 0.1, 8) else \
             f"_lam{self.lam}_beta{self.beta}_K{self.n_queries}"
         return f"{self.mode}{extra}_s{self.seed}"
+
+
+SCALE_DEFAULTS = dict(backbone_lr=0.0, bf16=False, fsdp=False)  # RunConfig fields added with torchrun support
 
 
 # -----------------------------------------------------------------------------
@@ -186,7 +208,7 @@ def load_stored(path: str, cfg: "RunConfig"):
         said = str(e).splitlines()[0] if str(e) else "no data"
         raise ValueError(f"{path} cannot be read ({type(e).__name__}: {said}); it is truncated or corrupt: "
                          f"delete it to redo that run, or run without --resume") from e
-    want = json.loads(json.dumps(dataclasses.asdict(cfg)))  # as metrics.json holds it (tuples as lists)
+    want = json.loads(json.dumps(cfg.saved()))  # as metrics.json holds it (tuples as lists)
     have = stored.get("config", {})
     diff = [f"{k} {have.get(k, '(absent)')!r} there, {want.get(k, '(absent)')!r} now"
             for k in sorted(want.keys() | have.keys()) if have.get(k, "(absent)") != want.get(k, "(absent)")]
@@ -231,15 +253,33 @@ def make_backbone(cfg: RunConfig):
     from qwen3vl import Qwen3VLBackbone  # optional dependency: transformers
     if cfg.backbone == "qwen3vl-tiny":
         return Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=32, seed=cfg.seed)
-    dtype = torch.bfloat16 if cfg.device.startswith("cuda") else torch.float32
+    # float32 weights on every device: the optimizer's updates of a fine-tuning rate are far below bf16's
+    # resolution (8 bits of mantissa) and would round away; cfg.bf16 runs the matmuls in bf16 (autocast)
     return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_env.VOCAB), resize_to=cfg.resize_to or None,
-                                           dtype=dtype)
+                                           dtype=torch.float32)
 
 
-def make_policy(cfg: RunConfig) -> LangForcePolicy:
+def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
+    """The run's policy, initialised from cfg.seed, on `device` (default cfg.device)."""
     torch.manual_seed(cfg.seed)
     backbone = make_backbone(cfg)
-    return LangForcePolicy(backbone, method_config(cfg), head_config(cfg, backbone.d_model)).to(cfg.device)
+    return LangForcePolicy(backbone, method_config(cfg), head_config(cfg, backbone.d_model)).to(device or cfg.device)
+
+
+def param_groups(policy: LangForcePolicy, cfg: RunConfig) -> list[dict]:
+    """AdamW's parameter groups: the backbone at cfg.backbone_lr (cfg.lr if 0), the queries and the head at
+    cfg.lr. Each group's `peak` is its peak rate, which lr_at scales by the schedule.
+
+    A pretrained VLM is fine-tuned at a much lower rate than the freshly initialised parts: starVLA's config
+    that the public LangForce code trains with (examples/SimplerEnv/train_files/starvla_cotrain_oxe.yaml)
+    sets 1e-5 for the VLM (qwen_vl_interface) and 1e-4 for the action head (action_model). Its queries are
+    rows of the VLM's vocabulary, trained at the VLM's rate; here they are a fresh parameter, with the head."""
+    backbone = list(policy.backbone.parameters())
+    ours = {id(p) for p in backbone}
+    rest = [p for p in policy.parameters() if id(p) not in ours]
+    peak = cfg.backbone_lr or cfg.lr
+    return [dict(params=backbone, lr=peak, peak=peak, name="backbone"),
+            dict(params=rest, lr=cfg.lr, peak=cfg.lr, name="queries and head")]
 
 
 # -----------------------------------------------------------------------------
@@ -280,45 +320,82 @@ def pretrain_backbone(cfg: RunConfig, cache_dir: str = "runs/cache", steps: int 
 # -----------------------------------------------------------------------------
 # stage 2: post-training
 
-def lr_at(step: int, cfg: RunConfig) -> float:
+def lr_at(step: int, cfg: RunConfig, peak: float) -> float:
+    """The rate of a parameter group of peak rate `peak` at `step`."""
     warmup = min(100, cfg.steps // 10)
     if step < warmup:
-        return cfg.lr * (step + 1) / warmup
+        return peak * (step + 1) / warmup
     progress = (step - warmup) / max(1, cfg.steps - warmup)
-    return cfg.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
+    return peak * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
 
 
 def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | None = None,
-          log_every: int = 25, ckpt_every: int = 250, pretrained: str | None = None) -> LangForcePolicy:
+          log_every: int = 25, ckpt_every: int = 250, pretrained: str | None = None) -> LangForcePolicy | None:
     """Post-train one policy. Checkpoints atomically; `resume` continues from the last one and ends exactly
-    where an uninterrupted run ends (the checkpoint holds the optimizer, both RNG states and the log).
-    `stop_after` stops (and checkpoints) after that many steps, as an interruption would."""
+    where an uninterrupted run ends (the checkpoint holds the optimizer, every rank's RNG states, the data
+    order and the log). `stop_after` stops (and checkpoints) after that many steps, as an interruption would.
+
+    Under torchrun (distributed.py) every rank calls this: each trains on its share of every global batch of
+    cfg.batch_size, rank 0 alone writes and evaluates the curve points, and it alone gets the trained policy
+    (with full weights under FSDP2); the other ranks get None."""
+    d = distributed.current()
+    distributed.check_divides(cfg.batch_size, d.world)
+    device = torch.device(cfg.device)
     data = load_data(cfg, cfg.n_demos, seed=cfg.seed)
-    policy = make_policy(cfg)
+    policy = make_policy(cfg, device="cpu" if cfg.fsdp else cfg.device)  # FSDP2 moves each shard to its GPU
     if pretrained:
         policy.backbone.load_state_dict(torch.load(pretrained, weights_only=True, map_location=cfg.device))
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=0.01)
+    if d.rank:  # rank 0 keeps the stream of one process; every rank draws the noise of its own share
+        torch.manual_seed(distributed.rank_seed(cfg.seed, d.rank))
+    # only langforce's loss reaches every parameter (its LLR reads the LM head, which Qwen3-VL does not tie)
+    model = distributed.wrap(policy, d, fsdp=cfg.fsdp, find_unused=cfg.mode != "langforce")
+    opt = torch.optim.AdamW(param_groups(policy, cfg), weight_decay=0.01)  # after wrap: FSDP2's shards
     # the evaluated weights: an EMA (Diffusion Policy's schedule, decay 1 - (1 + step)^-0.75 up to cfg.ema)
     ema = copy.deepcopy(policy).requires_grad_(False) if cfg.ema else None
-    gen = torch.Generator().manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)  # the same on every rank: each draws the global batch
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     step, log, acc = 0, [], {}
     if resume and os.path.exists(ckpt_path):
         ck = load_stored(ckpt_path, cfg)
-        policy.load_state_dict(ck["model"])
+        rngs = ck["rng"] if isinstance(ck["rng"], list) else [dict(cpu=ck["rng"])]  # one process's, before torchrun
+        if len(rngs) != d.world:
+            raise ValueError(f"--resume: {ckpt_path} was written by {len(rngs)} rank(s), and this run has {d.world}: "
+                             f"each rank continues its own random stream, so resume with torchrun --nproc_per_node "
+                             f"{len(rngs)}" + (" (or without torchrun)" if len(rngs) == 1 else ""))
+        if cfg.fsdp:
+            distributed.load_full_state(model, opt, ck["model"], ck["opt"])
+        else:
+            policy.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["opt"])
         if ema is not None:
             ema.load_state_dict(ck["ema"])
-        opt.load_state_dict(ck["opt"])
         step, log, acc = ck["step"], ck["log"], ck["acc"]
-        torch.set_rng_state(ck["rng"].cpu())
+        distributed.set_rng_state(rngs[d.rank], device)
         gen.set_state(ck["gen"])
 
     def checkpoint():
-        ck = dict(model=policy.state_dict(), opt=opt.state_dict(), step=step, log=log, acc=acc,
-                  rng=torch.get_rng_state(), gen=gen.get_state(), config=dataclasses.asdict(cfg))
+        rngs = distributed.gather_rng(device)  # collectives first: every rank takes part
+        weights, opt_state = distributed.full_state(model, opt) if cfg.fsdp else (policy.state_dict(), opt.state_dict())
+        if not d.main:
+            return
+        ck = dict(model=weights, opt=opt_state, step=step, log=log, acc=acc, rng=rngs, gen=gen.get_state(),
+                  config=cfg.saved())
         if ema is not None:
             ck["ema"] = ema.state_dict()
         atomic_write(ckpt_path, lambda p: torch.save(ck, p))
+
+    def evaluated() -> LangForcePolicy | None:
+        """The weights to evaluate, on rank 0 (None on the others): under FSDP2, gathered into a plain policy."""
+        if not cfg.fsdp:
+            return (ema or policy) if d.main else None
+        weights, _ = distributed.full_state(model)
+        if not d.main:
+            return None
+        rng = distributed.rng_state(device)  # make_policy seeds torch: this rank's stream must go on untouched
+        plain = make_policy(cfg)
+        distributed.set_rng_state(rng, device)
+        plain.load_state_dict(weights)
+        return plain
 
     def diverged(what: str, value: torch.Tensor):
         raise FloatingPointError(f"{cfg.name}: {what} is {value.item()} at step {step}: "
@@ -328,18 +405,24 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
     policy.train()
     t0 = time.time()
     while step < min(cfg.steps, stop_after or cfg.steps):
-        idx = torch.randint(0, N, (cfg.batch_size,), generator=gen).numpy()
+        idx = distributed.share(torch.randint(0, N, (cfg.batch_size,), generator=gen).numpy(), d)
         x, ids, mask, state = to_model_inputs(data[cfg.data_key][idx], data["instruction"][idx], data["agent"][idx],
                                               cfg.device)
         actions = torch.as_tensor(data["actions"][idx], device=cfg.device)
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, cfg)
-        terms = policy.loss(x, ids, mask, actions, state=state)
+            g["lr"] = lr_at(step, cfg, g["peak"])
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            own = model(x, ids, mask, actions, state=state)
+        # the logged terms: means over the whole global batch, the same on every rank (so is the check below)
+        terms = dict(zip(own, distributed.mean_over_ranks(torch.stack([v.detach().float().to(device)
+                                                                       for v in own.values()])).unbind()))
         if not torch.isfinite(terms["total"]):
             diverged("loss", terms["total"])
         opt.zero_grad(set_to_none=True)
-        terms["total"].backward()
+        own["total"].backward()  # DDP and FSDP2 average the gradients over the ranks here
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        if hasattr(grad_norm, "full_tensor"):  # FSDP2: a replicated DTensor, the norm over all shards
+            grad_norm = grad_norm.full_tensor()
         if not torch.isfinite(grad_norm):  # stop before the step: its NaN weights would fail far from here
             diverged("gradient norm", grad_norm)
         opt.step()
@@ -356,18 +439,24 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
             n = step - (log[-1]["step"] if log else 0)
             log.append(dict(step=step, **{k: v / n for k, v in acc.items()}))
             acc = {}
-            if curve_point:
-                policy.eval()  # the learning curve: closed-loop success on the fixed ID scenes
-                log[-1]["id_success"] = rate(closed_loop(ema or policy, cfg, "train"), lambda e: e["success"])
-                policy.train()
-            if step % (log_every * 20) == 0:
+            if curve_point:  # the learning curve: closed-loop success on the fixed ID scenes, on rank 0
+                judged, success = evaluated(), [None]
+                if judged is not None:
+                    judged.eval()
+                    success[0] = rate(closed_loop(judged, cfg, "train"), lambda e: e["success"])
+                    policy.train()
+                if d.world > 1:  # every rank's log the same as rank 0's
+                    torch.distributed.broadcast_object_list(success)
+                log[-1]["id_success"] = success[0]
+            if step % (log_every * 20) == 0 and d.main:
                 print(f"  {cfg.name} step {step}/{cfg.steps} " + " ".join(
                     f"{k} {v:.3f}" for k, v in log[-1].items() if k != "step") + f" ({time.time() - t0:.0f}s)",
                     flush=True)
         if step % ckpt_every == 0 or step == cfg.steps or step == stop_after:
             checkpoint()
     policy.eval()
-    return policy if ema is None else ema.eval()
+    judged = evaluated()
+    return None if judged is None else judged.eval()
 
 
 # -----------------------------------------------------------------------------
@@ -386,12 +475,16 @@ def run_one(args: tuple) -> dict:
     if resume and os.path.exists(metrics_path):
         return load_stored(metrics_path, cfg)
     t0 = time.time()
-    load_data(cfg, cfg.n_demos, seed=cfg.seed)  # generated (or read from the cache) here, to time it apart
+    with distributed.main_first():  # rank 0 fills the data cache, the others read it
+        load_data(cfg, cfg.n_demos, seed=cfg.seed)  # generated (or read from the cache) here, to time it apart
     t_data = time.time()
     policy = train(cfg, out_dir, resume=resume, pretrained=pretrained if cfg.pretrain else None)
     t_train = time.time()
+    if policy is None:  # a rank other than 0 under torchrun: rank 0 evaluates and writes, whatever the world size
+        distributed.barrier()
+        return None
     log = torch.load(os.path.join(out_dir, "checkpoint.pt"), weights_only=True)["log"]
-    metrics = dict(config=dataclasses.asdict(cfg), log=log, **evaluate(policy, cfg),
+    metrics = dict(config=cfg.saved(), log=log, **evaluate(policy, cfg),
                    fm_post_final=float(np.mean([e["fm_post"] for e in log[-4:]])))
     save_json(metrics, metrics_path)
     # wall times apart from the metrics, which stay bit-identical for the same seed
@@ -402,16 +495,22 @@ def run_one(args: tuple) -> dict:
           f"{time.time() - t0:.0f}s: ID choice {metrics['intent_train_words']:.2f}, words score "
           f"{metrics['words_score']:.2f}, ID success {metrics['id_success']:.2f}"
           + (f"; DIVERGED ({why}): left out of the means" if why else ""), flush=True)
+    distributed.barrier()
     return metrics
 
 
 def run_many(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
              deadline: float | None = None) -> list[dict]:
     """Run configs in parallel one-thread processes (processes x threads <= 2 cores), in order. With a
-    `deadline` (time.time() value) no run is waited for past it: the results of the finished runs return."""
-    pretrained = pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
+    `deadline` (time.time() value) no run is waited for past it: the results of the finished runs return.
+    Under torchrun (workers 1) all ranks train each run together, one run after the other; rank 0 gets the
+    results, the others Nones."""
+    with distributed.main_first():  # rank 0 pretrains (or finds the cache), the others read its checkpoint
+        pretrained = pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
     jobs = [(c, run_folder(c, out_dir), resume, pretrained) for c in cfgs]
-    print(f"{len(jobs)} runs on {workers} worker(s)", flush=True)
+    d = distributed.current()
+    if d.main:
+        print(f"{len(jobs)} runs on {workers} worker(s)" + (f" x {d.world} ranks" if d.world > 1 else ""), flush=True)
     if workers == 1 or len(jobs) == 1:
         return [run_one(j) for j in jobs]
     import multiprocessing as mp
@@ -668,9 +767,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", default=d.backbone, help="tiny, qwen3vl-tiny or qwen3vl")
     p.add_argument("--model-id", default=d.model_id, help="Hugging Face id or directory for --backbone qwen3vl")
     p.add_argument("--resize-to", type=int, default=d.resize_to, help="--backbone qwen3vl: image side fed to the model")
-    p.add_argument("--device", default=d.device, help="torch device, e.g. cuda for a real Qwen3-VL")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="parallel one-thread processes, at most the machine's cores")
+    p.add_argument("--device", default=d.device, help="torch device, e.g. cuda for a real Qwen3-VL (under torchrun: "
+                                                      "each rank's own GPU)")
+    p.add_argument("--backbone-lr", type=float, default=d.backbone_lr,
+                   help="peak learning rate of the backbone (0: --lr, which the queries and the head always use); "
+                        "for Qwen3-VL e.g. --lr 1e-4 --backbone-lr 1e-5 (README, More than one GPU)")
+    p.add_argument("--bf16", action="store_true",
+                   help="bf16 autocast over float32 weights and optimizer state (for a real Qwen3-VL on CUDA)")
+    p.add_argument("--fsdp", action="store_true",
+                   help="under torchrun: shard a Qwen3-VL backbone's decoder layers and the rest over the ranks (FSDP2)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel one-thread processes, at most the machine's cores (default: 2 or the cores if "
+                        "fewer; under torchrun 1, the only choice: the ranks share each run)")
     p.add_argument("--out", default=None, help="output directory (default runs/<name>)")
     p.add_argument("--resume", action="store_true",
                    help="continue interrupted runs from their checkpoints, and reuse finished ones; refused if a "
@@ -690,7 +798,8 @@ def run_configs(args) -> tuple[RunConfig, list[RunConfig]]:
                      n_demos=args.n_demos, eval_episodes=args.eval_episodes, n_queries=args.n_queries,
                      lam=args.lam, beta=args.beta, cue_strength=args.cue_strength, pretrain=args.pretrain,
                      backbone=args.backbone, model_id=args.model_id, resize_to=args.resize_to, device=args.device,
-                     obs=args.obs, eval_every=args.eval_every)
+                     obs=args.obs, eval_every=args.eval_every, backbone_lr=args.backbone_lr, bf16=args.bf16,
+                     fsdp=args.fsdp)
     return base, [dataclasses.replace(base, mode=m, seed=s) for m in args.methods.split(",") for s in args.seed_list]
 
 
@@ -712,6 +821,21 @@ def parse_args(argv=None):
         p.error(f"--rho must lie in [0, 1], got {args.rho}")
     if args.ambiguous and args.rho is not None:
         p.error("--ambiguous and --rho are exclusive")
+    if distributed.launched():  # torchrun: the ranks are the parallelism, and the global batch is split
+        if args.workers not in (None, 1):
+            p.error(f"--workers {args.workers}: under torchrun every rank trains each run together with the others, "
+                    f"one run after another; give --workers 1 or leave it out")
+        args.workers = 1
+        try:
+            distributed.check_divides(args.batch_size, int(os.environ["WORLD_SIZE"]))
+            distributed.check_device(args.device)
+        except ValueError as e:
+            p.error(str(e))
+    elif args.fsdp:
+        p.error("--fsdp shards the model over the ranks of torchrun: launch with "
+                "torchrun --nproc_per_node N train.py --fsdp ...")
+    if args.workers is None:
+        args.workers = min(2, os.cpu_count() or 1)
     check_workers(p, args.workers)
     methods = args.methods.split(",")
     for m in methods:
@@ -746,11 +870,22 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    distributed.setup(args.base.device)  # joins the torchrun job, if any
+    try:
+        run_main(args)
+    finally:
+        distributed.teardown()
+
+
+def run_main(args) -> None:
+    """Every run of the command line, then (on rank 0) the report, the plots and the filmstrip."""
     torch.set_num_threads(1)
     base, methods, seeds, name, out = args.base, args.methods.split(","), args.seed_list, args.name, args.out
     regime = base.regime
     t0 = time.time()
     results = run_many(args.cfgs, out, args.resume, workers=args.workers)
+    if not distributed.current().main:
+        return
     table = report(results, out, base, f"LangForce on the toy world: {name} data", time.time() - t0)
     run_dir = lambda m: run_folder(dataclasses.replace(base, mode=m, seed=seeds[0]), out)
     # the collapse on ambiguous scenes (the words are all there is), the shortcut on counterfactual ones
