@@ -13,6 +13,9 @@ Two parts, top to bottom:
         total = (1 - lam) FM(H_Q^post) + lam FM(sg(H_Q^prior)) - beta LLR
         LLR   = mean-token log p(l | v, H_Q^prior) - sg(mean-token log p(l | v))     (Eq. 7)
    Acting always runs one branch (posterior, or plain for the two baselines): no extra cost at test time.
+   Training runs both branches through `Backbone.forward_branches`: v opens both sequences and under the
+   causal mask sees only itself, so a backbone computes it once and adds only the suffixes [Q, l] and
+   [l, Q] (LangForceConfig.shared_prefix; False runs two full passes, the reference it is tested against).
 
 What the stop-gradients do, which the tests check to the bit: FM(sg(H_Q^prior)) trains the action head
 only; -beta LLR is beta times the prior-branch instruction cross-entropy plus a constant, so it trains

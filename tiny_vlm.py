@@ -85,8 +85,7 @@ class VLMConfig:
 # the transformer block
 
 class Block(nn.Module):
-    """Pre-LN transformer block; attention obeys an explicit boolean mask. With `past`, the keys and values
-    of P earlier tokens, x attends to them too (the mask is then (B, S, P + S))."""
+    """Pre-LN transformer block; attention obeys an explicit boolean (B, S, S) mask."""
 
     def __init__(self, cfg: VLMConfig):
         super().__init__()
@@ -96,16 +95,29 @@ class Block(nn.Module):
         self.qkv, self.proj = nn.Linear(D, 3 * D), nn.Linear(D, D)
         self.mlp = nn.Sequential(nn.Linear(D, int(cfg.mlp_ratio * D)), nn.GELU(), nn.Linear(int(cfg.mlp_ratio * D), D))
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor, past: tuple | None = None):
-        """-> the block's output (B, S, D) and the keys and values of x, each (B, H, S, D/H)."""
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor) -> torch.Tensor:
         B, S, D = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
-        kv = (k, v)
-        if past is not None:
-            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)  # (B, H, P + S, D/H)
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask[:, None])  # (B, H, S, D/H)
         x = x + self.proj(a.transpose(1, 2).reshape(B, S, D))
-        return x + self.mlp(self.ln2(x)), kv
+        return x + self.mlp(self.ln2(x))
+
+
+def shared_prefix_mask(layouts: list[Layout], n_vision: int) -> torch.Tensor:
+    """The (B, S', S') mask of [v | suffix_1 | suffix_2 ..], S' = N_v + the suffixes' lengths: v sees v as in
+    every branch, and each branch's suffix sees v and itself exactly as in its own layout, nothing else."""
+    N_v = n_vision
+    spans = [lay.attn_mask.shape[1] - N_v for lay in layouts]
+    B, S = layouts[0].attn_mask.shape[0], N_v + sum(spans)
+    mask = torch.zeros(B, S, S, dtype=torch.bool, device=layouts[0].attn_mask.device)
+    mask[:, :N_v, :N_v] = layouts[0].attn_mask[:, :N_v, :N_v]
+    start = N_v
+    for lay, n in zip(layouts, spans):
+        rows = slice(start, start + n)
+        mask[:, rows, :N_v] = lay.attn_mask[:, N_v:, :N_v]
+        mask[:, rows, rows] = lay.attn_mask[:, N_v:, N_v:]
+        start += n
+    return mask
 
 
 # -----------------------------------------------------------------------------
@@ -162,13 +174,12 @@ class TinyVLM(Backbone):
         x = (images - images.mean((2, 3), keepdim=True)) / (images.std((2, 3), keepdim=True) + 1e-2)
         return self.patch(x).flatten(2).transpose(1, 2)
 
-    def embed(self, images, instr_ids, instr_mask, queries, order):
-        """The layout of one branch and its input embeddings (B, S, D), positions added."""
-        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
+    def embed(self, vision, instr_ids, instr_mask, queries, order):
+        """The layout of one branch and its input embeddings (B, S, D), positions added, from the vision
+        token embeddings (B, N_v, D) and a checked instruction (queries.check_instruction)."""
         # pads are ignored everywhere, their ids too: any id of the vocabulary serves the embedding lookup and
         # the log-prob gather, and both are masked out (attention, instr_logp)
         instr_ids = instr_ids.masked_fill(~instr_mask, 0)
-        vision = self.embed_images(images)  # (B, N_v, D)
         B, N_v, D = vision.shape
         if instr_ids.shape[0] != B:
             raise ValueError(f"batch of {B} images but {instr_ids.shape[0]} instructions")
@@ -191,30 +202,33 @@ class TinyVLM(Backbone):
             instr_mask=layout.instr_mask)
 
     def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
-        layout, x = self.embed(images, instr_ids, instr_mask, queries, order)
+        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
+        layout, x = self.embed(self.embed_images(images), instr_ids, instr_mask, queries, order)
         for block in self.blocks:
-            x, _ = block(x, layout.attn_mask)
+            x = block(x, layout.attn_mask)
         return self.output(x, layout, instr_ids)
 
     def forward_branches(self, images, instr_ids, instr_mask, queries, orders) -> tuple[BranchOutput, ...]:
-        """The branches of `orders` over one pass of the vision prefix (Backbone.forward_branches says why
-        that is exact). The prefix v runs through the blocks once; the suffixes of all branches ([Q, l],
-        [l, Q], [l]) run side by side in one batch of n x B rows, each attending to the prefix's cached
-        keys and values and, causally, to itself."""
-        n, N_v = len(orders), self.cfg.n_vision
-        embedded = [self.embed(images, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]
-        if len({x.shape[1] for _, x in embedded}) > 1:  # 'plain' has no queries: no common suffix length
-            return super().forward_branches(images, instr_ids, instr_mask, queries, orders)
+        """The branches of `orders` in one pass over one sequence, [v | Q l | l Q] for (prior, posterior):
+        v once, then each branch's suffix, under shared_prefix_mask (Backbone.forward_branches says why that
+        is exact). NOTE: chosen over caching v's keys and values and running the suffixes against them (the
+        same FLOPs): one pass over the longer sequence launches half the small ops, and its training step
+        was ~7% faster at a VLM's proportions (benchmarks/bench_model.py)."""
+        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
+        vision = self.embed_images(images)  # (B, N_v, D), once
+        N_v = vision.shape[1]
+        embedded = [self.embed(vision, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]
         layouts = [lay for lay, _ in embedded]
-        prefix = embedded[0][1][:, :N_v]                                  # (B, N_v, D): v, the same in every order
-        prefix_mask = layouts[0].attn_mask[:, :N_v, :N_v]
-        suffix = torch.cat([x[:, N_v:] for _, x in embedded])             # (n B, S - N_v, D)
-        suffix_mask = torch.cat([lay.attn_mask[:, N_v:] for lay in layouts])  # (n B, S - N_v, S)
+        x = torch.cat([embedded[0][1][:, :N_v]] + [x[:, N_v:] for _, x in embedded], dim=1)  # (B, S', D)
+        mask = shared_prefix_mask(layouts, N_v)
         for block in self.blocks:
-            prefix, (k, v) = block(prefix, prefix_mask)
-            suffix, _ = block(suffix, suffix_mask, past=(k.repeat(n, 1, 1, 1), v.repeat(n, 1, 1, 1)))
-        suffixes = suffix.chunk(n)
-        return tuple(self.output(torch.cat([prefix, s], dim=1), lay, instr_ids) for s, lay in zip(suffixes, layouts))
+            x = block(x, mask)
+        outs, start = [], N_v
+        for lay in layouts:
+            n = lay.attn_mask.shape[1] - N_v
+            outs.append(self.output(torch.cat([x[:, :N_v], x[:, start:start + n]], dim=1), lay, instr_ids))
+            start += n
+        return tuple(outs)
 
 
 # -----------------------------------------------------------------------------

@@ -26,7 +26,7 @@ def close(got: torch.Tensor, want: torch.Tensor) -> bool:
 
 
 @pytest.mark.parametrize("K", [1, 8])
-@pytest.mark.parametrize("orders", [("posterior", "prior"), ("prior", "posterior")])
+@pytest.mark.parametrize("orders", [("posterior", "prior"), ("prior", "posterior"), ("prior", "plain")])
 def test_shared_branches_equal_full_passes(case, K, orders):
     policy = case.policy("langforce", n_queries=K)
     images, ids, mask, _ = case.batch()
@@ -35,9 +35,10 @@ def test_shared_branches_equal_full_passes(case, K, orders):
     shared = policy.backbone.forward_branches(images, ids, mask, q, orders)
     full = Backbone.forward_branches(policy.backbone, images, ids, mask, q, orders)
     assert type(policy.backbone).forward_branches is not Backbone.forward_branches  # a shared path to test
-    for s, f in zip(shared, full):
-        assert s.h_q.shape == (len(mask), K, policy.backbone.d_model)
-        assert close(s.h_q, f.h_q) and close(s.vision, f.vision)
+    for s, f, order in zip(shared, full, orders):
+        if order != "plain":
+            assert s.h_q.shape == (len(mask), K, policy.backbone.d_model) and close(s.h_q, f.h_q)
+        assert close(s.vision, f.vision)
         assert close(s.instr_logp, f.instr_logp) and torch.equal(s.instr_mask, f.instr_mask)
         assert close(s.hidden[s.valid], f.hidden[f.valid]) and torch.equal(s.valid, f.valid)
 
