@@ -316,7 +316,9 @@ class Qwen3VLBackbone(Backbone):
         each attending to the cached keys and values of its image and, causally, to itself."""
         n = len(orders)
         seqs = [self.sequence(images, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]
-        if len({seq.embeds.shape[1] for seq in seqs}) > 1:  # 'plain' has no queries: no common suffix length
+        # 'plain' has no queries: no common suffix length. NOTE: under gradient checkpointing transformers' decoder
+        # layers drop the cache (a recomputed layer would write it twice), so there both branches run in full.
+        if len({seq.embeds.shape[1] for seq in seqs}) > 1 or (self.model.is_activation_checkpointing and self.training):
             return super().forward_branches(images, instr_ids, instr_mask, queries, orders)
         first, P = seqs[0], seqs[0].prefix
         prefix = self.model.model(inputs_embeds=first.embeds[:, :P], attention_mask=first.valid[:, :P].long(),

@@ -172,6 +172,33 @@ def bench_config(config: str, batch: int, steps: int, peak: float) -> dict:
     return dict(rows=rows, time_ratio=r_time, flop_ratio=r_flops, act_ratio=r_act, act_vs_queries=lf["act"] / q["act"])
 
 
+def qwen_shared_against_two_passes(steps: int) -> None:
+    """The LangForce step on the tiny random Qwen3-VL: transformers' key-value cache over the vision block
+    against two full passes (and the baseline), time and FLOPs."""
+    try:
+        from qwen3vl import Qwen3VLBackbone
+    except ImportError:
+        print("\n[qwen3vl-tiny] skipped: transformers is not installed")
+        return
+    cfg = RunConfig()
+    built = {}
+    for arm in ("baseline", "langforce", "langforce-2pass"):
+        backbone = Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=64, seed=0)  # N_v = 4
+        method = LangForceConfig(mode=arm.split("-")[0], shared_prefix=arm != "langforce-2pass")
+        policy = LangForcePolicy(backbone, method, head_config(cfg, backbone.d_model))
+        _, (_, ids, mask, actions, state) = build("main", arm, 16)
+        built[arm] = policy, (torch.rand(16, 3, 64, 64, generator=torch.Generator().manual_seed(2)), ids, mask,
+                              actions, state)
+    t = median_times({arm: step_fn(*b) for arm, b in built.items()}, steps)
+    f = {arm: sum(flops(*b)) for arm, b in built.items()}
+    print("\n[qwen3vl-tiny] batch 16, 64 x 64 images (N_v = 4 + 2), the LangForce step")
+    for arm in built:
+        print(f"  {arm:16s} {1e3 * t[arm]:7.1f} ms {f[arm] / 1e9:6.3f} GFLOP")
+    print(f"  shared prefix / two full passes: time {t['langforce'] / t['langforce-2pass']:.2f}, "
+          f"FLOPs {f['langforce'] / f['langforce-2pass']:.2f}; LangForce / baseline: time "
+          f"{t['langforce'] / t['baseline']:.2f}, FLOPs {f['langforce'] / f['baseline']:.2f}")
+
+
 def batch_for_peak(peak: float, steps: int) -> None:
     """The main config's LangForce step at growing batches: the fraction of the matmul peak it reaches."""
     print("\n[main] LangForce step against the batch size")
@@ -236,6 +263,7 @@ def main(argv=None):
     frac = lf["flops"] / lf["step"] / peak
     print(goal(f"(d) main config at >= 20% of the matmul peak ({100 * frac:.1f}%)", frac >= 0.2))
     batch_for_peak(peak, args.steps)
+    qwen_shared_against_two_passes(args.steps)
     if not args.skip_processes:
         processes_against_threads(args.steps)
 

@@ -9,7 +9,7 @@ lengths (padding), with K = 1 and K = 8, in every mode, on both backbones.
 import pytest
 import torch
 
-from backbones import BOTH
+from backbones import BOTH, HAS_TRANSFORMERS, QWEN
 from langforce import MODES, Backbone
 
 RTOL = 1e-5
@@ -75,3 +75,16 @@ def test_guided_acting_runs_the_shared_branches(case):
         policy.cfg.shared_prefix = shared
         chunks.append(policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0), guidance=2.0))
     assert close(*chunks)
+
+
+@pytest.mark.skipif(not HAS_TRANSFORMERS, reason="qwen3vl.py needs transformers")
+def test_qwen_under_gradient_checkpointing_gives_the_reference():
+    """Checkpointed decoder layers drop transformers' key-value cache; the adapter then runs both branches in
+    full (it crashed on the missing cache before)."""
+    policy = QWEN.policy()
+    policy.backbone.model.activation_checkpointing_enable()
+    policy.train()
+    batch = QWEN.batch()
+    terms, grads = loss_and_grads(policy, batch, shared=True)
+    ref_terms, ref_grads = loss_and_grads(policy, batch, shared=False)
+    assert close(terms["total"], ref_terms["total"]) and all(close(grads[n], g) for n, g in ref_grads.items())
