@@ -26,8 +26,8 @@ NOTE (deviations):
 - The same flags give the same optimisation at any N, not the same numbers: each rank draws the noise of its
   own share, so the noise differs with N. tests/test_distributed.py pins what is equal (two ranks against one
   process that replays each rank's share with that rank's stream).
-- Mixed precision is bf16 autocast over float32 weights for DDP and FSDP2 alike (train.py), not FSDP2's
-  MixedPrecisionPolicy: one recipe for both, at the price of all-gathering float32 rather than bf16 shards.
+- Mixed precision keeps float32 weights and optimizer state: bf16 autocast (train.py) and, under FSDP2, the
+  decoder layers in bf16 by FSDP2's MixedPrecisionPolicy (gradients reduced in float32), see `wrap`.
 """
 
 import contextlib
@@ -194,18 +194,23 @@ def decoder_layers(policy: nn.Module) -> nn.ModuleList:
                          f"{type(policy.backbone).__name__} has none: train it with DDP (no --fsdp)") from None
 
 
-def wrap(policy: nn.Module, d: Dist, fsdp: bool = False, find_unused: bool = False) -> nn.Module:
+def wrap(policy: nn.Module, d: Dist, fsdp: bool = False, find_unused: bool = False, bf16: bool = False) -> nn.Module:
     """The module that training calls: `policy.loss` as forward, under DDP (world > 1) or FSDP2 (`fsdp`).
 
     FSDP2 shards each decoder layer of the text model as its own unit (its weights are gathered just before
     it runs and freed after), then everything else (vision tower, embeddings, queries, head) as the root unit.
+    With `bf16` the decoder layers gather bf16 copies of their float32 shards and reduce the gradients in
+    float32 (FSDP2's MixedPrecisionPolicy): autocast alone would gather float32 and keep a bf16 copy of every
+    layer's weights for the whole forward (its cast cache). The root unit stays under autocast.
     `find_unused`: some parameters get no gradient in this mode (DDP must then look for them each step).
     """
     module = LossModule(policy)
     if fsdp:
-        from torch.distributed.fsdp import fully_shard
+        from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
+        mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32) if bf16 else \
+            MixedPrecisionPolicy()
         for layer in decoder_layers(policy):
-            fully_shard(layer)
+            fully_shard(layer, mp_policy=mp)
         fully_shard(module)
         return module
     if d.world == 1:

@@ -348,7 +348,7 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
     if d.rank:  # rank 0 keeps the stream of one process; every rank draws the noise of its own share
         torch.manual_seed(distributed.rank_seed(cfg.seed, d.rank))
     # only langforce's loss reaches every parameter (its LLR reads the LM head, which Qwen3-VL does not tie)
-    model = distributed.wrap(policy, d, fsdp=cfg.fsdp, find_unused=cfg.mode != "langforce")
+    model = distributed.wrap(policy, d, fsdp=cfg.fsdp, find_unused=cfg.mode != "langforce", bf16=cfg.bf16)
     opt = torch.optim.AdamW(param_groups(policy, cfg), weight_decay=0.01)  # after wrap: FSDP2's shards
     # the evaluated weights: an EMA (Diffusion Policy's schedule, decay 1 - (1 + step)^-0.75 up to cfg.ema)
     ema = copy.deepcopy(policy).requires_grad_(False) if cfg.ema else None
@@ -376,13 +376,15 @@ def train(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | 
     def checkpoint():
         rngs = distributed.gather_rng(device)  # collectives first: every rank takes part
         weights, opt_state = distributed.full_state(model, opt) if cfg.fsdp else (policy.state_dict(), opt.state_dict())
-        if not d.main:
-            return
-        ck = dict(model=weights, opt=opt_state, step=step, log=log, acc=acc, rng=rngs, gen=gen.get_state(),
-                  config=cfg.saved())
-        if ema is not None:
-            ck["ema"] = ema.state_dict()
-        atomic_write(ckpt_path, lambda p: torch.save(ck, p))
+        if d.main:
+            ck = dict(model=weights, opt=opt_state, step=step, log=log, acc=acc, rng=rngs, gen=gen.get_state(),
+                      config=cfg.saved())
+            if ema is not None:
+                ck["ema"] = ema.state_dict()
+            atomic_write(ckpt_path, lambda p: torch.save(ck, p))
+        # no rank goes on before the file is there: a rank that resumed next from an older one (or from none)
+        # would run other steps than rank 0 and wait forever in a collective
+        distributed.barrier()
 
     def evaluated() -> LangForcePolicy | None:
         """The weights to evaluate, on rank 0 (None on the others): under FSDP2, gathered into a plain policy."""

@@ -141,20 +141,36 @@ def test_resume_refuses_a_checkpoint_of_another_world_size(two_ranks, tmp_path, 
         train.train(CFG, "runs/whole", resume=True)
 
 
+FSDP_CFG = train.RunConfig(mode="langforce", regime="ambiguous", backbone="qwen3vl-tiny", obs="pixels", steps=3,
+                           batch_size=4, n_demos=4, eval_episodes=1, cmi_states=1, eval_every=0, fsdp=True)
+
+
 @pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the tiny Qwen3-VL needs transformers")
 def test_fsdp2_on_two_gloo_ranks_trains_what_one_process_trains(tmp_path, monkeypatch):
     """FSDP2 (each decoder layer of the tiny Qwen3-VL its own unit, the rest the root) on the CPU, against the
     same one-process reference; its checkpoint holds the full weights, and a resumed run ends where it ends."""
-    cfg = train.RunConfig(mode="langforce", regime="ambiguous", backbone="qwen3vl-tiny", obs="pixels", steps=3,
-                          batch_size=4, n_demos=4, eval_episodes=1, cmi_states=1, eval_every=0, fsdp=True)
-    spawn(tmp_path, [("train", (cfg, "runs/whole"), {}),
-                     ("train", (cfg, "runs/cut"), dict(stop_after=1)),
-                     ("train", (cfg, "runs/cut"), dict(resume=True))])
+    spawn(tmp_path, [("train", (FSDP_CFG, "runs/whole"), {}),
+                     ("train", (FSDP_CFG, "runs/cut"), dict(stop_after=1)),
+                     ("train", (FSDP_CFG, "runs/cut"), dict(resume=True))])
     monkeypatch.chdir(tmp_path)
-    policy, _ = one_process(cfg)
+    policy, _ = one_process(FSDP_CFG)
     whole = stored("runs/whole")
     assert_same(whole["model"], policy.state_dict(), atol=1e-5)
     assert_same(whole["model"], stored("runs/cut")["model"], atol=0)
+
+
+@pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the tiny Qwen3-VL needs transformers")
+@pytest.mark.xfail(strict=True, reason="qwen3vl.py's float32 LM head still runs under autocast, in bf16 "
+                                       "(index_put: Float destination, BFloat16 source); remove once it does not")
+def test_fsdp2_with_bf16_computes_the_layers_in_bf16_and_keeps_float32_weights(tmp_path, monkeypatch):
+    cfg = train.dataclasses.replace(FSDP_CFG, steps=1, bf16=True)
+    spawn(tmp_path, [("train", (cfg, "runs/bf16"), {})])
+    monkeypatch.chdir(tmp_path)
+    mixed, start = stored("runs/bf16")["model"], train.make_policy(cfg).state_dict()
+    assert {v.dtype for v in mixed.values() if v.is_floating_point()} == {torch.float32}
+    assert all(torch.isfinite(v).all() for k, v in mixed.items() if k != "gate_nll_ema")  # NaN until a gate runs
+    layer = "backbone.model.model.language_model.layers.0.mlp.down_proj.weight"
+    assert not torch.equal(mixed[layer], start[layer])
 
 
 # -----------------------------------------------------------------------------
