@@ -215,11 +215,11 @@ def wrap(policy: nn.Module, d: Dist, fsdp: bool = False, find_unused: bool = Fal
         return module
     if d.world == 1:
         return module
-    # broadcast_buffers off: no buffer changes in training (the shortcut gate's EMA, the one that would, is
-    # not an option of train.py), so rank 0's need not be copied to the others before every forward
+    # no buffer changes in training (the shortcut gate's EMA, the one that would, is not an option of
+    # train.py), so rank 0's need not be copied to the others before every forward
     on_gpu = next(policy.parameters()).is_cuda
     return nn.parallel.DistributedDataParallel(module, device_ids=[torch.cuda.current_device()] if on_gpu else None,
-                                               broadcast_buffers=False, find_unused_parameters=find_unused)
+                                               forward_sync_buffers=False, find_unused_parameters=find_unused)
 
 
 def full_state(module: nn.Module, opt: torch.optim.Optimizer | None = None) -> tuple[dict, dict | None]:
