@@ -156,10 +156,12 @@ def gather_queries(hidden: torch.Tensor, layout: Layout) -> torch.Tensor:
 def instruction_logprobs(hidden: torch.Tensor, layout: Layout, instr_ids: torch.Tensor, lm_head: nn.Module) -> torch.Tensor:
     """log p(l_j | everything before l_j) for every instruction slot, (B, L) float32, 0 on pads.
 
-    The LM head runs only at the L predictor positions, in float32 (a real vocabulary is ~152k wide).
+    The LM head runs only at the L predictor positions, in float32 (a real vocabulary is ~152k wide), also
+    inside the caller's bf16 autocast.
     """
     h = hidden[:, layout.pred_pos].float()                 # (B, L, D)
-    logp = F.log_softmax(lm_head(h).float(), dim=-1)       # (B, L, V)
+    with torch.autocast(h.device.type, enabled=False):
+        logp = F.log_softmax(lm_head(h).float(), dim=-1)   # (B, L, V)
     logp = logp.gather(-1, instr_ids.unsqueeze(-1)).squeeze(-1)  # (B, L)
     return logp.masked_fill(~layout.instr_mask, 0.0)
 

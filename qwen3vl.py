@@ -294,9 +294,11 @@ class Qwen3VLBackbone(Backbone):
         """What the method reads from the last layer's hidden states (B, S, D)."""
         b, j = seq.real
         # NOTE: the LM head runs in float32 at the positions that predict a real instruction token (the token
-        # before predicts it): in bf16 its logits cost up to ~0.02 nats per token of the logged LLR.
-        logits = F.linear(hidden[b, seq.instr_pos - 1].float(), self.model.lm_head.weight.float())  # (N_real, V)
-        logp = F.log_softmax(logits, dim=-1).gather(1, seq.targets[:, None]).squeeze(1)
+        # before predicts it), also inside the caller's bf16 autocast: in bf16 its logits cost up to ~0.02 nats
+        # per token of the logged LLR.
+        with torch.autocast(hidden.device.type, enabled=False):
+            logits = F.linear(hidden[b, seq.instr_pos - 1].float(), self.model.lm_head.weight.float())  # (N_real, V)
+            logp = F.log_softmax(logits, dim=-1).gather(1, seq.targets[:, None]).squeeze(1)
         instr_logp = torch.zeros(instr_mask.shape, device=hidden.device).index_put((b, j), logp)  # (B, L), 0 on pads
         hidden = hidden.float()
         return BranchOutput(hidden=hidden, valid=seq.valid, vision=hidden[:, seq.vision_pos],

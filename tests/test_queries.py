@@ -92,3 +92,15 @@ def test_bad_order_and_bad_instructions():
         check_instruction(torch.tensor([[0, 3]]), torch.tensor([[False, True]]), vocab_size=10)
     with pytest.raises(ValueError, match="float32"):
         check_instruction(torch.zeros(1, 2), torch.ones(1, 2, dtype=torch.bool), vocab_size=10)
+
+
+def test_instruction_logprobs_stay_float32_inside_a_bf16_autocast():
+    torch.manual_seed(0)
+    mask = torch.tensor([[True, True, False], [True, True, True]])
+    layout = build_layout(2, mask, 2, "prior")
+    hidden, lm_head = torch.randn(2, layout.valid.shape[1], 16), torch.nn.Linear(16, 50, bias=False)
+    ids = torch.randint(1, 50, (2, 3)).masked_fill(~mask, 0)
+    want = instruction_logprobs(hidden, layout, ids, lm_head)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = instruction_logprobs(hidden, layout, ids, lm_head)
+    assert got.dtype == torch.float32 and torch.equal(got, want)

@@ -106,11 +106,14 @@ def test_resize_to_is_saved_with_the_model_and_a_different_one_is_refused(tmp_pa
         Qwen3VLBackbone.from_pretrained(str(tmp_path), WORDS, resize_to=32)
 
 
-def test_instruction_logprobs_come_from_float32_logits_when_the_model_runs_in_bfloat16():
+@pytest.mark.parametrize("bf16", ["weights", "autocast"])
+def test_instruction_logprobs_come_from_float32_logits_when_the_model_runs_in_bfloat16(bf16):
     backbone = Qwen3VLBackbone.tiny_random(WORDS, image_size=SIZE, max_instr_len=8)
-    backbone.model.to(torch.bfloat16)
+    if bf16 == "weights":
+        backbone.model.to(torch.bfloat16)
     images, ids, mask, _ = QWEN.batch()
-    out = backbone.forward_branch(images, ids, mask, None, "plain")
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16 == "autocast"):
+        out = backbone.forward_branch(images, ids, mask, None, "plain")
     W = backbone.model.lm_head.weight.float()
     first = QWEN.first_instr_pos(mask, "plain")
     for b in range(ids.shape[0]):
