@@ -7,7 +7,8 @@ interface. One branch is one pass over the sequence that queries.build_layout la
     posterior  [v, l, Q]   (Eq. 6)
     plain      [v, l]      (the QwenGR00T baseline)
 
-and returns the last-layer hidden states, H_Q and log p(l_j | what precedes l_j) (Eq. 7).
+and returns the last-layer hidden states, H_Q and log p(l_j | what precedes l_j) (Eq. 7). `forward_branches`
+runs several branches in one pass over [v | suffix_1 | suffix_2 ..], v computed once (shared_prefix_mask).
 
 Conventions
 - v, one of two vision towers (`VLMConfig.vision`):
