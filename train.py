@@ -4,6 +4,7 @@
     python train.py --ambiguous      ambiguous data (H(l|v) = log #tasks)
     python train.py --rho 0.1        graded: a fraction rho of the scenes is ambiguous
     python train.py --quick          the same path on tiny budgets (CI; --help says what it sets)
+    torchrun --nproc_per_node N train.py ...   each run as one policy across N processes (distributed.py)
 
 (The claims study and the cue calibration sit on top of this file: `python claims.py [--calibrate]`.)
 
@@ -15,7 +16,9 @@ methods go to parallel one-thread processes. Every loss term is logged separatel
 measure's mean and 95% interval over seeds, in a table and plots.
 
 `RunConfig` is evaluate.EvalConfig (the world, the chunk length, the evaluation budget) plus the model and
-the training budget.
+the training budget. Under torchrun `--batch-size` is the global batch, split into equal shares over the
+ranks; rank 0 alone writes and evaluates (README, "More than one GPU"). For a real Qwen3-VL the weights stay
+float32 (`--bf16` autocasts the compute) and the backbone has its own learning rate (`--backbone-lr`).
 """
 
 import argparse

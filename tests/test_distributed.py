@@ -160,8 +160,6 @@ def test_fsdp2_on_two_gloo_ranks_trains_what_one_process_trains(tmp_path, monkey
 
 
 @pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the tiny Qwen3-VL needs transformers")
-@pytest.mark.xfail(strict=True, reason="qwen3vl.py's float32 LM head still runs under autocast, in bf16 "
-                                       "(index_put: Float destination, BFloat16 source); remove once it does not")
 def test_fsdp2_with_bf16_computes_the_layers_in_bf16_and_keeps_float32_weights(tmp_path, monkeypatch):
     cfg = train.dataclasses.replace(FSDP_CFG, steps=1, bf16=True)
     spawn(tmp_path, [("train", (cfg, "runs/bf16"), {})])
