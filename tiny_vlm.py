@@ -175,12 +175,16 @@ class TinyVLM(Backbone):
         x = (images - images.mean((2, 3), keepdim=True)) / (images.std((2, 3), keepdim=True) + 1e-2)
         return self.patch(x).flatten(2).transpose(1, 2)
 
-    def embed(self, vision, instr_ids, instr_mask, queries, order):
-        """The layout of one branch and its input embeddings (B, S, D), positions added, from the vision
-        token embeddings (B, N_v, D) and a checked instruction (queries.check_instruction)."""
+    def instruction(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> torch.Tensor:
+        """The checked instruction ids (queries.check_instruction) with every pad slot set to id 0."""
+        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
         # pads are ignored everywhere, their ids too: any id of the vocabulary serves the embedding lookup and
         # the log-prob gather, and both are masked out (attention, instr_logp)
-        instr_ids = instr_ids.masked_fill(~instr_mask, 0)
+        return instr_ids.masked_fill(~instr_mask, 0)
+
+    def embed(self, vision, instr_ids, instr_mask, queries, order):
+        """The layout of one branch and its input embeddings (B, S, D), positions added, from the vision
+        token embeddings (B, N_v, D) and the ids that `instruction` returns."""
         B, N_v, D = vision.shape
         if instr_ids.shape[0] != B:
             raise ValueError(f"batch of {B} images but {instr_ids.shape[0]} instructions")
@@ -199,11 +203,11 @@ class TinyVLM(Backbone):
         return BranchOutput(
             hidden=hidden, valid=layout.valid, vision=hidden[:, layout.vision_pos],
             h_q=gather_queries(hidden, layout) if len(layout.query_pos) else None,
-            instr_logp=instruction_logprobs(hidden, layout, instr_ids.masked_fill(~layout.instr_mask, 0), self.lm_head),
+            instr_logp=instruction_logprobs(hidden, layout, instr_ids, self.lm_head),
             instr_mask=layout.instr_mask)
 
     def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
-        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
+        instr_ids = self.instruction(instr_ids, instr_mask)
         layout, x = self.embed(self.embed_images(images), instr_ids, instr_mask, queries, order)
         for block in self.blocks:
             x = block(x, layout.attn_mask)
@@ -215,7 +219,7 @@ class TinyVLM(Backbone):
         is exact). NOTE: chosen over caching v's keys and values and running the suffixes against them (the
         same FLOPs): one pass over the longer sequence launches half the small ops, and its training step
         was ~7% faster at a VLM's proportions (benchmarks/bench_model.py)."""
-        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
+        instr_ids = self.instruction(instr_ids, instr_mask)
         vision = self.embed_images(images)  # (B, N_v, D), once
         N_v = vision.shape[1]
         embedded = [self.embed(vision, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]

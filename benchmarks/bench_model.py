@@ -20,6 +20,7 @@ Then the batch at which the main config's LangForce step reaches 20% of the matm
 throughput run as 1 process x 2 threads against 2 processes x 1 thread.
 """
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -46,7 +47,7 @@ def build(config: str, arm: str, batch: int):
     cfg = RunConfig(mode=arm.split("-")[0])
     vlm = vlm_config(cfg)
     if config == "vlm":
-        vlm = type(vlm)(**{**vlm.__dict__, "n_objects": 128, "d_model": 256, "n_layers": 4, "n_heads": 8})
+        vlm = dataclasses.replace(vlm, n_objects=128, d_model=256, n_layers=4, n_heads=8)
     torch.manual_seed(0)
     method = LangForceConfig(mode=cfg.mode, n_queries=cfg.n_queries, shared_prefix=arm != "langforce-2pass")
     policy = LangForcePolicy(TinyVLM(vlm), method, head_config(cfg, vlm.d_model))
@@ -127,8 +128,8 @@ def median_times(fns: dict, steps: int, warmup: int = 3) -> dict:
     return {k: median(v) for k, v in times.items()}
 
 
-def matmul_peak(threads: int) -> float:
-    """FLOP/s of a 1024 x 1024 fp32 torch.mm loop at this thread count (the best of 5 medians)."""
+def matmul_peak() -> float:
+    """FLOP/s of a 1024 x 1024 fp32 torch.mm loop at torch's current thread count (the best of 5 medians)."""
     a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
     best = 0.0
     for _ in range(5):
@@ -245,7 +246,7 @@ def main(argv=None):
         print(json.dumps(throughput(args.worker, args.steps)))
         return
     torch.set_num_threads(args.threads)
-    peak = matmul_peak(args.threads)
+    peak = matmul_peak()
     print(f"threads {args.threads}; fp32 matmul peak (1024 x 1024 torch.mm) {peak / 1e9:.1f} GFLOP/s")
     main_cfg = bench_config("main", args.batch, args.steps, peak)
     vlm = bench_config("vlm", 8, max(3, args.steps // 2), peak)

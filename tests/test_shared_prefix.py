@@ -4,7 +4,7 @@ Both branches start with v, and v attends only to v, so computing v once must ch
 The reference is Backbone's default forward_branches, which runs each branch through forward_branch in
 full; the shared path must give the same H_Q of both branches, the same instruction log-probs, the same
 loss terms and the same gradient of every parameter, to 1e-5 relative, on a batch of mixed instruction
-lengths (padding), with K = 1 and K = 8, in every mode, on both backbones.
+lengths (padding), with K = 1 and K = 8, on both backbones; the other modes run one branch, one pass.
 """
 import pytest
 import torch
@@ -53,18 +53,27 @@ def loss_and_grads(policy, batch, shared: bool):
 
 
 @pytest.mark.parametrize("K", [1, 8])
-@pytest.mark.parametrize("mode", MODES)
-def test_shared_prefix_gives_the_reference_loss_terms_and_every_gradient(case, mode, K):
-    kw = dict(n_queries=K) if mode in ("queries", "langforce") else {}
-    policy = case.policy(mode, **kw)
+def test_shared_prefix_gives_the_reference_loss_terms_and_every_gradient(case, K):
+    policy = case.policy("langforce", n_queries=K)
     batch = case.batch()
     terms, grads = loss_and_grads(policy, batch, shared=True)
     ref_terms, ref_grads = loss_and_grads(policy, batch, shared=False)
-    for k, v in ref_terms.items():
-        assert torch.isnan(v) if k in ("fm_prior", "llr", "nll_prior") and mode != "langforce" else close(terms[k], v), k
+    assert terms.keys() == ref_terms.keys() and all(close(terms[k], v) for k, v in ref_terms.items())
     assert grads and grads.keys() == ref_grads.keys()
     bad = [n for n, g in ref_grads.items() if not close(grads[n], g)]
     assert not bad, f"gradients differ beyond {RTOL} relative: {bad}"
+
+
+@pytest.mark.parametrize("mode", [m for m in MODES if m != "langforce"])
+def test_the_other_modes_train_on_one_backbone_pass(case, mode, monkeypatch):
+    """Only LangForce has a second branch; the other modes' loss runs the acting branch alone."""
+    policy = case.policy(mode)
+    calls = []
+    one, many = policy.backbone.forward_branch, policy.backbone.forward_branches
+    monkeypatch.setattr(policy.backbone, "forward_branch", lambda *a: calls.append(a[-1]) or one(*a))
+    monkeypatch.setattr(policy.backbone, "forward_branches", lambda *a: calls.append(a[-1]) or many(*a))
+    policy.loss(*case.batch())
+    assert calls == [policy.acting_order]
 
 
 def test_guided_acting_runs_the_shared_branches(case):
