@@ -17,18 +17,18 @@ vision-only arm is the exception the claim is about: it is gated on goal-driven 
 tells it the task); elsewhere the verdict is "not decidable: below competence", naming the arms and their
 success. C4's cells are gated one by one.
 
-Measures. On 32 x 32 pixels, closed-loop success stayed near the floor at a CPU budget (5-15% after 1500
-steps, for every method); on object tokens (the default observation) the baseline needs about 3000-4000
-steps to reach 0.7-0.85 (README), more than GRID_BUDGET gives a run, so the competence gate below is what
-decides whether a verdict is drawn. The verdicts use the open-loop task choice of evaluate.intent: which task's
-expert chunk the policy's first sampled chunk is nearer to, pairwise (chance 1/2). The closed-loop numbers are
-reported beside them. The "words score" is the mean of the task-choice accuracy with no cue (ood_nocue)
-and the rate of choosing the instructed task when block and goal both contradict the cue (cf_both).
+Measures. The verdicts use the open-loop task choice of evaluate.intent: which task's expert chunk the
+policy's first sampled chunk is nearer to, pairwise (chance 1/2); the closed-loop numbers are reported
+beside them, and the competence gate above decides whether a verdict is drawn at all (the README gives
+the steps a competent policy needs). The "words score" is the mean of the task-choice accuracy with no
+cue (ood_nocue) and the rate of choosing the instructed task when block and goal both contradict the cue
+(cf_both).
 
 The grid: the ambiguous fraction rho in RHOS x pretraining {off, on} x {baseline, langforce} x SEEDS, plus
 vision-only on goal-driven and ambiguous data, plus the ablations (beta = 0, lambda = 0, K) at one cell.
-The budgets (steps, demos, episodes) are fixed in GRID_BUDGET so that the whole study fits in 60 minutes
-on 2 cores; they were set from the timing of one run, not from any result.
+The budgets (steps, demos, episodes) are fixed in GRID_BUDGET and STUDY_MINUTES caps the wall time; they
+were set from the timing of one run, not from any result, and at GRID_BUDGET's steps the policies are
+below the competence gate (README, "The claims study"), so a study at these budgets decides nothing.
 """
 
 import argparse
@@ -43,7 +43,10 @@ import numpy as np
 import torch
 
 import evaluate
+import report
+import runs
 import train
+from langforce import LangForceConfig
 from train import RunConfig
 
 RHOS = (0.0, 0.1, 0.3)  # NOTE: docs/notes.md section 6 sweeps 0, 0.05, 0.1, 0.2, 0.3; three fit the hour
@@ -65,7 +68,7 @@ def paired(a: list[float], b: list[float]) -> tuple[float, float, float]:
     if len(a) != len(b) or not a:
         return float("nan"), float("nan"), float("nan")
     d = np.asarray(a, float) - np.asarray(b, float)
-    mean, ci = train.mean_ci(d)
+    mean, ci = report.mean_ci(d)
     ci = 0.0 if math.isnan(ci) else ci
     return mean, mean - ci, mean + ci
 
@@ -92,10 +95,6 @@ def both(*verdicts) -> str:
 # -----------------------------------------------------------------------------
 # the grid
 
-def cell_key(cfg: RunConfig) -> str:
-    return f"{'pre' if cfg.pretrain else 'scratch'}_rho{cfg.rho:g}_{cfg.regime}"
-
-
 def grid(cue_strength: float) -> list[RunConfig]:
     """Every run of the study, most informative first, so that a deadline cuts the least."""
     base = RunConfig(cue_strength=cue_strength, **GRID_BUDGET)
@@ -117,7 +116,7 @@ def grid(cue_strength: float) -> list[RunConfig]:
 
 def select(results, **want) -> list[dict]:
     """Results whose config matches `want`, sorted by seed (so lists pair up by seed)."""
-    defaults = dict(lam=0.3, beta=0.1, n_queries=8)
+    defaults = {k: getattr(LangForceConfig, k) for k in ("lam", "beta", "n_queries")}
     keep = [r for r in results if all(r["config"].get(k) == v for k, v in {**defaults, **want}.items())]
     return sorted(keep, key=lambda r: r["config"]["seed"])
 
@@ -131,7 +130,7 @@ def judge(results: list[dict]) -> list[dict]:
     det = dict(regime="deterministic", rho=0.0, pretrain=False)
     amb = dict(regime="ambiguous", rho=0.0, pretrain=False)
     pre = dict(regime="graded", **ABLATION_CELL)
-    fmt = lambda xs: " ± ".join(map(train.num, train.mean_ci(xs)))
+    fmt = lambda xs: " ± ".join(map(report.num, report.mean_ci(xs)))
     out = []
 
     def get(metric, mode, **want):
@@ -164,7 +163,7 @@ def judge(results: list[dict]) -> list[dict]:
     v, b = get("intent_train_words", "vision_only", **amb), get("intent_train_words", "baseline", **amb)
     sv, sb = get("id_success", "vision_only", **amb), get("id_success", "baseline", **amb)
     g = greater(b, v)
-    at_chance = ("reproduced" if v and train.mean_ci(v)[0] <= 0.5 + 0.1 else "not reproduced", "")
+    at_chance = ("reproduced" if v and report.mean_ci(v)[0] <= 0.5 + 0.1 else "not reproduced", "")
     claim("C2", "vision-only falls to chance on ambiguous data, the baseline succeeds", "LIBERO-Goal 9.8 vs 97.4",
           f"task choice {fmt(v)} vs {fmt(b)} (chance 0.5); success {fmt(sv)} vs {fmt(sb)}", both(g, at_chance),
           "baseline > vision-only: " + g[1] + "; vision-only <= chance + 0.1", needs=(v, b),
@@ -266,7 +265,7 @@ def steps_to_solve(cfg: RunConfig, out_dir: str, every: int) -> tuple[int | None
     step at which it reaches the threshold (None if never)."""
     curve = []
     for stop in range(every, cfg.steps + 1, every):
-        policy = train.train(cfg, out_dir, resume=True, stop_after=stop)
+        policy = train.train_policy(cfg, out_dir, resume=True, stop_after=stop)
         curve.append((stop, evaluate.intent(evaluate.policy_fn(policy, seed=2), cfg, "train")["intent_train_words"]))
         if curve[-1][1] >= CALIBRATION_THRESHOLD:
             return stop, curve
@@ -300,7 +299,7 @@ def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], 
     result = dict(threshold=CALIBRATION_THRESHOLD, vision_only_by_strength=rows,
                   words_only=dict(steps=words_steps, curve=res[-1][1]), chosen_cue_strength=chosen,
                   wall_s=time.time() - t0)
-    train.save_json(result, f"{out}/calibration.json")
+    runs.save_json(result, f"{out}/calibration.json")
     print(json.dumps(result, indent=1))
     return result
 
@@ -315,7 +314,7 @@ def study(out: str = "runs/claims", workers: int = 2) -> list[dict]:
         calibrate(workers=workers)
     cue = json.load(open(cal_path))["chosen_cue_strength"]
     cfgs = grid(cue)
-    results = train.run_many(cfgs, out, resume=True, workers=workers, deadline=t0 + STUDY_MINUTES * 60)
+    results = train.run_all(cfgs, out, resume=True, workers=workers, deadline=t0 + STUDY_MINUTES * 60)
     claims = judge(results)
     wall = time.time() - t0
     # the paper's pilot figure (vision-only vs full on goal-driven data) and the method comparison
@@ -324,11 +323,11 @@ def study(out: str = "runs/claims", workers: int = 2) -> list[dict]:
                        ("langforce_vs_baseline_pretrained_rho0.1", dict(regime="graded", **ABLATION_CELL))):
         rs = [r for m in ("baseline", "vision_only", "langforce") for r in select(results, mode=m, **want)]
         os.makedirs(f"{out}/{name}", exist_ok=True)
-        train.plot_results(rs, f"{out}/{name}")
-    train.save_json(dict(claims=claims, cue_strength=cue, budget=GRID_BUDGET, wall_s=wall,
+        report.plot_results(rs, f"{out}/{name}")
+    runs.save_json(dict(claims=claims, cue_strength=cue, budget=GRID_BUDGET, wall_s=wall,
                          runs=[{k: v for k, v in r.items() if k != "log"} for r in results]), f"{out}/claims.json")
     text = claims_markdown(claims, wall, len(results))
-    train.atomic_write(f"{out}/claims.md", lambda p: open(p, "w").write(text))
+    runs.atomic_write(f"{out}/claims.md", lambda p: open(p, "w").write(text))
     print(text)
     return claims
 

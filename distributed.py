@@ -71,6 +71,23 @@ def check_device(device: str) -> None:
                          f"give torchrun --nproc_per_node <= {torch.cuda.device_count()}")
 
 
+def check_command(workers: int | None, batch_size: int, device: str, fsdp: bool) -> int:
+    """The worker processes of a command (ValueError naming what does not fit): under torchrun 1, the ranks
+    being the parallelism, with a global batch they divide and a device each can have; else `workers`, by
+    default 2 or the cores if fewer."""
+    if not launched():
+        if fsdp:
+            raise ValueError("--fsdp shards the model over the ranks of torchrun: launch with "
+                             "torchrun --nproc_per_node N train.py --fsdp ...")
+        return min(2, os.cpu_count() or 1) if workers is None else workers
+    if workers not in (None, 1):
+        raise ValueError(f"--workers {workers}: under torchrun every rank trains each run together with the "
+                         f"others, one run after another; give --workers 1 or leave it out")
+    check_divides(batch_size, int(os.environ["WORLD_SIZE"]))
+    check_device(device)
+    return 1
+
+
 def setup(device: str) -> Dist:
     """Join the torchrun job, if any: the process group with the backend of `device` (gloo on CPU, nccl on
     CUDA, where "cuda" then means this rank's GPU, cuda:LOCAL_RANK). Without torchrun: rank 0 of 1 and no

@@ -38,12 +38,13 @@ sampling noise, so that the same seed gives the same number:
 6. Guided sampling (langforce only, `guided_w<w>_*`): with the prior branch as the negative condition,
      v_w = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)),   w in {0, 1, 2, 3}   (w = 1: plain sampling),
    success with no cue and the words rate on cf_both. Chance as in 1 and 2.
-7. Caption NLL (`caption_nll`, stand-in VLM only): the NLL per token of true held-out captions in the
-   plain branch [v, l]: how much of its "pretrained" language the backbone kept (claim C8). Chance log |V|.
+7. Caption NLL (`caption_nll`): the NLL per token of true held-out captions in the plain branch [v, l]:
+   how much of its (stand-in) pretrained language the backbone kept (claim C8). Chance log |V|.
 
 `EvalConfig` holds what the measures need: the world, the chunk length and the evaluation budget;
-train.RunConfig extends it with the model and the training budget. This file imports the method and the
-world, never train.py.
+train.RunConfig extends it with the model and the training budget. The closed loop itself is `rollout`:
+the world's envs in lockstep, driven by a batched policy callable (`policy_fn`). This file imports the
+method's interface and the world, never train.py.
 """
 
 import dataclasses
@@ -55,22 +56,19 @@ import torch
 
 import toy_env
 from langforce import LangForcePolicy
-from tiny_vlm import TinyVLM
 
 
 # -----------------------------------------------------------------------------
 # config
 
-@dataclass
-class EvalConfig:
-    """What the measures need: the world (regime, rho, cue, what the policy sees, action semantics), the chunk
-    length T and how many of its actions run in closed loop, and the evaluation budget. train.RunConfig
-    extends it with the model and the training budget. Validated on construction."""
-    regime: str = "deterministic"  # toy_env regime of the training data
-    rho: float = 0.0            # ambiguous fraction for regime 'graded'
-    cue_strength: float = 1.0   # how visible the scene's task cue is (toy_env; set by claims.py --calibrate)
-    obs: str = "objects"        # what the policy sees of v: "objects" (toy_env.object_features) or "pixels"
+@dataclass(frozen=True)
+class EvalConfig(toy_env.EnvConfig):
+    """What the measures need: the world (every field of toy_env.EnvConfig, the training split's), what the
+    policy sees of it, the chunk length T and how many of its actions run in closed loop, and the evaluation
+    budget. train.RunConfig extends it with the model and the training budget. Validated on construction."""
+    # NOTE: the run's chunks are absolute target positions; toy_env.EnvConfig's own default is "delta" steps
     action: str = "target"      # toy_env action semantics of the chunks: "target" positions or "delta" steps
+    obs: str = "objects"        # what the policy sees of v, one of toy_env.OBS_KINDS: "objects" or "pixels"
     horizon: int = 8            # T, action chunk length
     n_action_steps: int = 4     # actions executed per chunk in closed loop
     eval_episodes: int = 100    # episodes (scenes) per evaluation split
@@ -79,27 +77,19 @@ class EvalConfig:
     device: str = "cpu"         # torch device ('cuda' for a real Qwen3-VL)
 
     def __post_init__(self):
-        if self.obs not in ("objects", "pixels"):
-            raise ValueError(f"obs must be 'objects' or 'pixels', got {self.obs!r}")
+        super().__post_init__()  # the world's fields
+        if self.obs not in toy_env.OBS_KINDS:
+            raise ValueError(f"obs must be one of {toy_env.OBS_KINDS}, got {self.obs!r}")
         for name in ("horizon", "n_action_steps", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.n_action_steps > self.horizon:
             raise ValueError(f"n_action_steps {self.n_action_steps} exceeds the horizon {self.horizon}")
 
-    @property
-    def obs_key(self) -> str:
-        """The entry of toy_env's observation that the policy reads as v."""
-        return "image" if self.obs == "pixels" else "objects"
-
-    @property
-    def data_key(self) -> str:
-        """The same in toy_env.generate_dataset's arrays."""
-        return "images" if self.obs == "pixels" else "objects"
-
     def env_config(self, split: str = "train") -> "toy_env.EnvConfig":
-        return toy_env.EnvConfig(regime=self.regime, rho=self.rho, cue_strength=self.cue_strength, split=split,
-                                 action=self.action)
+        """The world of this config, on `split`."""
+        world = {f.name: getattr(self, f.name) for f in dataclasses.fields(toy_env.EnvConfig)}
+        return toy_env.EnvConfig(**(world | dict(split=split)))
 
 
 # -----------------------------------------------------------------------------
@@ -120,27 +110,27 @@ def load_data(cfg: EvalConfig, n_demos: int, seed: int) -> dict:
                                     cache_dir="data", progress=False)
 
 
-def caption_dataset(env_cfg, n_scenes: int, seed: int, obs_key: str = "objects") -> tuple[np.ndarray, np.ndarray]:
-    """Scenes (their `obs_key` observation) and true captions, e.g. "the blue block right the red block
+def caption_dataset(env_cfg, n_scenes: int, seed: int, obs: str = "objects") -> tuple[np.ndarray, np.ndarray]:
+    """Scenes (their `obs` observation) and true captions, e.g. "the blue block right the red block
     left": each block, in random order, with the goal zone it lies nearest to. The cue is drawn but no
     word describes it."""
     env, rng = toy_env.PushEnv(env_cfg), np.random.default_rng(seed)
     names = [b for b, _ in toy_env.task_names(env_cfg)[::env_cfg.n_goals]]
     images, captions = [], []
     for s in toy_env.eval_seeds(seed, n_scenes):
-        obs, _ = env.reset(seed=s)
+        o, _ = env.reset(seed=s)
         st = env.get_state()
         words = []
         for b in rng.permutation(env_cfg.n_blocks):
             g = int(np.argmin(np.linalg.norm(st.goals - st.blocks[b, :2], axis=1)))
             words += ["the", names[b], "block", toy_env.GOAL_NAMES[g]]
-        images.append(obs[obs_key])
+        images.append(o[obs])
         captions.append(toy_env.encode_instruction(" ".join(words)))
     return np.stack(images), np.stack(captions)
 
 
 def policy_fn(policy: LangForcePolicy, seed: int, guidance: float | None = None):
-    """The batched callable toy_env.evaluate drives; its sampling noise is fixed by `seed`."""
+    """The batched callable that `rollout` drives; its sampling noise is fixed by `seed`."""
     device = next(policy.parameters()).device
     gen = torch.Generator(device).manual_seed(seed)
 
@@ -167,17 +157,85 @@ def expert_chunk(env, seed: int, task: int, T: int) -> np.ndarray:
 # -----------------------------------------------------------------------------
 # the measures
 
-def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=None, seed: int = 0) -> list[dict]:
-    return toy_env.evaluate(policy_fn(policy, seed=seed + 1, guidance=guidance), cfg.env_config(split),
-                            n_episodes=cfg.eval_episodes, seed=seed,
-                            n_action_steps=cfg.n_action_steps, instruction_override=override, observation=cfg.obs_key)
+def rollout(act, cfg: "toy_env.EnvConfig", n_episodes: int, seed: int = 0, n_action_steps: int = 1,
+            instruction_override=None, obs: str = "objects") -> list[dict]:
+    """Closed loop on the fixed scenes toy_env.eval_seeds(seed, n_episodes), all envs in lockstep.
+    act(v (m, ...), agent float32 (m, 2), instruction int64 (m, L)) -> (m, T, 2) (policy_fn) is called on
+    the m envs still running (in episode order), v being the `obs` entry of the observation ("pixels",
+    uint8 (m, S, S, 3), or "objects"); the current n_action_steps of each chunk run.
+    instruction_override changes what the policy reads (success is still judged on the env's task):
+    "blank" (all PAD_ID), "shuffled" (a seeded cyclic shift across episodes: no episode keeps its own),
+    or a function (M, L) -> (M, L). Returns per episode a dict: seed, task, cue_task, policy_task (task
+    the read instruction names, -1 if none), completed (current task satisfied, or -1), success, steps."""
+    if obs not in toy_env.OBS_KINDS:
+        raise ValueError(f"obs={obs!r}: not one of {toy_env.OBS_KINDS}")
+    seeds = toy_env.eval_seeds(seed, n_episodes)
+    envs = [toy_env.PushEnv(cfg) for _ in seeds]
+    current = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
+    instr, M = np.stack([o["instruction"] for o in current]), len(seeds)                 # (M, L)
+    if instruction_override == "blank":
+        instr = np.full_like(instr, toy_env.PAD_ID)
+    elif instruction_override == "shuffled":
+        instr = instr[(np.arange(M) + (np.random.default_rng(seed).integers(1, M) if M > 1 else 0)) % M]
+    elif callable(instruction_override):
+        instr = np.asarray(instruction_override(instr), dtype=np.int64)
+    elif instruction_override is not None:
+        raise ValueError(f"instruction_override={instruction_override!r}: not 'blank', 'shuffled' or a function")
+    res = [{"seed": s, "task": env.task, "cue_task": env.cue_task, "policy_task": toy_env.parse_instruction(i, cfg),
+            "completed": -1, "success": False, "steps": 0} for s, env, i in zip(seeds, envs, instr)]
+    active = list(range(M))
+    while active:
+        chunk = np.asarray(act(np.stack([current[i][obs] for i in active]),
+                               np.stack([current[i]["agent"] for i in active]), instr[active]))
+        m = len(active)
+        if chunk.ndim != 3 or chunk.shape[0] != m or chunk.shape[1] < n_action_steps or chunk.shape[2] != 2:
+            raise ValueError(f"act returned shape {chunk.shape}, expected ({m}, >={n_action_steps}, 2)")
+        running = []
+        for row, i in enumerate(active):
+            for k in range(n_action_steps):
+                current[i], _, term, trunc, info = envs[i].step(chunk[row, k])
+                if res[i]["completed"] < 0 and info["satisfied"] >= 0:
+                    res[i]["completed"] = info["satisfied"]
+                if term or trunc:
+                    break
+            res[i].update(success=res[i]["success"] or bool(info["success"]), steps=envs[i].steps)
+            if not (term or trunc):
+                running.append(i)
+        active = running
+    return res
+
+
+def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=None,
+                seed: int = toy_env.SEEDS["closed_loop"]) -> list[dict]:
+    return rollout(policy_fn(policy, seed=seed + toy_env.SEEDS["closed_loop_noise"], guidance=guidance), cfg.env_config(split),
+                   n_episodes=cfg.eval_episodes, seed=seed, n_action_steps=cfg.n_action_steps,
+                   instruction_override=override, obs=cfg.obs)
+
+
+def record_episode(policy, cfg: EvalConfig, split: str, seed: int = toy_env.SEEDS["closed_loop"]) -> dict:
+    """The first closed-loop episode of `split` (the scene closed_loop starts with), rendered frame by frame:
+    frames (render_size, render_size, 3) uint8, the last info, the instruction's words and the cue's task
+    names (None without a cue)."""
+    act = policy_fn(policy, seed=seed + toy_env.SEEDS["closed_loop_noise"])
+    env = toy_env.PushEnv(cfg.env_config(split), render_mode="rgb_array")
+    obs, info = env.reset(seed=toy_env.eval_seeds(seed, 1)[0])
+    frames, done = [env.render()], False
+    while not done:
+        chunk = act(obs[cfg.obs][None], obs["agent"][None], obs["instruction"][None])[0]
+        for a in chunk[:cfg.n_action_steps]:
+            obs, _, term, trunc, info = env.step(a)
+            frames.append(env.render())
+            if (done := term or trunc):
+                break
+    cue = toy_env.task_names(env.cfg)[info["cue_task"]] if info["cue_task"] >= 0 else None
+    return dict(frames=frames, info=info, words=toy_env.detokenize(env.instruction), cue=cue)
 
 
 def rate(episodes, key) -> float:
     return float(np.mean([key(e) for e in episodes]))
 
 
-def intent(act, cfg: EvalConfig, split: str, seed: int = 0, min_gap: float = 0.25) -> dict:
+def intent(act, cfg: EvalConfig, split: str, seed: int = toy_env.SEEDS["closed_loop"], min_gap: float = 0.25) -> dict:
     """Open loop, the first chunk of each scene: which task does it set out to do? Cheap, and informative
     where closed-loop success is at the floor.
 
@@ -194,7 +252,7 @@ def intent(act, cfg: EvalConfig, split: str, seed: int = 0, min_gap: float = 0.2
     seeds = toy_env.eval_seeds(seed, cfg.eval_episodes)
     first = [env.reset(seed=s) for s in seeds]
     obs = [o for o, _ in first]
-    chunks = act(np.stack([o[cfg.obs_key] for o in obs]), np.stack([o["agent"] for o in obs]),
+    chunks = act(np.stack([o[cfg.obs] for o in obs]), np.stack([o["agent"] for o in obs]),
                  np.stack([o["instruction"] for o in obs]))  # act: the batched policy callable (policy_fn)
     words, scene = [], []
     for (_, info), s, chunk in zip(first, seeds, chunks):
@@ -216,9 +274,9 @@ def intent(act, cfg: EvalConfig, split: str, seed: int = 0, min_gap: float = 0.2
 @torch.no_grad()
 def instruction_nll(policy, cfg: EvalConfig) -> dict:
     """NLL of the instruction given v and given v, Q^prior (nats per token and per instruction)."""
-    data = load_data(cfg, n_demos=40, seed=999)  # held-out demos: no training seed reaches 999
+    data = load_data(cfg, n_demos=40, seed=toy_env.SEEDS["heldout_demos"])  # no training seed reaches it
     idx = np.arange(min(512, len(data["task"])))
-    x, ids, mask, _ = to_model_inputs(data[cfg.data_key][idx], data["instruction"][idx], device=cfg.device)
+    x, ids, mask, _ = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx], device=cfg.device)
     out = {}
     orders = [("post", policy.acting_order)]
     if policy.cfg.mode == "langforce":
@@ -231,13 +289,13 @@ def instruction_nll(policy, cfg: EvalConfig) -> dict:
 
 
 @torch.no_grad()
-def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = 0, ode_steps: int = 8) -> dict:
+def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = toy_env.SEEDS["cmi_noise"], ode_steps: int = 8) -> dict:
     """I(l; a | v) of the policy on ambiguous scenes with a uniform instruction, by Bayes inversion:
     mean over states and l of log pi(a | v, l) - log mean_l' pi(a | v, l'), with a ~ pi(. | v, l)."""
     env_cfg = dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0)
     env = toy_env.PushEnv(env_cfg)
-    first = [env.reset(seed=s)[0] for s in toy_env.eval_seeds(9, n_states)]
-    images, agent = np.stack([o[cfg.obs_key] for o in first]), np.stack([o["agent"] for o in first])
+    first = [env.reset(seed=s)[0] for s in toy_env.eval_seeds(toy_env.SEEDS["cmi_scenes"], n_states)]
+    images, agent = np.stack([o[cfg.obs] for o in first]), np.stack([o["agent"] for o in first])
     instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(t, 1)) for t in toy_env.task_names(env_cfg)])
     n_l = len(instr)
     # every (state, instruction) pair: (n_states * n_l, ...)
@@ -258,12 +316,12 @@ def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = 0, ode_st
     return dict(cmi_nats=cmi, cmi_frac=cmi / math.log(n_l))
 
 
-def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0, obs_key: str = "objects") -> float:
+def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0, obs: str = "objects") -> float:
     """Held-out caption NLL (nats/token): how much of its 'pretrained' language a backbone kept (C8)."""
     images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cue_strength),
-                                       n_scenes, seed=778, obs_key=obs_key)  # other scenes than pretraining's
+                                       n_scenes, seed=toy_env.SEEDS["heldout_captions"], obs=obs)
     with torch.no_grad():
-        x, ids, mask, _ = to_model_inputs(images, captions)
+        x, ids, mask, _ = to_model_inputs(images, captions, device=next(backbone.parameters()).device)
         out = backbone.forward_branch(x, ids, mask, None, "plain")
     return float(-(out.instr_logp.sum() / mask.sum()))
 
@@ -271,7 +329,7 @@ def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0, obs_ke
 # -----------------------------------------------------------------------------
 # all of them
 
-def evaluate(policy, cfg: EvalConfig) -> dict:
+def all_measures(policy, cfg: EvalConfig) -> dict:
     """Every behavioural and information metric of one trained policy."""
     m = {}
     ep = {s: closed_loop(policy, cfg, s) for s in toy_env.SPLITS}
@@ -284,7 +342,7 @@ def evaluate(policy, cfg: EvalConfig) -> dict:
     for o in ("blank", "shuffled"):
         m[f"{o}_success"] = rate(closed_loop(policy, cfg, "train", override=o), lambda e: e["success"])
     for s in toy_env.SPLITS:
-        m.update(intent(policy_fn(policy, seed=2), cfg, s))
+        m.update(intent(policy_fn(policy, seed=toy_env.SEEDS["intent_noise"]), cfg, s))
     # how much the policy acts on the words: task choice with no cue, and against the cue
     m["words_score"] = float(np.mean([m["intent_ood_nocue_words"], m["intent_cf_both_words"]]))
     m.update(instruction_nll(policy, cfg))
@@ -296,8 +354,7 @@ def evaluate(policy, cfg: EvalConfig) -> dict:
             m[f"guided_w{w:g}_ood_nocue"] = rate(closed_loop(policy, cfg, "ood_nocue", guidance=w), lambda e: e["success"])
             m[f"guided_w{w:g}_cf_both_words"] = rate(closed_loop(policy, cfg, "cf_both", guidance=w),
                                                      lambda e: e["completed"] == e["task"])
-    if isinstance(policy.backbone, TinyVLM):  # the captioning stand-in for pretraining exists for it only
-        m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength, obs_key=cfg.obs_key)
+    m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength, obs=cfg.obs)
     return m
 
 

@@ -92,12 +92,13 @@ def _samples(flags: torch.Tensor) -> str:
     return f"sample{'s' if len(idx) > 1 else ''} {names}"
 
 
-def check_images(images: torch.Tensor) -> None:
-    """Raise ValueError naming the samples whose image holds NaN or inf. Backbones call it before their
-    first layer; unchecked, the error surfaced in the head as "cond contains NaN or inf"."""
-    bad = ~torch.isfinite(images).flatten(1).all(1)
+def check_obs(obs: torch.Tensor) -> None:
+    """Raise ValueError naming the samples whose observation v (image or object rows) holds NaN or inf.
+    Backbones call it before their first layer; unchecked, the error surfaced in the head as "cond
+    contains NaN or inf"."""
+    bad = ~torch.isfinite(obs).flatten(1).all(1)
     if bad.any():
-        raise ValueError(f"images hold NaN or inf in {_samples(bad)}")
+        raise ValueError(f"obs (v) holds NaN or inf in {_samples(bad)}")
 
 
 def check_scored(instr_mask: torch.Tensor) -> None:
@@ -133,15 +134,15 @@ class Backbone(nn.Module):
     they may override forward_branches to share the vision prefix between branches."""
     d_model: int
 
-    def forward_branch(self, images: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
+    def forward_branch(self, obs: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
                        queries: torch.Tensor | None, order: str) -> BranchOutput:
-        """images: v as the backbone takes it, (B, 3, H, W) floats in [0, 1] or, for the stand-in's object
-        tower, object rows (B, N_v, F) (refused with check_images if not finite); instr_ids,
+        """obs: the observation v as the backbone takes it, images (B, 3, H, W) floats in [0, 1] or, for the
+        stand-in's object tower, object rows (B, N_v, F) (refused with check_obs if not finite); instr_ids,
         instr_mask (B, L) right-padded, the ids in pad slots ignored; queries (K, D) or None; order 'prior'
         [v, Q, l], 'posterior' [v, l, Q] or 'plain' [v, l]."""
         raise NotImplementedError
 
-    def forward_branches(self, images: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
+    def forward_branches(self, obs: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
                          queries: torch.Tensor, orders: tuple[str, ...]) -> tuple[BranchOutput, ...]:
         """One BranchOutput per order, for the same batch and queries ('plain' gets none).
 
@@ -150,7 +151,7 @@ class Backbone(nn.Module):
         may compute them once. This default runs each branch in full: the reference that a shared path
         must equal (tests/test_shared_prefix.py).
         """
-        return tuple(self.forward_branch(images, instr_ids, instr_mask, None if o == "plain" else queries, o)
+        return tuple(self.forward_branch(obs, instr_ids, instr_mask, None if o == "plain" else queries, o)
                      for o in orders)
 
 
@@ -177,19 +178,19 @@ class LangForcePolicy(nn.Module):
         # EMA of the batch-mean posterior NLL for the shortcut gate; NaN until the first batch.
         self.register_buffer("gate_nll_ema", torch.tensor(float("nan")))
 
-    def branch(self, images, instr_ids, instr_mask, order) -> BranchOutput:
+    def branch(self, obs, instr_ids, instr_mask, order) -> BranchOutput:
         """One pass of the backbone over the sequence of `order`, with this policy's queries."""
         q = self.queries() if order != "plain" else None
-        return self.backbone.forward_branch(images, instr_ids, instr_mask, q, order)
+        return self.backbone.forward_branch(obs, instr_ids, instr_mask, q, order)
 
-    def branches(self, images, instr_ids, instr_mask, orders) -> tuple[BranchOutput, ...]:
+    def branches(self, obs, instr_ids, instr_mask, orders) -> tuple[BranchOutput, ...]:
         """The branches of `orders` on one batch: over the backbone's shared vision prefix, or with
         cfg.shared_prefix False each in full (Backbone's reference path, whatever the backbone)."""
         if len(orders) == 1:
-            return (self.branch(images, instr_ids, instr_mask, orders[0]),)
+            return (self.branch(obs, instr_ids, instr_mask, orders[0]),)
         run = self.backbone.forward_branches if self.cfg.shared_prefix else \
             lambda *a: Backbone.forward_branches(self.backbone, *a)
-        return run(images, instr_ids, instr_mask, self.queries(), tuple(orders))
+        return run(obs, instr_ids, instr_mask, self.queries(), tuple(orders))
 
     def _condition(self, out: BranchOutput) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The head's condition C and its mask, read from the acting branch of this mode."""
@@ -204,9 +205,9 @@ class LangForcePolicy(nn.Module):
         """The branch that serves pi(a | v, l): posterior with queries, plain [v, l] without."""
         return "posterior" if self.cfg.uses_queries else "plain"
 
-    def condition(self, images, instr_ids, instr_mask) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def condition(self, obs, instr_ids, instr_mask) -> tuple[torch.Tensor, torch.Tensor | None]:
         """C (B, K', D) and its mask for pi(a | v, l): one pass of the acting branch."""
-        return self._condition(self.branch(images, instr_ids, instr_mask, self.acting_order))
+        return self._condition(self.branch(obs, instr_ids, instr_mask, self.acting_order))
 
     def llr(self, prior: BranchOutput, post: BranchOutput) -> torch.Tensor:
         """Eq. 7 per sample: mean-token log p(l | v, H_Q^prior) - sg(mean-token log p(l | v)), (B,)."""
@@ -230,7 +231,7 @@ class LangForcePolicy(nn.Module):
             llr = llr * torch.sigmoid((tau - nll_post) / self.cfg.gate_temp)
         return llr
 
-    def loss(self, images, instr_ids, instr_mask, actions, state=None) -> dict[str, torch.Tensor]:
+    def loss(self, obs, instr_ids, instr_mask, actions, state=None) -> dict[str, torch.Tensor]:
         """Every term of Eq. 9 separately, plus the two instruction NLLs (nats/token) and the total.
 
         Terms a mode does not compute are NaN, so a log can never mistake 'absent' for 'zero'. Every
@@ -240,7 +241,7 @@ class LangForcePolicy(nn.Module):
         B, T, A = actions.shape
         nan = torch.tensor(float("nan"))
         langforce = self.cfg.mode == "langforce"
-        post, *prior = self.branches(images, instr_ids, instr_mask,
+        post, *prior = self.branches(obs, instr_ids, instr_mask,
                                      (self.acting_order, "prior") if langforce else (self.acting_order,))
         cond, cond_mask = self._condition(post)
         fm_post = self.head.loss(actions, cond, cond_mask=cond_mask, state=state)
@@ -257,7 +258,7 @@ class LangForcePolicy(nn.Module):
                     nll_post=nll_post, nll_prior=nll_prior)
 
     @torch.no_grad()
-    def act(self, images, instr_ids, instr_mask, state=None, steps: int = 4, generator=None,
+    def act(self, obs, instr_ids, instr_mask, state=None, steps: int = 4, generator=None,
             guidance: float | None = None) -> torch.Tensor:
         """Sample an action chunk (B, T, A) from the acting branch (one backbone pass).
 
@@ -268,10 +269,10 @@ class LangForcePolicy(nn.Module):
         v = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)); w = 1 is plain posterior sampling.
         """
         if guidance is None:
-            cond, cond_mask = self.condition(images, instr_ids, instr_mask)
+            cond, cond_mask = self.condition(obs, instr_ids, instr_mask)
             return self.head.sample(cond, cond_mask=cond_mask, state=state, steps=steps, generator=generator)
         if self.cfg.mode != "langforce":
             raise ValueError(f"guidance needs the prior branch of mode 'langforce', not mode {self.cfg.mode!r}")
-        post, prior = self.branches(images, instr_ids, instr_mask, ("posterior", "prior"))
+        post, prior = self.branches(obs, instr_ids, instr_mask, ("posterior", "prior"))
         return self.head.sample(post.h_q, state=state, steps=steps, generator=generator, cond_neg=prior.h_q, w=guidance)
 

@@ -23,14 +23,12 @@ Conventions
   Q_k -> N_v + L_max + k, in every branch.
 - Pre-LN transformer blocks whose attention obeys the layout's boolean (B, S, S) mask (causal, minus pads).
 - Bad input: images of any float dtype are computed in the weights' dtype; NaN or inf in them raises
-  naming the samples (langforce.check_images); an id in a pad slot is ignored, whatever its value.
-- NOTE: each image is standardised per channel before the patch embedding (embed_images says why).
+  naming the samples (langforce.check_obs); an id in a pad slot is ignored, whatever its value.
+- NOTE: each image is standardised per channel before the patch embedding (embed_obs says why).
 - NOTE: the output projection of every residual branch (attention and MLP) starts at zero, so each block
-  starts as the identity (as DiT's adaLN-Zero, or the zero-init residuals of Goyal et al. 2017). With
-  GPT-2's N(0, 0.02) there, the blocks' random mixing of the tokens made a from-scratch policy slow to
-  act on object positions: the closed-loop success of a vision-only policy with the instructed task
-  marked in its object rows was 0.07-0.17 after 750 steps against 0.45 with zero-init, and 0.62 with no
-  blocks at all.
+  starts as the identity (as DiT's adaLN-Zero, or the zero-init residuals of Goyal et al. 2017): with
+  GPT-2's N(0, 0.02) there, the blocks' random mixing of the tokens made a from-scratch policy slow to act
+  on object positions (measured in the README's "How the policies got here").
 
 `build_policy` puts a LangForcePolicy on it; the demo below trains every mode briefly on one random batch.
 """
@@ -42,7 +40,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from dit import DiTConfig
-from langforce import MODES, Backbone, BranchOutput, LangForceConfig, LangForcePolicy, check_images
+from langforce import MODES, Backbone, BranchOutput, LangForceConfig, LangForcePolicy, check_obs
 from queries import Layout, assemble, build_layout, check_instruction, gather_queries, instruction_logprobs
 
 
@@ -154,25 +152,25 @@ class TinyVLM(Backbone):
             if getattr(m, "bias", None) is not None:
                 nn.init.zeros_(m.bias)
 
-    def embed_images(self, images: torch.Tensor) -> torch.Tensor:
+    def embed_obs(self, obs: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) images, or (B, N_v, F) object rows, -> (B, N_v, D) vision token embeddings."""
         if self.cfg.vision == "objects":
             shape = (self.cfg.n_objects, self.cfg.object_dim)
-            if images.dim() != 3 or tuple(images.shape[1:]) != shape or not images.is_floating_point():
+            if obs.dim() != 3 or tuple(obs.shape[1:]) != shape or not obs.is_floating_point():
                 raise ValueError(f"object rows must be a float tensor of shape (B, {shape[0]}, {shape[1]}), got "
-                                 f"shape {tuple(images.shape)} dtype {images.dtype}")
-            check_images(images)
-            return self.objects(images.to(self.objects[0].weight.dtype))
+                                 f"shape {tuple(obs.shape)} dtype {obs.dtype}")
+            check_obs(obs)
+            return self.objects(obs.to(self.objects[0].weight.dtype))
         s = self.cfg.image_size
-        if images.dim() != 4 or tuple(images.shape[1:]) != (3, s, s) or not images.is_floating_point():
+        if obs.dim() != 4 or tuple(obs.shape[1:]) != (3, s, s) or not obs.is_floating_point():
             raise ValueError(f"images must be a float tensor of shape (B, 3, {s}, {s}), got shape "
-                             f"{tuple(images.shape)} dtype {images.dtype}")
-        check_images(images)
-        images = images.to(self.patch.weight.dtype)  # any float precision: the convolution needs the weights'
+                             f"{tuple(obs.shape)} dtype {obs.dtype}")
+        check_obs(obs)
+        obs = obs.to(self.patch.weight.dtype)  # any float precision: the convolution needs the weights'
         # NOTE: each image is standardised per channel first. A uniform background fills most of every
         # patch; unnormalised, its constant colour swamped the vision tokens and the toy's policies
         # learned to ignore the image (shuffling the images changed their loss by less than 1e-6).
-        x = (images - images.mean((2, 3), keepdim=True)) / (images.std((2, 3), keepdim=True) + 1e-2)
+        x = (obs - obs.mean((2, 3), keepdim=True)) / (obs.std((2, 3), keepdim=True) + 1e-2)
         return self.patch(x).flatten(2).transpose(1, 2)
 
     def instruction(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> torch.Tensor:
@@ -206,21 +204,21 @@ class TinyVLM(Backbone):
             instr_logp=instruction_logprobs(hidden, layout, instr_ids, self.lm_head),
             instr_mask=layout.instr_mask)
 
-    def forward_branch(self, images, instr_ids, instr_mask, queries, order) -> BranchOutput:
+    def forward_branch(self, obs, instr_ids, instr_mask, queries, order) -> BranchOutput:
         instr_ids = self.instruction(instr_ids, instr_mask)
-        layout, x = self.embed(self.embed_images(images), instr_ids, instr_mask, queries, order)
+        layout, x = self.embed(self.embed_obs(obs), instr_ids, instr_mask, queries, order)
         for block in self.blocks:
             x = block(x, layout.attn_mask)
         return self.output(x, layout, instr_ids)
 
-    def forward_branches(self, images, instr_ids, instr_mask, queries, orders) -> tuple[BranchOutput, ...]:
+    def forward_branches(self, obs, instr_ids, instr_mask, queries, orders) -> tuple[BranchOutput, ...]:
         """The branches of `orders` in one pass over one sequence, [v | Q l | l Q] for (prior, posterior):
         v once, then each branch's suffix, under shared_prefix_mask (Backbone.forward_branches says why that
         is exact). NOTE: chosen over caching v's keys and values and running the suffixes against them (the
         same FLOPs): one pass over the longer sequence launches half the small ops, and its training step
         was ~7% faster at a VLM's proportions (benchmarks/bench_model.py)."""
         instr_ids = self.instruction(instr_ids, instr_mask)
-        vision = self.embed_images(images)  # (B, N_v, D), once
+        vision = self.embed_obs(obs)  # (B, N_v, D), once
         N_v = vision.shape[1]
         embedded = [self.embed(vision, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]
         layouts = [lay for lay, _ in embedded]

@@ -20,7 +20,7 @@ bit-exactly), read by `EnvConfig.action`:
             what the training code uses: a chunk of positions does not drift as a chunk of steps does.
 World y points down, like image rows.
 
-Observations: the rendered RGB image, and `object_features`, one row per object (agent, blocks, goals,
+Observations: the rendered RGB image ("pixels"), and `object_features` ("objects"), one row per object (agent, blocks, goals,
 the cue mark): kind, position, the block's angle as (cos 4 theta, sin 4 theta) (a square looks the same
 every quarter turn), and the RGB colour as drawn (the cue blended over the floor by cue_strength, as in
 the image). The rows are what a perfect detector would report: the cue is exactly as visible as in the
@@ -43,16 +43,13 @@ same in every regime. Splits: train; cf_block / cf_goal / cf_both (the instructi
 c in the block only / the goal only / both); ood_nocue (no mark) and ood_novel (a grey mark, a colour
 no training scene has), where the task is uniform and the image does not depend on it.
 
-How the cue was chosen (docs/notes.md section 6: learnable, and about as easy as the words). The words name the
-task by two tokens (a colour and a place word, at positions that depend on the paraphrase), a lookup a
-small encoder learns fast. A mark's colour is its visual analogue: a few pixels whose RGB value indexes
-the task, read by one conv layer and pooling. It lies at a random place (a fixed pixel would be easier
-than the words), clear of goals, blocks and agent at reset. `cue_strength` is its blend weight over the
-floor (1 = full contrast; it scales the signal's gradient, hence how fast it is learned). A probe on
-first frames of deterministic scenes (Adam 1e-3, batch 64, steps to 95% held-out task accuracy): a
-2-conv CNN reads the cue in 150 steps at strength 1, 325 at 0.6, 675 at 0.45, 1150 at 0.3; an
-embedding bag reads the task from the words in 450. So the default cue is easier than the words and
-parity lies near 0.5 for these probes; `python claims.py --calibrate` calibrates it on the policies' own models.
+How the cue was chosen: learnable, and about as easy as the words (docs/notes.md section 6, where the
+probe that set its default is measured). The words name the task by two tokens (a colour and a place
+word, at positions that depend on the paraphrase), a lookup a small encoder learns fast. A mark's colour
+is its visual analogue: a few pixels whose RGB value indexes the task. It lies at a random place (a fixed
+pixel would be easier than the words), clear of goals, blocks and agent at reset. `cue_strength` is its
+blend weight over the floor (1 = full contrast; it scales the signal's gradient, hence how fast it is
+learned); `python claims.py --calibrate` calibrates it on the policies' own models.
 
 NOTE: episodes end on success; by default (terminate_on_any) an episode ends when ANY task is
 satisfied, so the first task done is the outcome: "followed the words" (satisfied == task) vs
@@ -101,10 +98,30 @@ REGIMES = ("deterministic", "ambiguous", "graded")
 ACTIONS = ("delta", "target")
 OBJECT_KINDS = ("agent", "block", "goal", "cue")
 OBJECT_DIM = len(OBJECT_KINDS) + 7  # kind one-hot, x, y, cos 4 theta, sin 4 theta, r, g, b
+ACTION_DIM = 2   # an action: a step or a target of the agent, (x, y)
+AGENT_DIM = 2    # the "agent" observation: its position (x, y) in [-1, 1]
+OBS_KINDS = ("objects", "pixels")  # the observation entries a policy may read as v
 SPLITS = ("train", "cf_block", "cf_goal", "cf_both", "ood_nocue", "ood_novel")
 EVAL_SEED_OFFSET = 10**9  # demo seeds are < 10**9, evaluation seeds >= 10**9: disjoint by construction
 _SEEDS_PER_BASE = 10**6   # episode i of base seed s has seed s * 10**6 + i (+ the offset for evaluation)
-DATA_VERSION = 3          # bump when the data-generating code changes, to invalidate cached datasets
+# Every fixed seed of the project. Scene bases (of demo_seeds or eval_seeds) own _SEEDS_PER_BASE episodes
+# each, so distinct bases give disjoint scenes; training demos use the run's seed, in [0, heldout_demos).
+# tests/test_evaluate.py checks that all the scene sets are pairwise disjoint.
+SEEDS = dict(
+    heldout_demos=999,     # demo_seeds: evaluate.instruction_nll's held-out demonstrations
+    closed_loop=0,         # eval_seeds: closed-loop success, the task choice, the filmstrip and video
+    cmi_scenes=9,          # eval_seeds: the ambiguous scenes of evaluate.conditional_mi
+    gym_loop_check=500,    # eval_seeds: benchmarks/check_gym_loop.py, scenes no measure uses
+    captions=777,          # eval_seeds: the pretraining captions (train.pretrain_backbone)
+    heldout_captions=778,  # eval_seeds: evaluate.caption_nll
+    # noise, not scenes (torch generators)
+    closed_loop_noise=1,   # the policy's sampling in closed loop (added to the scene base)
+    intent_noise=2,        # the policy's sampling of the first chunks (evaluate.intent)
+    cmi_noise=0,           # the chunks scored by evaluate.conditional_mi
+    pretrain_init=12345,   # the initialisation of the pretrained stand-in VLM
+    pretrain_batches=0,    # its batch order
+)
+DATA_VERSION = 4          # bump when the data-generating code changes, to invalidate cached datasets
 
 
 def tokenize(text):
@@ -399,7 +416,7 @@ def object_features(state, cfg):
 
 
 class PushEnv(gymnasium.Env):
-    """Observation {"image": uint8 (S, S, 3), "objects": float32 (n_objects, OBJECT_DIM), "agent": float32
+    """Observation {"pixels": uint8 (S, S, 3), "objects": float32 (n_objects, OBJECT_DIM), "agent": float32
     (2,) in [-1, 1], "instruction": int64 (MAX_INSTR_LEN,)}; action float32 (2,), clipped to [-1, 1], a
     step or an absolute target by cfg.action. info: task (instructed), cue_task (task the cue
     implies, -1 if none), satisfied (task the scene satisfies now: the instructed one if it is, else the
@@ -413,11 +430,11 @@ class PushEnv(gymnasium.Env):
         self.cfg, self.render_mode = replace(cfg or EnvConfig(), **overrides), render_mode
         S, spaces = self.cfg.image_size, gymnasium.spaces
         self.observation_space = spaces.Dict({
-            "image": spaces.Box(0, 255, (S, S, 3), np.uint8),
+            "pixels": spaces.Box(0, 255, (S, S, 3), np.uint8),
             "objects": spaces.Box(-1.0, 1.0, (self.cfg.n_objects, OBJECT_DIM), np.float32),
-            "agent": spaces.Box(-1.0, 1.0, (2,), np.float32),
+            "agent": spaces.Box(-1.0, 1.0, (AGENT_DIM,), np.float32),
             "instruction": spaces.MultiDiscrete(np.full(MAX_INSTR_LEN, len(VOCAB)), dtype=np.int64)})
-        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.space = None
 
     def _build_space(self, state):
@@ -490,7 +507,7 @@ class PushEnv(gymnasium.Env):
     def _obs(self):
         agent = np.clip(np.array(self.agent.position) * (2.0 / self.cfg.arena) - 1.0, -1.0, 1.0)
         state = self.get_state()
-        return {"image": render(state, self.cfg, self.cfg.image_size), "objects": object_features(state, self.cfg),
+        return {"pixels": render(state, self.cfg, self.cfg.image_size), "objects": object_features(state, self.cfg),
                 "agent": agent.astype(np.float32), "instruction": self.instruction.copy()}
 
     def _info(self, sat):
@@ -595,7 +612,7 @@ def expert_action(env, rng=None, noise=0.0, task=None):
     return a.astype(np.float32)
 
 # -----------------------------------------------------------------------------
-# seeds, datasets, batched evaluation
+# seeds and datasets
 
 
 def demo_seeds(seed, n):
@@ -611,7 +628,7 @@ def eval_seeds(seed, n):
 
 def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0, progress=None):
     """n_demos successful expert episodes on demo_seeds(seed, ...), one row per visited state (terminal
-    state excluded): images uint8 (N, S, S, 3), objects float32 (N, n_objects, OBJECT_DIM), agent float32
+    state excluded): pixels uint8 (N, S, S, 3), objects float32 (N, n_objects, OBJECT_DIM), agent float32
     (N, 2), instruction int64 (N, L), task, cue_task, episode int64 (N,), actions float32 (N, T, 2) = the
     actions executed from that state on (the expert's, noise included, so they replay exactly), padded
     past the episode's end with "stand still" (a zero step, or the last target again), action_is_pad
@@ -649,7 +666,7 @@ def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0,
             idx = np.arange(L)[:, None] + np.arange(horizon)                               # (L, T)
             still = np.zeros(2, np.float32) if cfg.action == "delta" else acts[-1]
             padded = np.concatenate([np.stack(acts), np.tile(still, (horizon, 1))])         # (L + T, 2)
-            episodes.append({"images": np.stack([f["image"] for f in frames]),
+            episodes.append({"pixels": np.stack([f["pixels"] for f in frames]),
                              "objects": np.stack([f["objects"] for f in frames]),
                              "agent": np.stack([f["agent"] for f in frames]),
                              "instruction": np.repeat(obs["instruction"][None], L, 0),
@@ -666,53 +683,6 @@ def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0,
     np.savez_compressed(tmp, **data)
     os.replace(tmp, path)
     return data
-
-
-def evaluate(policy, cfg, n_episodes, seed=0, n_action_steps=1, instruction_override=None, observation="image"):
-    """Closed loop on the fixed scenes eval_seeds(seed, n_episodes), all envs in lockstep.
-    policy(vision (m, ...), agent float32 (m, 2), instruction int64 (m, L)) -> (m, T, 2) is called on the
-    m envs still running (in episode order), vision being the `observation` entry ("image", uint8
-    (m, S, S, 3), or "objects"); the first n_action_steps of each chunk run.
-    instruction_override changes what the policy reads (success is still judged on the env's task):
-    "blank" (all PAD_ID), "shuffled" (a seeded cyclic shift across episodes: no episode keeps its own),
-    or a function (M, L) -> (M, L). Returns per episode a dict: seed, task, cue_task, policy_task (task
-    the read instruction names, -1 if none), completed (first task satisfied, or -1), success, steps."""
-    if observation not in ("image", "objects"):
-        raise ValueError(f"observation={observation!r}: not 'image' or 'objects'")
-    seeds = eval_seeds(seed, n_episodes)
-    envs = [PushEnv(cfg) for _ in seeds]
-    obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
-    instr, M = np.stack([o["instruction"] for o in obs]), len(seeds)                 # (M, L)
-    if instruction_override == "blank":
-        instr = np.full_like(instr, PAD_ID)
-    elif instruction_override == "shuffled":
-        instr = instr[(np.arange(M) + (np.random.default_rng(seed).integers(1, M) if M > 1 else 0)) % M]
-    elif callable(instruction_override):
-        instr = np.asarray(instruction_override(instr), dtype=np.int64)
-    elif instruction_override is not None:
-        raise ValueError(f"instruction_override={instruction_override!r}: not 'blank', 'shuffled' or a function")
-    res = [{"seed": s, "task": env.task, "cue_task": env.cue_task, "policy_task": parse_instruction(i, cfg),
-            "completed": -1, "success": False, "steps": 0} for s, env, i in zip(seeds, envs, instr)]
-    active = list(range(M))
-    while active:
-        chunk = np.asarray(policy(np.stack([obs[i][observation] for i in active]),
-                                  np.stack([obs[i]["agent"] for i in active]), instr[active]))
-        m = len(active)
-        if chunk.ndim != 3 or chunk.shape[0] != m or chunk.shape[1] < n_action_steps or chunk.shape[2] != 2:
-            raise ValueError(f"policy returned shape {chunk.shape}, expected ({m}, >={n_action_steps}, 2)")
-        running = []
-        for row, i in enumerate(active):
-            for k in range(n_action_steps):
-                obs[i], _, term, trunc, info = envs[i].step(chunk[row, k])
-                if res[i]["completed"] < 0 and info["satisfied"] >= 0:
-                    res[i]["completed"] = info["satisfied"]
-                if term or trunc:
-                    break
-            res[i].update(success=res[i]["success"] or bool(info["success"]), steps=envs[i].steps)
-            if not (term or trunc):
-                running.append(i)
-        active = running
-    return res
 
 
 if __name__ == "__main__":

@@ -2,10 +2,10 @@
 
     python benchmarks/check_gym_loop.py runs/ambiguous/ambiguous_rho0/baseline_s0 [--episodes 100]
 
-toy_env.evaluate steps many envs in lockstep and feeds the policy batches; a user's loop makes one env with
+evaluate.rollout steps many envs in lockstep and feeds the policy batches; a user's loop makes one env with
 gymnasium.make("LangForcePush-v0", ...) and calls the policy's `act` on one observation at a time. Both
 must give the same success rate, or the batched figures would drift from what the env does. The loop runs
-on scenes the evaluation never uses (base seed 500; evaluation uses bases 0 and 9), the batched
+on scenes the evaluation never uses (toy_env.SEEDS['gym_loop_check']), the batched
 evaluation on the same scenes and on its usual ones, each with a 95% Wilson interval: the three should
 overlap. Sampling noise differs between the two paths (one generator draws for a batch, the other for one
 observation), so they agree in distribution, not episode by episode.
@@ -21,10 +21,10 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import toy_env  # noqa: E402
-from evaluate import policy_fn, to_model_inputs  # noqa: E402
+from evaluate import policy_fn, rollout, to_model_inputs  # noqa: E402
 from train import RunConfig, make_policy  # noqa: E402
 
-UNUSED_BASE = 500  # a base seed of toy_env.eval_seeds that no measure of evaluate.py uses
+UNUSED_BASE = toy_env.SEEDS["gym_loop_check"]  # a base seed of toy_env.eval_seeds that no measure uses
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -41,7 +41,7 @@ def gym_loop(policy, cfg: RunConfig, seeds: list[int]) -> list[bool]:
         obs, info = env.reset(seed=s)
         done = False
         while not done:
-            x, ids, mask, state = to_model_inputs(obs[cfg.obs_key][None], obs["instruction"][None], obs["agent"][None])
+            x, ids, mask, state = to_model_inputs(obs[cfg.obs][None], obs["instruction"][None], obs["agent"][None])
             chunk = policy.act(x, ids, mask, state=state, generator=gen)[0].numpy()
             for a in chunk[:cfg.n_action_steps]:
                 obs, _, term, trunc, info = env.step(a)
@@ -70,8 +70,8 @@ def main(argv=None):
     seeds = toy_env.eval_seeds(UNUSED_BASE, args.episodes)
     rows = [("gymnasium loop, unused scenes", gym_loop(policy, cfg, seeds))]
     for name, base in (("batched evaluate, same scenes", UNUSED_BASE), ("batched evaluate, its own scenes", 0)):
-        ep = toy_env.evaluate(policy_fn(policy, seed=1), cfg.env_config("train"), args.episodes, seed=base,
-                              n_action_steps=cfg.n_action_steps, observation=cfg.obs_key)
+        ep = rollout(policy_fn(policy, seed=1), cfg.env_config("train"), args.episodes, seed=base,
+                     n_action_steps=cfg.n_action_steps, obs=cfg.obs)
         rows.append((name, [e["success"] for e in ep]))
     print(f"{cfg.name} ({cfg.regime}), {args.episodes} episodes each:")
     for name, ok in rows:

@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 
+import report
 import train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -164,31 +165,31 @@ def fake_run(seed, cmi_frac=0.1, fm_final=0.5, fm_first=1.0, **metrics):
 
 
 def test_impossible_figures_mark_a_run_diverged_and_out_of_the_means():
-    assert train.divergence(fake_run(0)) == ""
-    assert train.divergence(fake_run(0, cmi_frac=-0.09)) == ""  # within the estimator's error
-    assert train.divergence(fake_run(0, cmi_frac=float("nan"))) == ""  # not measured
-    assert train.divergence(fake_run(0, cmi_frac=-22783.0, fm_final=1.7e11)) == \
+    assert report.divergence(fake_run(0)) == ""
+    assert report.divergence(fake_run(0, cmi_frac=-0.09)) == ""  # within the estimator's error
+    assert report.divergence(fake_run(0, cmi_frac=float("nan"))) == ""  # not measured
+    assert report.divergence(fake_run(0, cmi_frac=-22783.0, fm_final=1.7e11)) == \
         "I(l;a|v)/log n = -2.278e+04 < -0.1; final FM 1.7e+11 > 2 x the first logged 1"
     runs = [fake_run(0, id_success=0.2), fake_run(1, id_success=0.4), fake_run(2, cmi_frac=-0.5, id_success=0.9),
             fake_run(3, fm_final=2.5, id_success=0.9)]
-    s = train.summarise(runs)["baseline"]
+    s = report.summarise(runs)["baseline"]
     assert s["n_seeds"][0] == 2 and s["n_diverged"][0] == 2
     assert s["id_success"][0] == pytest.approx(0.3)
     assert s["id_success"][1] == pytest.approx(12.706 * np.std([0.2, 0.4], ddof=1) / math.sqrt(2))
-    header, rule, row = train.results_table(train.summarise(runs)).splitlines()
+    header, rule, row = report.results_table(report.summarise(runs)).splitlines()
     assert header.startswith("| method | seeds | diverged | ID choice |") and row.startswith("| baseline | 2 | 2 | ")
     cells = lambda line: re.split(r"(?<!\\)\|", line)[1:-1]  # markdown: an escaped \| stays inside its cell
-    assert len(cells(header)) == len(cells(rule)) == len(cells(row)) == 3 + len(train.TABLE)
+    assert len(cells(header)) == len(cells(rule)) == len(cells(row)) == 3 + len(report.TABLE)
     assert cells(header)[-2:] == [" NLL l\\|v ", " I(l;a\\|v)/log n "]
 
 
 def test_tables_print_zero_without_a_sign():
-    assert [train.num(x) for x in (-0.0, -0.004, 0.004, -0.006, 1.5)] == ["0.00", "0.00", "0.00", "-0.01", "1.50"]
-    assert train.num(-0.0004, 3) == "0.000"
-    s = train.summarise([fake_run(0, id_success=-0.003), fake_run(1, id_success=0.001)])  # mean -0.001
-    row = train.results_table(s).splitlines()[-1]
+    assert [report.num(x) for x in (-0.0, -0.004, 0.004, -0.006, 1.5)] == ["0.00", "0.00", "0.00", "-0.01", "1.50"]
+    assert report.num(-0.0004, 3) == "0.000"
+    s = report.summarise([fake_run(0, id_success=-0.003), fake_run(1, id_success=0.001)])  # mean -0.001
+    row = report.results_table(s).splitlines()[-1]
     cells = [c.strip() for c in row.strip("|").split("|")]  # (the values hold no |)
-    assert cells[3 + [k for k, _ in train.TABLE].index("id_success")] == "0.00 ± 0.03"
+    assert cells[3 + [k for k, _ in report.TABLE].index("id_success")] == "0.00 ± 0.03"
     assert "-0.00" not in row
 
 

@@ -22,9 +22,11 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+import config
 import distributed
+import runs
 import train
-from evaluate import evaluate, load_data, to_model_inputs
+from evaluate import all_measures, load_data, to_model_inputs
 
 WORLD = 2
 CFG = train.RunConfig(mode="langforce", regime="ambiguous", steps=4, batch_size=8, n_demos=6, eval_episodes=2,
@@ -70,7 +72,7 @@ def one_process(cfg: train.RunConfig, world: int = WORLD) -> tuple[torch.nn.Modu
         for r in range(world):
             torch.set_rng_state(streams[r])
             part = idx[r * b:(r + 1) * b]
-            x, ids, mask, state = to_model_inputs(data[cfg.data_key][part], data["instruction"][part], data["agent"][part])
+            x, ids, mask, state = to_model_inputs(data[cfg.obs][part], data["instruction"][part], data["agent"][part])
             loss = policy.loss(x, ids, mask, torch.as_tensor(data["actions"][part]), state=state)["total"] / world
             loss.backward()
             total += loss.item()
@@ -99,8 +101,8 @@ def two_ranks(tmp_path_factory):
     steps then resumed; returns its folder."""
     cwd = tmp_path_factory.mktemp("ranks")
     spawn(cwd, [("run_one", ((CFG, "runs/whole", False, None),), {}),
-                ("train", (CFG, "runs/cut"), dict(stop_after=2)),
-                ("train", (CFG, "runs/cut"), dict(resume=True))])
+                ("train_policy", (CFG, "runs/cut"), dict(stop_after=2)),
+                ("train_policy", (CFG, "runs/cut"), dict(resume=True))])
     return cwd
 
 
@@ -125,10 +127,10 @@ def test_a_resumed_two_rank_run_ends_where_an_uninterrupted_one_ends(two_ranks, 
 
 def test_rank_0_alone_evaluates_and_gets_what_one_process_gets_from_the_same_weights(two_ranks, monkeypatch):
     monkeypatch.chdir(two_ranks)
-    metrics = train.load_stored("runs/whole/metrics.json", CFG)
+    metrics = runs.load_stored("runs/whole/metrics.json", CFG.saved())
     policy = train.make_policy(CFG)
     policy.load_state_dict(stored("runs/whole")["model"])
-    alone = evaluate(policy.eval(), CFG)
+    alone = all_measures(policy.eval(), CFG)
     assert {k: metrics[k] for k in alone} == pytest.approx(alone, nan_ok=True)
     assert sorted(os.listdir("runs/whole")) == ["checkpoint.pt", "metrics.json", "seconds.json"]  # no temporary file
 
@@ -138,7 +140,7 @@ def test_resume_refuses_a_checkpoint_of_another_world_size(two_ranks, tmp_path, 
     shutil.copytree(two_ranks / "data", tmp_path / "data")
     monkeypatch.chdir(tmp_path)
     with pytest.raises(ValueError, match=r"written by 2 rank\(s\), and this run has 1: .*--nproc_per_node 2"):
-        train.train(CFG, "runs/whole", resume=True)
+        train.train_policy(CFG, "runs/whole", resume=True)
 
 
 FSDP_CFG = train.RunConfig(mode="langforce", regime="ambiguous", backbone="qwen3vl-tiny", obs="pixels", steps=3,
@@ -149,9 +151,9 @@ FSDP_CFG = train.RunConfig(mode="langforce", regime="ambiguous", backbone="qwen3
 def test_fsdp2_on_two_gloo_ranks_trains_what_one_process_trains(tmp_path, monkeypatch):
     """FSDP2 (each decoder layer of the tiny Qwen3-VL its own unit, the rest the root) on the CPU, against the
     same one-process reference; its checkpoint holds the full weights, and a resumed run ends where it ends."""
-    spawn(tmp_path, [("train", (FSDP_CFG, "runs/whole"), {}),
-                     ("train", (FSDP_CFG, "runs/cut"), dict(stop_after=1)),
-                     ("train", (FSDP_CFG, "runs/cut"), dict(resume=True))])
+    spawn(tmp_path, [("train_policy", (FSDP_CFG, "runs/whole"), {}),
+                     ("train_policy", (FSDP_CFG, "runs/cut"), dict(stop_after=1)),
+                     ("train_policy", (FSDP_CFG, "runs/cut"), dict(resume=True))])
     monkeypatch.chdir(tmp_path)
     policy, _ = one_process(FSDP_CFG)
     whole = stored("runs/whole")
@@ -162,7 +164,7 @@ def test_fsdp2_on_two_gloo_ranks_trains_what_one_process_trains(tmp_path, monkey
 @pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the tiny Qwen3-VL needs transformers")
 def test_fsdp2_with_bf16_computes_the_layers_in_bf16_and_keeps_float32_weights(tmp_path, monkeypatch):
     cfg = train.dataclasses.replace(FSDP_CFG, steps=1, bf16=True)
-    spawn(tmp_path, [("train", (cfg, "runs/bf16"), {})])
+    spawn(tmp_path, [("train_policy", (cfg, "runs/bf16"), {})])
     monkeypatch.chdir(tmp_path)
     mixed, start = stored("runs/bf16")["model"], train.make_policy(cfg).state_dict()
     assert {v.dtype for v in mixed.values() if v.is_floating_point()} == {torch.float32}
@@ -175,7 +177,7 @@ def test_fsdp2_with_bf16_computes_the_layers_in_bf16_and_keeps_float32_weights(t
 # the recipe for a real backbone, on the CPU
 
 def first_step(cfg: train.RunConfig, monkeypatch) -> tuple[dict, dict, list]:
-    """The weights before and after one step of train.train, and the dtypes that the Linear layers output."""
+    """The weights before and after one step of train.train_policy, and the dtypes that the Linear layers output."""
     before, dtypes, make = {}, [], train.make_policy
 
     def watched(c, device=None):
@@ -187,7 +189,7 @@ def first_step(cfg: train.RunConfig, monkeypatch) -> tuple[dict, dict, list]:
         return policy
 
     monkeypatch.setattr(train, "make_policy", watched)
-    after = train.train(cfg, "runs/step").state_dict()
+    after = train.train_policy(cfg, "runs/step").state_dict()
     return before, after, dtypes
 
 
@@ -272,7 +274,10 @@ def test_fsdp_needs_torchrun_and_a_qwen3vl_backbone(tmp_path, monkeypatch, capsy
         train.RunConfig(backbone_lr=-1)
 
 
-def test_scale_out_fields_are_stored_only_away_from_their_defaults():
-    assert set(train.RunConfig().saved()) == {f.name for f in train.dataclasses.fields(train.RunConfig)} - \
-        set(train.SCALE_DEFAULTS)
-    assert train.RunConfig(bf16=True, backbone_lr=1e-5).saved()["backbone_lr"] == 1e-5
+def test_later_fields_are_stored_only_away_from_their_defaults():
+    # a run at the defaults stores exactly the fields of the first stored format (so older runs still resume)
+    assert set(train.RunConfig().saved()) == config.FIRST_FORMAT
+    stored = train.RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32).saved()
+    assert set(stored) - config.FIRST_FORMAT == {"bf16", "backbone_lr", "arena", "head_width"}
+    assert stored["backbone_lr"] == 1e-5 and train.RunConfig(**stored) == \
+        train.RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32)

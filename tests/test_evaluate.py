@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 import toy_env
-from evaluate import EvalConfig, caption_dataset, expert_chunk, intent
+from evaluate import EvalConfig, caption_dataset, expert_chunk, intent, rollout
+from toy_env import PAD_ID, EnvConfig, PushEnv, eval_seeds, expert_action, parse_instruction
 
 
 def test_captions_are_true_of_the_scene():
@@ -38,3 +39,109 @@ def test_bad_config_names_the_bad_value():
         EvalConfig(n_action_steps=9)
     with pytest.raises(ValueError, match="eval_episodes"):
         EvalConfig(eval_episodes=0)
+
+
+class MirrorExpert:
+    """A batched 'policy' that drives copies of the evaluation envs with the expert. Because the env is
+    deterministic, its copies stay in lockstep with rollout's envs; it checks that it is shown them."""
+
+    def __init__(self, cfg, seeds, horizon):
+        self.envs = [PushEnv(cfg) for _ in seeds]
+        for env, s in zip(self.envs, seeds):
+            env.reset(seed=s)
+        self.active, self.T, self.seen = list(range(len(seeds))), horizon, []
+
+    def __call__(self, images, agent, instruction):
+        assert len(images) == len(self.active)
+        self.seen.append(instruction.copy())
+        out, still = np.zeros((len(self.active), self.T, 2), np.float32), []
+        for row, i in enumerate(self.active):
+            env = self.envs[i]
+            assert np.array_equal(images[row], env._obs()["pixels"])
+            for k in range(self.T):
+                out[row, k] = expert_action(env)
+                _, _, term, trunc, _ = env.step(out[row, k])
+                if term or trunc:
+                    break
+            else:
+                still.append(i)
+        self.active = still
+        return out
+
+
+@pytest.mark.parametrize("n_action_steps", [1, 4])
+def test_rollout_lockstep_with_expert(n_action_steps):
+    cfg, M = EnvConfig(regime="graded", rho=0.5), 24
+    mirror = MirrorExpert(cfg, eval_seeds(0, M), n_action_steps)
+    res = rollout(mirror, cfg, M, seed=0, n_action_steps=n_action_steps, obs="pixels")
+    assert [r["seed"] for r in res] == eval_seeds(0, M)
+    assert np.mean([r["success"] for r in res]) >= 0.95
+    for r, env in zip(res, mirror.envs):
+        assert r["steps"] == env.steps and r["task"] == env.task and r["cue_task"] == env.cue_task
+        assert r["completed"] == (r["task"] if r["success"] else r["completed"])
+        assert r["policy_task"] == r["task"]
+
+
+def test_rollout_fixed_scenes_zero_policy_and_overrides():
+    cfg, M = EnvConfig(max_steps=4), 12
+    seen = []
+
+    def still(v, agent, instruction):
+        seen.append(instruction.copy())
+        return np.zeros((len(v), 2, 2), np.float32)
+
+    res = rollout(still, cfg, M, seed=1)
+    assert res == rollout(still, cfg, M, seed=1)                    # same seed, same scenes
+    assert all(r["steps"] == 4 and not r["success"] and r["completed"] == -1 for r in res)
+    orig = seen[0]
+    seen.clear()
+    res = rollout(still, cfg, M, seed=1, instruction_override="blank")
+    assert (seen[0] == PAD_ID).all() and all(r["policy_task"] == -1 for r in res)
+    seen.clear()
+    res = rollout(still, cfg, M, seed=1, instruction_override="shuffled")
+    assert sorted(map(tuple, seen[0])) == sorted(map(tuple, orig)) and not np.array_equal(seen[0], orig)
+    assert [r["policy_task"] for r in res] == [parse_instruction(i, cfg) for i in seen[0]]
+    seen.clear()
+    rollout(still, cfg, M, seed=1, instruction_override=lambda x: x[::-1])
+    assert np.array_equal(seen[0], orig[::-1])
+    with pytest.raises(ValueError, match="reverse"):
+        rollout(still, cfg, M, seed=1, instruction_override="reverse")
+    shown = []
+    rollout(lambda v, agent, i: shown.append(v) or np.zeros((len(v), 1, 2)), cfg, 3, seed=1, obs="objects")
+    first = [PushEnv(cfg).reset(seed=s)[0]["objects"] for s in eval_seeds(1, 3)]
+    assert np.array_equal(shown[0], np.stack(first))
+    with pytest.raises(ValueError, match="'image'"):
+        rollout(still, cfg, M, seed=1, obs="image")
+
+
+def test_the_fixed_scene_seeds_are_pairwise_disjoint_and_the_measures_use_them(monkeypatch, tmp_path):
+    """Training demonstrations (every run seed), the held-out demonstrations, each measure's scenes and the
+    benchmark's are different episodes: checked on the seeds the measures actually ask for."""
+    monkeypatch.chdir(tmp_path)  # the datasets' cache
+    import evaluate
+    import train  # the measures of a real (untrained) policy, as run_one calls them
+    asked, real_eval_seeds, real_load = [], toy_env.eval_seeds, evaluate.load_data
+    monkeypatch.setattr(toy_env, "eval_seeds", lambda seed, n: asked.append(("eval_seeds", seed)) or
+                        real_eval_seeds(seed, n))
+    monkeypatch.setattr(evaluate, "load_data", lambda cfg, n_demos, seed: asked.append(("demo_seeds", seed)) or
+                        real_load(cfg, 2, seed))
+    cfg = train.RunConfig(mode="langforce", regime="ambiguous", eval_episodes=2, cmi_states=2, guidance=False)
+    evaluate.all_measures(train.make_policy(cfg).eval(), cfg)
+    scene = {k: v for k, v in toy_env.SEEDS.items() if not k.endswith("noise") and not k.startswith("pretrain")}
+    used = {(space, base) for space, base in asked}
+    assert used <= {("demo_seeds", scene["heldout_demos"])} | {("eval_seeds", b) for b in scene.values()}
+    assert {b for s, b in used if s == "eval_seeds"} >= {scene["closed_loop"], scene["cmi_scenes"],
+                                                          scene["heldout_captions"]}
+    # the sets themselves: every base owns its own block of episode seeds, evaluation above all demos
+    n = toy_env._SEEDS_PER_BASE
+    sets = {"train (largest run seed)": set(toy_env.demo_seeds(scene["heldout_demos"] - 1, 50)),
+            "train (run seed 0)": set(toy_env.demo_seeds(0, 50))}
+    sets |= {k: set((toy_env.demo_seeds if k == "heldout_demos" else toy_env.eval_seeds)(b, 50))
+             for k, b in scene.items()}
+    names = sorted(sets)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert not sets[a] & sets[b], (a, b)
+    assert max(toy_env.demo_seeds(scene["heldout_demos"], n)) < min(toy_env.eval_seeds(0, 1))
+    assert len(set(scene.values())) == len(scene)  # distinct bases: disjoint blocks of n episodes
+

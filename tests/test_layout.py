@@ -1,7 +1,9 @@
 """The import graph of the project's files runs one way, read from their source with ast (nothing is imported).
 
-Layers, top to bottom: claims -> train -> distributed (the ranks of torchrun) -> evaluate -> the two
-backbones -> langforce (the method and its interface) -> queries, dit; toy_env (the world) beside them.
+Layers, top to bottom: claims -> train -> report (tables, plots) -> runs (results folders, checkpoints, many
+runs) -> config (every setting of a run) -> distributed (the ranks of torchrun) -> evaluate (the measures
+and the rollout) -> the two backbones -> langforce (the method and its interface) -> queries, dit; toy_env
+(the world) beside them.
 Every import of one of our modules, anywhere in a file (function bodies and __main__ demos included), must
 point to a lower layer.
 """
@@ -11,8 +13,8 @@ import os
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-LAYER = dict(claims=6, train=5, distributed=4, evaluate=3, tiny_vlm=2, qwen3vl=2, langforce=1, queries=0, dit=0,
-             toy_env=0)
+LAYER = dict(claims=9, train=8, report=7, runs=6, config=5, distributed=4, evaluate=3, tiny_vlm=2, qwen3vl=2,
+             langforce=1, queries=0, dit=0, toy_env=0)
 
 
 def imports_of(module: str) -> set[str]:

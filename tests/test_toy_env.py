@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 import toy_env
 from toy_env import (BLOCK_COLOURS, CUE_COLOURS, FLOOR, GOAL_COLOUR, MAX_INSTR_LEN, NOVEL_CUE_COLOUR, PAD_ID,
                      TEMPLATES, VOCAB, EnvConfig, PushEnv, State, demo_seeds, detokenize, encode_instruction,
-                     eval_seeds, evaluate, expert_action, generate_dataset, instruction_entropy, instruction_text,
+                     eval_seeds, expert_action, generate_dataset, instruction_entropy, instruction_text,
                      parse_instruction, render, task_entropy, task_names, tokenize)
 
 CFG = EnvConfig()
@@ -102,7 +102,7 @@ def test_same_seed_same_actions_bit_identical():
     assert (nudged != actions).all() and (nudged.astype(np.float32) == actions).all()
     rollout(c, nudged)
     assert c.get_state().blocks.tobytes() == a.get_state().blocks.tobytes()
-    assert not np.array_equal(PushEnv().reset(seed=8)[0]["image"], oa["image"])
+    assert not np.array_equal(PushEnv().reset(seed=8)[0]["pixels"], oa["pixels"])
 
 
 extreme = st.one_of(st.floats(-1, 1), st.sampled_from([-np.inf, np.inf, -1e30, 1e30, 0.0, 5e-324]),
@@ -282,7 +282,7 @@ def test_check_env_and_registration():
         made = gymnasium.make("LangForcePush-v0", cfg=EnvConfig(image_size=64))
     o1, i1 = made.reset(seed=11)
     o2, i2 = PushEnv(EnvConfig(image_size=64)).reset(seed=11)
-    assert o1["image"].shape == (64, 64, 3) and np.array_equal(o1["image"], o2["image"]) and i1 == i2
+    assert o1["pixels"].shape == (64, 64, 3) and np.array_equal(o1["pixels"], o2["pixels"]) and i1 == i2
     env = PushEnv(render_mode="rgb_array")
     env.reset(seed=0)
     assert env.render().shape == (CFG.render_size, CFG.render_size, 3)
@@ -379,10 +379,10 @@ def test_ood_splits_carry_no_usable_cue():
     absent or of a colour no training scene uses."""
     for s in eval_seeds(1, 30):
         env = PushEnv(CFG)
-        train_img = env.reset(seed=s)[0]["image"]
-        nocue_train_img = PushEnv(replace(CFG, cue_strength=0.0)).reset(seed=s)[0]["image"]
+        train_img = env.reset(seed=s)[0]["pixels"]
+        nocue_train_img = PushEnv(replace(CFG, cue_strength=0.0)).reset(seed=s)[0]["pixels"]
         for split, expect in [("ood_nocue", -1), ("ood_novel", -2)]:
-            imgs = [env.reset(seed=s, options={"split": split, "task": k})[0]["image"] for k in range(CFG.n_tasks)]
+            imgs = [env.reset(seed=s, options={"split": split, "task": k})[0]["pixels"] for k in range(CFG.n_tasks)]
             assert all(np.array_equal(imgs[0], im) for im in imgs)
             assert env.cue_task == -1 and drawn_cue(env) == expect
             if split == "ood_nocue":
@@ -399,24 +399,24 @@ def test_dataset_chunks_replay_and_cache(tmp_path, monkeypatch):
     cfg, T = EnvConfig(regime="ambiguous"), 5
     data = generate_dataset(cfg, 4, T, seed=3, cache_dir=tmp_path, noise=0.1, progress=False)
     N = len(data["task"])
-    assert data["images"].shape == (N, 32, 32, 3) and data["images"].dtype == np.uint8
+    assert data["pixels"].shape == (N, 32, 32, 3) and data["pixels"].dtype == np.uint8
     assert data["agent"].dtype == np.float32 and data["actions"].shape == (N, T, 2)
     assert data["actions"].dtype == np.float32 and data["instruction"].shape == (N, MAX_INSTR_LEN)
     assert set(data["episode"].tolist()) == {0, 1, 2, 3} and len(data["episode_seed"]) == 4
     assert max(data["episode_seed"]) < toy_env.EVAL_SEED_OFFSET <= min(eval_seeds(0, 1))
     for e, seed in enumerate(data["episode_seed"]):
         rows = np.flatnonzero(data["episode"] == e)
-        acts, imgs = data["actions"][rows], data["images"][rows]
+        acts, imgs = data["actions"][rows], data["pixels"][rows]
         assert np.array_equal(acts[1:, :-1], acts[:-1, 1:])          # chunks are shifted windows
         assert np.array_equal(data["action_is_pad"][rows], np.arange(len(rows))[:, None] + np.arange(T) >= len(rows))
         assert not acts[data["action_is_pad"][rows]].any()           # padded with zeros (stand still)
         env = PushEnv(cfg)
         obs, info = env.reset(seed=int(seed))
-        assert np.array_equal(obs["image"], imgs[0]) and info["task"] == data["task"][rows[0]]
+        assert np.array_equal(obs["pixels"], imgs[0]) and info["task"] == data["task"][rows[0]]
         for t, a in enumerate(acts[:, 0]):                           # replay: bit-identical images
             obs, _, term, trunc, info = env.step(a)
             if t + 1 < len(rows):
-                assert np.array_equal(obs["image"], imgs[t + 1]) and not term
+                assert np.array_equal(obs["pixels"], imgs[t + 1]) and not term
         assert info["success"]
     monkeypatch.setattr(toy_env, "PushEnv", None)                    # a rerun must read the cache
     again = generate_dataset(cfg, 4, T, seed=3, cache_dir=tmp_path, noise=0.1, progress=False)
@@ -456,77 +456,3 @@ def test_target_dataset_pads_with_the_last_target_and_replays(tmp_path):
             obs, _, term, trunc, info = env.step(a)
         assert info["success"]
 
-# ---------------------------------------------------------------- evaluation
-
-
-class MirrorExpert:
-    """A batched 'policy' that drives copies of the evaluation envs with the expert. Because the env is
-    deterministic, its copies stay in lockstep with evaluate's envs; it checks that it is shown them."""
-
-    def __init__(self, cfg, seeds, horizon):
-        self.envs = [PushEnv(cfg) for _ in seeds]
-        for env, s in zip(self.envs, seeds):
-            env.reset(seed=s)
-        self.active, self.T, self.seen = list(range(len(seeds))), horizon, []
-
-    def __call__(self, images, agent, instruction):
-        assert len(images) == len(self.active)
-        self.seen.append(instruction.copy())
-        out, still = np.zeros((len(self.active), self.T, 2), np.float32), []
-        for row, i in enumerate(self.active):
-            env = self.envs[i]
-            assert np.array_equal(images[row], env._obs()["image"])
-            for k in range(self.T):
-                out[row, k] = expert_action(env)
-                _, _, term, trunc, _ = env.step(out[row, k])
-                if term or trunc:
-                    break
-            else:
-                still.append(i)
-        self.active = still
-        return out
-
-
-@pytest.mark.parametrize("n_action_steps", [1, 4])
-def test_evaluate_lockstep_with_expert(n_action_steps):
-    cfg, M = EnvConfig(regime="graded", rho=0.5), 24
-    mirror = MirrorExpert(cfg, eval_seeds(0, M), n_action_steps)
-    res = evaluate(mirror, cfg, M, seed=0, n_action_steps=n_action_steps)
-    assert [r["seed"] for r in res] == eval_seeds(0, M)
-    assert np.mean([r["success"] for r in res]) >= 0.95
-    for r, env in zip(res, mirror.envs):
-        assert r["steps"] == env.steps and r["task"] == env.task and r["cue_task"] == env.cue_task
-        assert r["completed"] == (r["task"] if r["success"] else r["completed"])
-        assert r["policy_task"] == r["task"]
-
-
-def test_evaluate_fixed_scenes_zero_policy_and_overrides():
-    cfg, M = EnvConfig(max_steps=4), 12
-    seen = []
-
-    def still(images, agent, instruction):
-        seen.append(instruction.copy())
-        return np.zeros((len(images), 2, 2), np.float32)
-
-    res = evaluate(still, cfg, M, seed=1)
-    assert res == evaluate(still, cfg, M, seed=1)                    # same seed, same scenes
-    assert all(r["steps"] == 4 and not r["success"] and r["completed"] == -1 for r in res)
-    orig = seen[0]
-    seen.clear()
-    res = evaluate(still, cfg, M, seed=1, instruction_override="blank")
-    assert (seen[0] == PAD_ID).all() and all(r["policy_task"] == -1 for r in res)
-    seen.clear()
-    res = evaluate(still, cfg, M, seed=1, instruction_override="shuffled")
-    assert sorted(map(tuple, seen[0])) == sorted(map(tuple, orig)) and not np.array_equal(seen[0], orig)
-    assert [r["policy_task"] for r in res] == [parse_instruction(i, cfg) for i in seen[0]]
-    seen.clear()
-    evaluate(still, cfg, M, seed=1, instruction_override=lambda x: x[::-1])
-    assert np.array_equal(seen[0], orig[::-1])
-    with pytest.raises(ValueError, match="reverse"):
-        evaluate(still, cfg, M, seed=1, instruction_override="reverse")
-    shown = []
-    evaluate(lambda v, agent, i: shown.append(v) or np.zeros((len(v), 1, 2)), cfg, 3, seed=1, observation="objects")
-    first = [PushEnv(cfg).reset(seed=s)[0]["objects"] for s in eval_seeds(1, 3)]
-    assert np.array_equal(shown[0], np.stack(first))
-    with pytest.raises(ValueError, match="pixels"):
-        evaluate(still, cfg, M, seed=1, observation="pixels")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+import report
 import train
 
 TINY = train.RunConfig(mode="langforce", regime="ambiguous", steps=12, batch_size=8, n_demos=6,
@@ -31,10 +32,10 @@ def test_same_seed_same_metrics():
 
 def test_resume_ends_where_an_uninterrupted_run_ends():
     cfg = dataclasses.replace(TINY, steps=10)
-    whole = train.train(cfg, "runs/whole", log_every=2, ckpt_every=100)
-    train.train(cfg, "runs/cut", stop_after=4, log_every=2, ckpt_every=100)       # interrupted after 4 steps
+    whole = train.train_policy(cfg, "runs/whole", log_every=2, ckpt_every=100)
+    train.train_policy(cfg, "runs/cut", stop_after=4, log_every=2, ckpt_every=100)       # interrupted after 4 steps
     assert torch.load("runs/cut/checkpoint.pt", weights_only=True)["step"] == 4
-    resumed = train.train(cfg, "runs/cut", resume=True, log_every=2, ckpt_every=100)
+    resumed = train.train_policy(cfg, "runs/cut", resume=True, log_every=2, ckpt_every=100)
     for (k, p), q in zip(whole.state_dict().items(), resumed.state_dict().values()):
         torch.testing.assert_close(p, q, rtol=0, atol=0, equal_nan=True, msg=k)
     log_whole = torch.load("runs/whole/checkpoint.pt", weights_only=True)["log"]
@@ -44,10 +45,10 @@ def test_resume_ends_where_an_uninterrupted_run_ends():
 
 def test_mean_ci_is_the_t_interval():
     x = [0.2, 0.4, 0.9]
-    mean, half = train.mean_ci(x)
+    mean, half = report.mean_ci(x)
     assert mean == pytest.approx(0.5)
     assert half == pytest.approx(4.303 * np.std(x, ddof=1) / math.sqrt(3))
-    assert math.isnan(train.mean_ci([0.3])[1])
+    assert math.isnan(report.mean_ci([0.3])[1])
 
 
 @pytest.mark.parametrize("argv,needle", [(["--rho", "1.5"], "1.5"), (["--methods", "baseline,magic"], "magic"),
@@ -77,7 +78,7 @@ def test_a_nan_loss_stops_training_with_the_terms_named(monkeypatch):
 
     monkeypatch.setattr(LangForcePolicy, "loss", poisoned)
     with pytest.raises(FloatingPointError, match=r"loss is nan at step 0: .*fm_post="):
-        train.train(TINY, "runs/nan")
+        train.train_policy(TINY, "runs/nan")
 
 
 def test_ema_follows_its_schedule_and_resumes_exactly():
@@ -87,13 +88,13 @@ def test_ema_follows_its_schedule_and_resumes_exactly():
     cfg = dataclasses.replace(TINY, steps=3, ema=0.5)
     ema = {k: v.clone() for k, v in train.make_policy(cfg).state_dict().items()}
     for t in (1, 2, 3):
-        train.train(cfg, "runs/steps", resume=t > 1, stop_after=t, log_every=1, ckpt_every=100)
+        train.train_policy(cfg, "runs/steps", resume=t > 1, stop_after=t, log_every=1, ckpt_every=100)
         ck = torch.load("runs/steps/checkpoint.pt", weights_only=True)
         d = min(0.5, 1.0 - (1.0 + t) ** -0.75)
         for name, p in dict(train.make_policy(cfg).named_parameters()).items():
             ema[name] = d * ema[name] + (1 - d) * ck["model"][name]
             torch.testing.assert_close(ck["ema"][name], ema[name], rtol=1e-6, atol=1e-7, msg=f"step {t} {name}")
-    whole = train.train(cfg, "runs/whole", log_every=1, ckpt_every=100)
+    whole = train.train_policy(cfg, "runs/whole", log_every=1, ckpt_every=100)
     for (k, p), q in zip(whole.state_dict().items(), ck["ema"].values()):
         torch.testing.assert_close(p, q, rtol=0, atol=0, equal_nan=True, msg=k)
 
@@ -102,11 +103,11 @@ def test_eval_every_gives_a_curve_point_at_each_multiple_whatever_log_every():
     """A learning-curve point at every multiple of eval_every, also where it is not a logging step; the
     logged means still cover every step once (the sums of the per-step terms are the same)."""
     cfg = dataclasses.replace(TINY, steps=6, eval_every=3)
-    train.train(cfg, "runs/curve", log_every=2, ckpt_every=100)
+    train.train_policy(cfg, "runs/curve", log_every=2, ckpt_every=100)
     log = torch.load("runs/curve/checkpoint.pt", weights_only=True)["log"]
     assert [e["step"] for e in log if "id_success" in e] == [3, 6]
     assert [e["step"] for e in log] == [2, 3, 4, 6]
-    flat = train.train(dataclasses.replace(cfg, eval_every=0), "runs/flat", log_every=1, ckpt_every=100)
+    flat = train.train_policy(dataclasses.replace(cfg, eval_every=0), "runs/flat", log_every=1, ckpt_every=100)
     per_step = [e["fm_post"] for e in torch.load("runs/flat/checkpoint.pt", weights_only=True)["log"]]
     spans = [(0, 2), (2, 3), (3, 4), (4, 6)]
     for e, (a, b) in zip(log, spans):

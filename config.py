@@ -1,0 +1,231 @@
+"""config.py: every setting of a training run, each declared once, and the configs a run builds from them.
+
+`RunConfig` is one run: the world (every field of toy_env.EnvConfig) and the evaluation (evaluate.EvalConfig)
+by inheritance; the method, the stand-in VLM and the action head as fields named after those of
+langforce.LangForceConfig, tiny_vlm.VLMConfig and dit.DiTConfig (`head_` before the head's), which take
+their defaults from there (MIRRORED); and the training budget. `method_config`, `vlm_config` and
+`head_config` build those configs from a RunConfig, deriving what the world and the backbone fix (the
+vocabulary, the object rows, the action size, the condition width). train.py generates its command line
+from the fields: one flag each, its help the comment beside the field (`field_help`), so a setting is
+written in exactly one place and every one of them is reachable from the command line.
+
+A stored run (metrics.json, checkpoint.pt) holds `saved()`: the fields of the first stored format always,
+and every later field only where it differs from its default, so runs stored before a field existed still
+resume, and a run at the defaults writes the same bytes as it did then.
+"""
+import dataclasses
+import inspect
+import json
+import math
+import os
+import re
+from dataclasses import dataclass
+
+import torch
+
+import toy_env
+from dit import DiTConfig
+from evaluate import EvalConfig
+from langforce import MODES, LangForceConfig
+from tiny_vlm import VLMConfig
+
+QWEN3VL_PATCH_MERGE = 32  # an image side Qwen3-VL takes is a multiple of patch 16 x merge 2
+BACKBONES = ("tiny", "qwen3vl-tiny", "qwen3vl")
+NOT_FLAGS = ("mode", "seed", "split")  # --methods and --seeds give the first two; each measure sets its split
+
+
+# -----------------------------------------------------------------------------
+# the run
+
+@dataclass(frozen=True)
+class RunConfig(EvalConfig):
+    """One training run: evaluate.EvalConfig (the world and the evaluation) plus the method, the model and
+    the training budget; `name` names its folder. Validated on construction, with every config the run
+    builds, so a bad value is refused before anything starts. Fields without a comment mirror the field
+    of the same name (after the prefix) in the config of their section, and take its default."""
+    # the run
+    mode: str = LangForceConfig.mode  # one of langforce.MODES (the command line takes --methods)
+    seed: int = 0               # seeds data order, initialisation, noise (the command line takes --seeds)
+    pretrain: bool = False      # start from the captioning-pretrained backbone
+    steps: int = 4000           # optimizer steps of post-training (closed-loop learning curves: README)
+    batch_size: int = 64        # B (under torchrun: the global batch)
+    lr: float = 1e-3            # peak AdamW learning rate (linear warm-up, cosine decay to 10%)
+    n_demos: int = 1000         # expert demonstrations in the training set
+    ema: float = 0.0            # largest decay of the weights' EMA that is evaluated (0: none; Diffusion Policy: 0.9999)
+    eval_every: int = 1000      # closed-loop ID success every this many steps, into the log (0: only at the end)
+    # the method: langforce.LangForceConfig
+    n_queries: int = LangForceConfig.n_queries
+    lam: float = LangForceConfig.lam
+    beta: float = LangForceConfig.beta
+    hard_token_k: int = LangForceConfig.hard_token_k
+    shortcut_gate: bool = LangForceConfig.shortcut_gate
+    gate_ratio: float = LangForceConfig.gate_ratio
+    gate_momentum: float = LangForceConfig.gate_momentum
+    gate_temp: float = LangForceConfig.gate_temp
+    shared_prefix: bool = LangForceConfig.shared_prefix
+    # the stand-in VLM of backbone 'tiny': tiny_vlm.VLMConfig (image_size is the world's)
+    d_model: int = VLMConfig.d_model
+    n_layers: int = VLMConfig.n_layers
+    n_heads: int = VLMConfig.n_heads
+    mlp_ratio: float = VLMConfig.mlp_ratio
+    patch_size: int = VLMConfig.patch_size
+    zero_init: bool = VLMConfig.zero_init
+    # the action head: dit.DiTConfig, each field prefixed head_
+    head_width: int = DiTConfig.width
+    head_depth: int = 2         # DiT blocks, cross- and self-attention alternate (NOTE: DiTConfig's default is 4)
+    head_n_heads: int = DiTConfig.n_heads
+    head_mlp_ratio: float = DiTConfig.mlp_ratio
+    head_repeats: int = 4       # fresh (eps, t) draws per sample in the head's loss (the public code's; DiTConfig: 1)
+    head_time_scale: float = DiTConfig.time_scale
+    # the backbone and the hardware
+    backbone: str = "tiny"      # one of BACKBONES: tiny_vlm.TinyVLM, a tiny random or a real Qwen3-VL
+    model_id: str = ""          # Hugging Face id or local directory for backbone 'qwen3vl'
+    resize_to: int = 0          # backbone 'qwen3vl': resize images to this side first (0: keep 32; 4B needs 32k)
+    backbone_lr: float = 0.0    # peak learning rate of the backbone (0: lr, that of the queries and the head)
+    bf16: bool = False          # bf16 autocast over float32 weights (the recipe for a real Qwen3-VL on CUDA)
+    fsdp: bool = False          # shard the model over torchrun's ranks with FSDP2 (a Qwen3-VL backbone)
+
+    def __post_init__(self):
+        super().__post_init__()  # the world, the evaluation budget and the chunk length
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone must be 'tiny', 'qwen3vl-tiny' or 'qwen3vl', got {self.backbone!r}")
+        if self.backbone == "qwen3vl" and not self.model_id:
+            raise ValueError("backbone 'qwen3vl' needs --model-id (a Hugging Face id or a local directory)")
+        if self.backbone != "tiny" and self.obs != "pixels":
+            raise ValueError(f"backbone {self.backbone!r} sees images: it needs obs 'pixels', got {self.obs!r}")
+        if self.pretrain and self.backbone != "tiny":
+            raise ValueError(f"pretraining is the stand-in for a pretrained VLM; backbone {self.backbone!r} is one")
+        for name in ("steps", "batch_size", "n_demos"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.seed < toy_env.SEEDS["heldout_demos"]:  # that base holds the held-out demonstrations
+            raise ValueError(f"seed must be in [0, {toy_env.SEEDS['heldout_demos']}), got {self.seed}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be finite and > 0, got {self.lr}")
+        if not (math.isfinite(self.backbone_lr) and self.backbone_lr >= 0):
+            raise ValueError(f"backbone_lr must be finite and >= 0 (0: lr), got {self.backbone_lr}")
+        if self.fsdp and self.backbone == "tiny":
+            raise ValueError("fsdp shards the decoder layers of a Qwen3-VL backbone; backbone 'tiny' has none "
+                             "(train it with DDP: torchrun without --fsdp)")
+        if self.fsdp and self.ema:
+            raise ValueError(f"ema {self.ema} is not kept under fsdp (the EMA would need its own shards): use ema 0")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"ema must lie in [0, 1) (0: no EMA), got {self.ema}")
+        if self.eval_every < 0:
+            raise ValueError(f"eval_every must be >= 0 (0: off), got {self.eval_every}")
+        self._check_model_source()
+        method_config(self)  # every config the run builds, built here: a bad value is refused now
+        head_config(self, cond_dim=self.d_model)
+        if self.backbone == "tiny":
+            vlm_config(self)
+        try:
+            torch.device(self.device)
+        except RuntimeError as e:
+            raise ValueError(f"device {self.device!r} is not a torch device: {e}") from e
+
+    def _check_model_source(self):
+        """model_id and resize_to mean something for backbone 'qwen3vl' only, and there they must be usable."""
+        if self.backbone != "qwen3vl":
+            for name, off in (("model_id", ""), ("resize_to", 0)):
+                if getattr(self, name) != off:
+                    raise ValueError(f"{name} applies to backbone 'qwen3vl' only, got {getattr(self, name)!r} "
+                                     f"with backbone {self.backbone!r}")
+            return
+        # a path that exists, or reads as one, is a folder of save_pretrained; 'org/name' may be a hub id
+        if self.model_id.startswith(("/", ".")) or os.path.exists(self.model_id):
+            if not os.path.isdir(self.model_id):
+                what = "is a file, not" if os.path.exists(self.model_id) else "names no folder: expected"
+                raise ValueError(f"model_id {self.model_id!r} {what} a folder written by save_pretrained "
+                                 f"(a hub id reads 'org/name')")
+        if self.resize_to < 0 or self.resize_to % QWEN3VL_PATCH_MERGE:
+            raise ValueError(f"resize_to must be a positive multiple of {QWEN3VL_PATCH_MERGE} (Qwen3-VL's patch 16 x "
+                             f"merge 2), or 0 to keep the images' side, got {self.resize_to}")
+
+    def saved(self) -> dict:
+        """The config as metrics.json and checkpoints store it and --resume compares it: every field of the
+        first stored format, and the later ones where they differ from their defaults, so that runs stored
+        before those existed still resume and a run at the defaults writes the same bytes as before."""
+        default = RunConfig()
+        return {k: v for k, v in dataclasses.asdict(self).items() if k in FIRST_FORMAT or v != getattr(default, k)}
+
+    @property
+    def name(self) -> str:
+        at_defaults = all(getattr(self, k) == getattr(LangForceConfig, k) for k in ("lam", "beta", "n_queries"))
+        extra = "" if at_defaults else f"_lam{self.lam}_beta{self.beta}_K{self.n_queries}"
+        return f"{self.mode}{extra}_s{self.seed}"
+
+
+# the fields that runs stored before RunConfig held every setting; the others are stored only where changed
+FIRST_FORMAT = frozenset(
+    "action backbone batch_size beta cmi_states cue_strength d_model device ema eval_episodes eval_every guidance "
+    "head_depth head_repeats horizon lam lr mode model_id n_action_steps n_demos n_layers n_queries obs pretrain "
+    "regime resize_to rho seed steps".split())
+# the configs a run builds from its fields, and the prefix of their fields in RunConfig
+MIRRORED = ((LangForceConfig, ""), (VLMConfig, ""), (DiTConfig, "head_"))
+
+
+def sub_config(cls, cfg: RunConfig, prefix: str = "", **derived):
+    """cls built from cfg's fields prefix + name, except those derived from the world or the backbone."""
+    return cls(**{f.name: getattr(cfg, prefix + f.name) for f in dataclasses.fields(cls) if f.name not in derived},
+               **derived)
+
+
+def vlm_config(cfg: RunConfig) -> VLMConfig:
+    """The stand-in VLM of backbone 'tiny': its vision tower sees what cfg.obs names, its vocabulary is the world's."""
+    return sub_config(VLMConfig, cfg, vision=cfg.obs, n_objects=cfg.n_objects, object_dim=toy_env.OBJECT_DIM,
+                      vocab_size=len(toy_env.VOCAB), max_instr_len=toy_env.MAX_INSTR_LEN,
+                      max_queries=max(64, cfg.n_queries))
+
+
+def method_config(cfg: RunConfig) -> LangForceConfig:
+    return sub_config(LangForceConfig, cfg)
+
+
+def head_config(cfg: RunConfig, cond_dim: int) -> DiTConfig:
+    """The action head on a backbone of width `cond_dim`: chunks of the world's actions, the agent as state."""
+    return sub_config(DiTConfig, cfg, "head_", action_dim=toy_env.ACTION_DIM, horizon=cfg.horizon,
+                      cond_dim=cond_dim, state_dim=toy_env.AGENT_DIM)
+
+
+# -----------------------------------------------------------------------------
+# the fields as the command line reads them
+
+def field_help(cls) -> dict[str, str]:
+    """{field: the comment beside its declaration} over cls and its bases; a field without one takes the
+    comment of the field it mirrors (MIRRORED)."""
+    docs = {}
+    for klass in reversed(cls.__mro__):
+        if dataclasses.is_dataclass(klass):
+            docs |= dict(re.findall(r"^ +(\w+): [^=\n]+=[^#\n]*# *(.+)$", inspect.getsource(klass), re.M))
+    for owner, prefix in (MIRRORED if cls is RunConfig else ()):
+        for name, text in field_help(owner).items():
+            docs.setdefault(prefix + name, f"{owner.__name__}.{name}: {text}")
+    return docs
+
+
+def section(name: str) -> str:
+    """The config a RunConfig field belongs to (its group in --help)."""
+    if name in {f.name for f in dataclasses.fields(toy_env.EnvConfig)} - {"action"}:
+        return "the world (toy_env.EnvConfig)"
+    if name in {f.name for f in dataclasses.fields(EvalConfig)}:
+        return "the evaluation (evaluate.EvalConfig)"
+    for owner, prefix in MIRRORED:
+        if name.startswith(prefix) and name[len(prefix):] in {f.name for f in dataclasses.fields(owner)}:
+            return f"{owner.__module__}.{owner.__name__}"
+    return "the run"
+
+
+def stored_defaults(path: str) -> dict:
+    """The flags' defaults from a stored config (ValueError naming what is wrong with it)."""
+    try:
+        stored = json.load(open(path))
+    except (OSError, ValueError) as e:
+        raise ValueError(f"--config {path} cannot be read as JSON: {e}") from e
+    stored = stored.get("config", stored)
+    unknown = sorted(set(stored) - {f.name for f in dataclasses.fields(RunConfig)})
+    if unknown:
+        raise ValueError(f"--config {path} holds settings this RunConfig does not know: {', '.join(unknown)}")
+    out = {k: v for k, v in stored.items() if k not in NOT_FLAGS}
+    return out | {k: str(stored[f]) for k, f in (("methods", "mode"), ("seeds", "seed")) if f in stored}

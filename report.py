@@ -1,0 +1,216 @@
+"""report.py: what a command's runs measured, as a table, plots, a filmstrip and a time breakdown.
+
+Everything here takes results (the dicts that train.run_one writes as metrics.json) and paths, never a
+policy or a config to rebuild one from: train.py records what a figure needs (evaluate.record_episode)
+and passes it in. Statistics: each measure's mean over the seeds and the half-width of its 95%
+t-interval, mean +- t_(0.975, n-1) s / sqrt(n); a run whose figures are impossible for a run that trained
+(`divergence`) is named and left out of the means.
+"""
+import json
+import math
+import os
+
+import numpy as np
+
+from langforce import MODES, LangForceConfig
+from runs import atomic_write, save_json
+
+T_95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+METHOD_DEFAULTS = LangForceConfig()  # runs at the method's defaults are named by their mode alone
+PALETTE = ["tab:blue", "tab:orange", "tab:gray", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink"]
+SEED_STYLES = ["-", "--", ":", "-."]  # one line style per seed in the learning curves
+
+
+# -----------------------------------------------------------------------------
+# statistics
+
+def mean_ci(values) -> tuple[float, float]:
+    """Mean and half-width of the 95% t-interval (NaN half-width for a single value)."""
+    v = np.asarray([x for x in values if x is not None and not math.isnan(x)], dtype=float)
+    if len(v) == 0:
+        return float("nan"), float("nan")
+    if len(v) == 1:
+        return float(v[0]), float("nan")
+    return float(v.mean()), float(T_95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v)))
+
+
+def num(x: float, digits: int = 2) -> str:
+    """x with `digits` decimals, and no minus sign on a value that rounds to zero ("-0.00" reads as a sign)."""
+    s = f"{x:.{digits}f}"
+    return s[1:] if s.startswith("-") and float(s) == 0 else s
+
+
+# -----------------------------------------------------------------------------
+# tables and plots
+
+TABLE = [("intent_train_words", "ID choice"), ("intent_cf_both_words", "CF choice: words"),
+         ("intent_cf_both_scene", "CF choice: scene"), ("intent_ood_nocue_words", "no-cue choice"),
+         ("intent_ood_novel_words", "novel-cue choice"), ("id_success", "ID success"), ("ood_nocue_success", "no-cue success"),
+         ("blank_success", "blank-l success"), ("fm_post_final", "final FM"), ("nll_post_token", "NLL l|v"),
+         ("cmi_frac", "I(l;a|v)/log n")]
+
+
+CMI_FLOOR = -0.1  # I(l; a | v) / log n lies in [0, 1]; below this it is negative beyond the estimator's error
+FM_GROWTH = 2.0   # a final FM loss above this multiple of its first logged value: training went the wrong way
+
+
+def divergence(metrics: dict) -> str:
+    """Why a finished run's figures are impossible for a run that trained ('' if they are not)."""
+    why = []
+    if metrics.get("cmi_frac", float("nan")) < CMI_FLOOR:
+        why.append(f"I(l;a|v)/log n = {metrics['cmi_frac']:.4g} < {CMI_FLOOR:g}")
+    first = metrics["log"][0]["fm_post"]
+    if metrics["fm_post_final"] > FM_GROWTH * first:
+        why.append(f"final FM {metrics['fm_post_final']:.4g} > {FM_GROWTH:g} x the first logged {first:.4g}")
+    return "; ".join(why)
+
+
+def summarise(results: list[dict]) -> dict:
+    """{method: {metric: (mean, ci)}} over the seeds whose run did not diverge (`divergence`); n_seeds counts
+    those, n_diverged the others."""
+    by = {}
+    for r in results:
+        c = r["config"]
+        key = c["mode"] + ("" if all(c[k] == getattr(METHOD_DEFAULTS, k) for k in ("lam", "beta", "n_queries"))
+                           else f" (lam {c['lam']}, beta {c['beta']}, K {c['n_queries']})")
+        by.setdefault(key, []).append(r)
+    out = {}
+    for k, rs in by.items():
+        ok = [r for r in rs if not divergence(r)]
+        out[k] = {m: mean_ci([r.get(m, float("nan")) for r in ok]) for m in rs[0] if m not in ("config", "log")} \
+            | {"n_seeds": (len(ok), 0.0), "n_diverged": (len(rs) - len(ok), 0.0)}
+    return out
+
+
+def results_table(summary: dict) -> str:
+    fmt = lambda mc: num(mc[0]) + ("" if math.isnan(mc[1]) else f" ± {num(mc[1])}")
+    names = [n.replace("|", "\\|") for _, n in TABLE]  # a bare | inside a cell would split it in markdown
+    lines = ["| method | seeds | diverged | " + " | ".join(names) + " |", "|---" * (len(TABLE) + 3) + "|"]
+    for method, s in summary.items():
+        lines.append(f"| {method} | {s['n_seeds'][0]} | {s['n_diverged'][0]} | "
+                     + " | ".join(fmt(s.get(k, (float('nan'),) * 2)) for k, _ in TABLE) + " |")
+    return "\n".join(lines)
+
+
+def plot_results(results: list[dict], out_dir: str) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    paths = []
+    methods = sorted({r["config"]["mode"] for r in results}, key=MODES.index)
+    colors = {m: PALETTE[MODES.index(m) % len(PALETTE)] for m in methods}
+    terms = ["fm_post", "fm_prior", "llr", "nll_post", "nll_prior"]
+    fig, axes = plt.subplots(1, len(terms), figsize=(4 * len(terms), 3.2))
+    for ax, term in zip(axes, terms):
+        for m in methods:
+            logs = [r["log"] for r in results if r["config"]["mode"] == m]
+            steps = [e["step"] for e in logs[0]]
+            vals = np.array([[e[term] for e in lg] for lg in logs])  # (seeds, points); NaN: not this mode's term
+            if not np.isnan(vals).all():
+                vals = vals.mean(0)
+                ax.plot(steps, vals, label=m, color=colors[m])
+        ax.set(title=term, xlabel="step", ylabel="nats/token" if term.startswith(("nll", "llr")) else "loss")
+        if term.startswith("fm"):
+            ax.set_yscale("log")
+    axes[0].legend()
+    fig.suptitle("Training curves (mean over seeds)")
+    fig.tight_layout()
+    paths.append(os.path.join(out_dir, "loss_curves.png"))
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    if any("id_success" in e for r in results for e in r["log"]):  # --eval-every: the learning curves
+        fig, ax = plt.subplots(figsize=(5, 3.4))
+        for r in results:
+            pts = [(e["step"], e["id_success"]) for e in r["log"] if "id_success" in e]
+            ax.plot(*zip(*pts), marker="o", ms=3, color=colors[r["config"]["mode"]],
+                    label=f"{r['config']['mode']} seed {r['config']['seed']}")
+        ax.set(xlabel="step", ylabel="closed-loop ID success", ylim=(0, 1), title="Learning curves")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        paths.append(os.path.join(out_dir, "success_curves.png"))
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+
+    summary = summarise(results)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), sharey=True)
+    for ax, s in zip(axes, ("cf_block", "cf_goal", "cf_both")):
+        for i, m in enumerate(k for k in summary if k in methods):
+            for j, (what, hatch) in enumerate((("words", ""), ("scene", "//"))):
+                mu, ci = summary[m][f"intent_{s}_{what}"]
+                ax.bar(i * 3 + j, mu, yerr=0 if math.isnan(ci) else ci, color=colors[m], hatch=hatch,
+                       label=f"{m} follows {what}")
+        ax.axhline(0.5, color="k", lw=0.8, ls=":")  # pairwise choice: chance is 1/2
+        ax.set(title=f"counterfactual: {s[3:]} differs", xlabel="method", ylabel="rate of choosing the task", ylim=(0, 1),
+               xticks=[])
+    axes[-1].legend(fontsize=7, loc="upper right")
+    fig.suptitle("Task chosen by the first chunk when cue and words disagree: words (plain) vs scene (hatched); "
+                 "dotted: chance", fontsize=9)
+    fig.tight_layout()
+    paths.append(os.path.join(out_dir, "follows_words_vs_scene.png"))
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+# -----------------------------------------------------------------------------
+# the filmstrip, the time breakdown and the report
+
+def filmstrip(rows: list[tuple[str, list, str]], title: str, path: str, n_frames: int = 6) -> str:
+    """One episode per row, (label, frames, outcome), `n_frames` frames of each spread over its length."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(len(rows), n_frames, figsize=(2 * n_frames, 2.2 * len(rows)), squeeze=False)
+    for r, (label, frames, outcome) in enumerate(rows):
+        pick = np.linspace(0, len(frames) - 1, n_frames).astype(int)
+        for c, i in enumerate(pick):
+            axes[r, c].imshow(frames[i])
+            axes[r, c].set_xticks([]), axes[r, c].set_yticks([])
+            axes[r, c].set_title(f"t={i}", fontsize=8)
+        axes[r, 0].set_ylabel(f"{label}\n{outcome}", fontsize=9)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def time_breakdown(results: list[dict], run_dirs: list[str]) -> str:
+    """Seconds per stage summed over the runs this invocation timed (seconds.json of each run folder, in
+    the order of `results`), and per run on average by method: where the wall time went."""
+    per = {}
+    for r, d in zip(results, run_dirs):
+        path = os.path.join(d, "seconds.json")
+        if os.path.exists(path):
+            per.setdefault(r["config"]["mode"], []).append(json.load(open(path)))
+    if not per:
+        return "no run was timed (all resumed from earlier results)"
+    total = {k: sum(t[k] for ts in per.values() for t in ts) for k in ("data", "train", "evaluate")}
+    lines = [f"summed over the runs (process-seconds): data {total['data']:.0f} s, training {total['train']:.0f} s, "
+             f"evaluation {total['evaluate']:.0f} s"]
+    lines += [f"{m}: per run {np.mean([t['train'] for t in ts]):.0f} s training, "
+              f"{np.mean([t['evaluate'] for t in ts]):.0f} s evaluation ({len(ts)} runs)" for m, ts in per.items()]
+    return "; ".join(lines)
+
+
+def report(results: list[dict], run_dirs: list[str], out_dir: str, title: str, world: str, budget: str,
+           wall: float) -> str:
+    """metrics.json (the summary and every run), the plots and results.md in `out_dir`; returns the table.
+    `world` and `budget` describe the data and the training budget, each in a few words."""
+    summary = summarise(results)
+    save_json(dict(summary=summary, runs=[{k: v for k, v in r.items() if k != "log"} for r in results]),
+              os.path.join(out_dir, "metrics.json"))
+    plots = plot_results(results, out_dir)
+    table = results_table(summary)
+    text = (f"# {title}\n\n{world}, exact H(l|v) = {num(results[0]['H_l_given_v'], 3)} nats; {budget}; "
+            f"wall time {wall:.0f} s ({time_breakdown(results, run_dirs)}).\n\n{table}\n\n"
+            f"Mean ± 95% interval over the seeds that did not diverge ('diverged': runs whose I(l;a|v)/log n fell "
+            f"below {CMI_FLOOR:g} or whose final FM loss exceeds {FM_GROWTH:g}x its first logged value, left out). 'choice' columns: open-loop "
+            f"task choice of the first chunk (evaluate.intent), pairwise, chance 0.5: ID = instructed task in "
+            f"distribution; CF = counterfactual scenes whose cue contradicts both block and goal of the words "
+            f"(words: the instructed task chosen; scene: the cue's task chosen); no-cue / novel-cue = out of "
+            f"distribution, only the words tell the task. 'success' columns: closed loop. NLL l|v: nats/token.\n\n"
+            + "\n".join(f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in plots) + "\n")
+    atomic_write(os.path.join(out_dir, "results.md"), lambda p: open(p, "w").write(text))
+    return table

@@ -1,0 +1,161 @@
+"""runs.py: the results folders of a command, and many runs in parallel processes.
+
+A command (train.py, claims.py) trains many runs, one folder each (`run_folder`), and writes every file
+atomically (`atomic_write`: a temporary file, then a rename), so an interrupted command never leaves half
+a file. `--resume` reuses what a folder holds only if it was made with the same settings (`load_stored`
+compares the whole stored config, field by field). `run_parallel` runs jobs in one-thread processes
+(processes x threads <= the machine's cores: small models do not scale across threads, docs/notes.md).
+
+A checkpoint holds everything a run needs to continue exactly where an uninterrupted run would be
+(`Trainee`: weights, optimizer, EMA, every rank's random streams, the data order, the log). This file
+knows runs by their folders, files and configs as stored; what a run does is the caller's function
+(train.run_one), so nothing here imports the training code.
+"""
+import json
+import multiprocessing as mp
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+import distributed
+
+
+# -----------------------------------------------------------------------------
+# files
+
+def atomic_write(path: str, write) -> None:
+    """Write through a temporary file and rename, so an interrupted run never leaves half a file."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save_json(obj, path: str) -> None:
+    atomic_write(path, lambda p: open(p, "w").write(json.dumps(obj, indent=1, sort_keys=True)))
+
+
+def check_writable(out_dir: str) -> None:
+    """Create `out_dir` and write a file in it, so that a folder which cannot hold the results fails now,
+    not at the first checkpoint (raises OSError)."""
+    os.makedirs(out_dir, exist_ok=True)
+    fd, probe = tempfile.mkstemp(dir=out_dir, prefix=".write_probe")
+    os.close(fd)
+    os.remove(probe)
+
+
+def load_stored(path: str, want: dict, device: str = "cpu"):
+    """A run's metrics.json or checkpoint.pt, for --resume: refused (ValueError) if it cannot be read, or
+    if it was made with settings other than `want` (the config as the run stores it, compared field by
+    field)."""
+    try:
+        stored = json.load(open(path)) if path.endswith(".json") else \
+            torch.load(path, weights_only=True, map_location=device)
+    except (OSError, EOFError, RuntimeError, ValueError) as e:  # torch's "file is corrupted" names no path
+        said = str(e).splitlines()[0] if str(e) else "no data"
+        raise ValueError(f"{path} cannot be read ({type(e).__name__}: {said}); it is truncated or corrupt: "
+                         f"delete it to redo that run, or run without --resume") from e
+    want = json.loads(json.dumps(want))  # as metrics.json holds it (tuples as lists)
+    have = stored.get("config", {})
+    diff = [f"{k} {have.get(k, '(absent)')!r} there, {want.get(k, '(absent)')!r} now"
+            for k in sorted(want.keys() | have.keys()) if have.get(k, "(absent)") != want.get(k, "(absent)")]
+    if diff:
+        raise ValueError(f"--resume: {path} was made with other settings: {'; '.join(diff)}. Give another --out, "
+                         f"or run without --resume to redo it")
+    return stored
+
+
+def check_resumable(want: dict, run_dir: str) -> None:
+    """Refuse (ValueError) stored results in `run_dir` that --resume could not use as they are."""
+    for name in ("metrics.json", "checkpoint.pt"):
+        if os.path.exists(os.path.join(run_dir, name)):
+            load_stored(os.path.join(run_dir, name), want)
+
+
+def run_folder(cfg, out_dir: str) -> str:
+    """One run's folder: it names the regime, rho, pretraining and cfg.name; --resume compares the rest."""
+    return os.path.join(out_dir, ("pre_" if cfg.pretrain else "") + f"{cfg.regime}_rho{cfg.rho:g}", cfg.name)
+
+
+# -----------------------------------------------------------------------------
+# a run's checkpoint
+
+@dataclass
+class Trainee:
+    """Everything a checkpoint holds: the policy (and its wrapped form, whose collectives every rank joins),
+    the optimizer, the EMA weights, the data order, the step, the log and the sums since its last line."""
+    cfg: object                 # train.RunConfig
+    policy: torch.nn.Module     # langforce.LangForcePolicy
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    ema: torch.nn.Module | None
+    gen: torch.Generator
+    step: int = 0
+    log: list = field(default_factory=list)
+    sums: dict = field(default_factory=dict)  # each loss term summed since the last log line
+
+
+def resume_from(t: Trainee, path: str, device: torch.device) -> None:
+    """Continue from a checkpoint: weights, optimizer, EMA, this rank's random streams, data order, log."""
+    d, ck = distributed.current(), load_stored(path, t.cfg.saved(), t.cfg.device)
+    rngs = ck["rng"] if isinstance(ck["rng"], list) else [dict(cpu=ck["rng"])]  # one process's, before torchrun
+    if len(rngs) != d.world:
+        raise ValueError(f"--resume: {path} was written by {len(rngs)} rank(s), and this run has {d.world}: "
+                         f"each rank continues its own random stream, so resume with torchrun --nproc_per_node "
+                         f"{len(rngs)}" + (" (or without torchrun)" if len(rngs) == 1 else ""))
+    if t.cfg.fsdp:
+        distributed.load_full_state(t.model, t.opt, ck["model"], ck["opt"])
+    else:
+        t.policy.load_state_dict(ck["model"])
+        t.opt.load_state_dict(ck["opt"])
+    if t.ema is not None:
+        t.ema.load_state_dict(ck["ema"])
+    t.step, t.log, t.sums = ck["step"], ck["log"], ck["sums"] if "sums" in ck else ck["acc"]  # "acc" before
+    distributed.set_rng_state(rngs[d.rank], device)
+    t.gen.set_state(ck["gen"])
+
+
+def checkpoint(t: Trainee, path: str, device: torch.device) -> None:
+    """Write (rank 0, atomically) what resume_from reads; every rank takes part in the collectives."""
+    d = distributed.current()
+    rngs = distributed.gather_rng(device)  # collectives first: every rank takes part
+    weights, opt_state = distributed.full_state(t.model, t.opt) if t.cfg.fsdp else \
+        (t.policy.state_dict(), t.opt.state_dict())
+    if d.main:
+        ck = dict(model=weights, opt=opt_state, step=t.step, log=t.log, sums=t.sums, rng=rngs, gen=t.gen.get_state(),
+                  config=t.cfg.saved())
+        if t.ema is not None:
+            ck["ema"] = t.ema.state_dict()
+        atomic_write(path, lambda p: torch.save(ck, p))
+    # no rank goes on before the file is there: a rank that resumed next from an older one (or from none)
+    # would run other steps than rank 0 and wait forever in a collective
+    distributed.barrier()
+
+
+# -----------------------------------------------------------------------------
+# many runs
+
+def run_parallel(fn, jobs: list, workers: int, deadline: float | None = None) -> list:
+    """fn(job) for every job, in `workers` one-thread processes (in this process if workers is 1), results
+    in the order of `jobs`. With a `deadline` (a time.time() value) no job is waited for past it: the
+    results of the jobs finished by then return. `fn` must be importable by name (spawned processes)."""
+    if workers == 1 or len(jobs) == 1:
+        return [fn(j) for j in jobs]
+    results = []
+    with mp.get_context("spawn").Pool(workers) as pool:
+        pending = [pool.apply_async(fn, (j,)) for j in jobs]
+        for i, p in enumerate(pending, 1):
+            left = None if deadline is None else deadline - time.time()
+            if left is not None and left <= 0:
+                break
+            try:
+                results.append(p.get(timeout=left))
+            except mp.TimeoutError:
+                break
+            print(f"[{i}/{len(jobs)}] finished", flush=True)
+    if len(results) < len(jobs):
+        print(f"deadline reached: {len(results)} of {len(jobs)} runs finished", flush=True)
+    return results

@@ -1,0 +1,147 @@
+"""config.py and the command line made from it: every setting declared once, every field of every config a
+run builds reachable as a flag with help, a stored config read back exactly (--config)."""
+import ast
+import dataclasses
+import glob
+import json
+import os
+
+import pytest
+
+import config
+import toy_env
+import train
+from config import RunConfig
+from dit import DiTConfig
+from langforce import LangForceConfig
+from tiny_vlm import VLMConfig
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# what the run derives instead of reading a field: from the world, the backbone or the measure
+DERIVED = {toy_env.EnvConfig: {"split"}, LangForceConfig: set(),
+           VLMConfig: {"vision", "n_objects", "object_dim", "vocab_size", "max_instr_len", "max_queries"},
+           DiTConfig: {"action_dim", "horizon", "cond_dim", "state_dim"}}
+PREFIX = {toy_env.EnvConfig: "", **dict(config.MIRRORED)}
+
+
+@pytest.fixture(autouse=True)
+def in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+
+def test_every_field_of_every_config_the_run_builds_is_a_run_field_or_derived():
+    names = {f.name for f in dataclasses.fields(RunConfig)}
+    for cls, derived in DERIVED.items():
+        for f in dataclasses.fields(cls):
+            assert f.name in derived or PREFIX[cls] + f.name in names, f"{cls.__name__}.{f.name} is not reachable"
+
+
+@pytest.mark.parametrize("flag, value, built", [
+    ("--head-width", "32", lambda c: train.head_config(c, 64).width == 32),
+    ("--head-n-heads", "2", lambda c: train.head_config(c, 64).n_heads == 2),
+    ("--head-depth", "4", lambda c: train.head_config(c, 64).depth == 4),
+    ("--n-heads", "2", lambda c: train.vlm_config(c).n_heads == 2),
+    ("--patch-size", "4", lambda c: train.vlm_config(c).patch_size == 4),
+    ("--hard-token-k", "3", lambda c: train.method_config(c).hard_token_k == 3),
+    ("--gate-temp", "0.25", lambda c: train.method_config(c).gate_temp == 0.25),
+    ("--arena", "300", lambda c: c.env_config("cf_both").arena == 300.0),
+    ("--max-steps", "50", lambda c: c.env_config().max_steps == 50),
+])
+def test_a_flag_reaches_the_config_it_sets(flag, value, built):
+    args = train.parse_args([flag, value, "--methods", "baseline", "--seeds", "0"])
+    assert built(args.cfgs[0])
+
+
+def test_every_field_is_a_flag_with_help_and_its_default():
+    p = train.build_parser()
+    flags = {a.dest: a for a in p._actions}
+    default = RunConfig()
+    for f in dataclasses.fields(RunConfig):
+        if f.name in config.NOT_FLAGS:
+            continue
+        assert f.name in flags, f"--{f.name.replace('_', '-')} is missing"
+        assert flags[f.name].help and flags[f.name].default == getattr(default, f.name)
+    for a in p._actions:
+        assert a.help, f"{a.option_strings} has no help"
+    text = p.format_help()
+    assert "--head-repeats" in text and "DiTConfig.n_heads: attention heads" in text
+
+
+def test_each_flag_parses_its_own_default():
+    """The flag of every field takes its default written out, and gives back the same config."""
+    base = train.parse_args(["--methods", "baseline", "--seeds", "0"]).cfgs[0]
+    for f in dataclasses.fields(RunConfig):
+        if f.name in config.NOT_FLAGS:
+            continue
+        value = getattr(base, f.name)
+        argv = [f"--{'' if value else 'no-'}{f.name.replace('_', '-')}"] if f.type is bool else \
+            [f"--{f.name.replace('_', '-')}", str(value)]
+        args = train.parse_args(argv + ["--methods", "baseline", "--seeds", "0"])
+        assert args.cfgs[0] == base, f.name
+
+
+def test_config_file_repeats_a_stored_run_and_flags_still_win():
+    stored = RunConfig(mode="vision_only", seed=3, regime="ambiguous", head_width=32, lr=2e-3, steps=7)
+    with open("metrics.json", "w") as fh:
+        json.dump(dict(config=stored.saved(), id_success=0.5), fh)
+    args = train.parse_args(["--config", "metrics.json"])
+    assert args.cfgs == [stored]
+    args = train.parse_args(["--config", "metrics.json", "--steps", "9", "--seeds", "0,1"])
+    assert args.cfgs == [dataclasses.replace(stored, steps=9, seed=s) for s in (0, 1)]
+    with open("bad.json", "w") as fh:
+        json.dump(dict(config=dict(stored.saved(), warp_drive=1)), fh)
+    with pytest.raises(SystemExit):
+        train.parse_args(["--config", "bad.json"])
+
+
+def literal_defaults() -> dict[str, set]:
+    """{field: {its literal default}} over the config dataclasses' own declarations."""
+    out = {}
+    for cls in (toy_env.EnvConfig, LangForceConfig, VLMConfig, DiTConfig, config.EvalConfig, RunConfig):
+        for f in dataclasses.fields(cls):
+            if isinstance(f.default, (int, float, str)) and not isinstance(f.default, bool):
+                out.setdefault(f.name, set()).add(f.default)
+    return out
+
+
+def distinctive(value) -> bool:
+    """A literal that would be a restated default rather than a coincidence (0, 1, '' and the like are not)."""
+    return value not in (0, 1, -1, "", 0.0, 1.0) and not isinstance(value, bool)
+
+
+def restated(paths) -> dict:
+    """{(field, default): [file:line, ...]} where a config field's literal default is written more than once:
+    as `name: T = <literal>` in a class body, `name=<literal>` in a call, `"name": <literal>` in a dict, or
+    a tuple of `x.name` compared with a tuple of literals."""
+    defaults, seen = literal_defaults(), {}
+    for path in paths:
+        for node in ast.walk(ast.parse(open(path).read())):
+            pairs = []
+            if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+                pairs = [(node.target.id, node.value)]
+            elif isinstance(node, ast.keyword) and node.arg:
+                pairs = [(node.arg, node.value)]
+            elif isinstance(node, ast.Dict):
+                pairs = [(k.value, v) for k, v in zip(node.keys, node.values) if isinstance(k, ast.Constant)]
+            elif isinstance(node, ast.Compare) and isinstance(node.left, ast.Tuple) and \
+                    isinstance(node.comparators[0], ast.Tuple):
+                pairs = [(getattr(a, "attr", None), b) for a, b in zip(node.left.elts, node.comparators[0].elts)]
+            for name, value in pairs:
+                if isinstance(value, ast.Constant) and value.value in defaults.get(name, ()) and \
+                        distinctive(value.value):
+                    seen.setdefault((name, value.value), []).append(f"{os.path.basename(path)}:{value.lineno}")
+    return {k: v for k, v in seen.items() if len(v) > 1}
+
+
+PROJECT = sorted(glob.glob(os.path.join(ROOT, "*.py")) + glob.glob(os.path.join(ROOT, "benchmarks", "*.py")))
+
+
+def test_no_literal_default_of_a_config_field_appears_twice_in_the_code():
+    """Each setting's default is written once (tests and notebooks may use literals)."""
+    assert not restated(PROJECT), f"defaults written more than once: {restated(PROJECT)}"
+
+
+def test_the_scan_finds_a_restated_default(tmp_path):
+    for text in ("f(lam=0.3)\n", "if (cfg.lam, cfg.beta) == (0.3, 0.1):\n    pass\n", "d = {'beta': 0.1}\n"):
+        (tmp_path / "x.py").write_text(text)
+        assert restated(PROJECT + [str(tmp_path / "x.py")]), text
