@@ -54,7 +54,7 @@ SEEDS = (0, 1, 2)
 ABLATION_CELL = dict(rho=0.1, pretrain=True)
 EQUIV = 0.15            # "about equal" band for success rates
 COMPETENCE = 0.8        # the gate: mean closed-loop ID success every compared arm must reach
-GRID_BUDGET = dict(steps=1000, n_demos=1000, eval_episodes=40, cmi_states=0, guidance=False)
+GRID_BUDGET = dict(steps=1000, eval_episodes=40, cmi_states=0, guidance=False)  # and RunConfig.n_demos
 STUDY_MINUTES = 45      # no run is waited for past this; claims without their runs are reported "not run"
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
 CALIBRATION_THRESHOLD = 0.7   # open-loop pairwise task-choice accuracy that counts as "solved" (chance 0.5)
@@ -278,7 +278,7 @@ def _calibration_job(job):
     return steps_to_solve(cfg, out_dir, every)
 
 
-def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], n_demos: int = GRID_BUDGET["n_demos"],
+def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], n_demos: int = RunConfig.n_demos,
               workers: int = 2) -> dict:
     """Steps a vision-only policy needs to solve goal-driven data by reading the cue, per cue strength,
     against the steps the baseline needs when the cue is removed and only the words tell the task."""

@@ -283,7 +283,7 @@ if __name__ == "__main__":
     # head would average the modes to 0; the flow should put half of its samples on each.
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    cfg = DiTConfig(action_dim=2, horizon=4, cond_dim=16, width=64, depth=2)
+    cfg = DiTConfig(horizon=4, cond_dim=16, depth=2)
     head = FlowMatchingHead(cfg)
     print(f"parameters: {sum(p.numel() for p in head.parameters()):,}")
     m = torch.linspace(-1, 1, cfg.horizon * cfg.action_dim).view(cfg.horizon, cfg.action_dim)

@@ -350,7 +350,7 @@ if __name__ == "__main__":
     torch.manual_seed(0)
     words = ["<pad>", "push", "the", "red", "blue", "green", "block", "to", "left", "right", "goal"]
     backbone = Qwen3VLBackbone.tiny_random(words, image_size=32)
-    policy = LangForcePolicy(backbone, LangForceConfig(n_queries=8), DiTConfig(cond_dim=backbone.d_model))
+    policy = LangForcePolicy(backbone, LangForceConfig(), DiTConfig(cond_dim=backbone.d_model))
     B, L = 8, 6
     images = torch.rand(B, 3, 32, 32)
     mask = torch.arange(L)[None] < torch.randint(2, L + 1, (B,))[:, None]

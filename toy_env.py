@@ -392,14 +392,14 @@ def object_features(state, cfg):
     0 otherwise), RGB in [0, 1] as rendered. A cue that is not drawn (ood_nocue, cue_strength 0) is a row
     of zeros: no object there, as no mark is in the image."""
     f = np.zeros((cfg.n_objects, OBJECT_DIM), np.float32)
-    K, s = len(OBJECT_KINDS), 2.0 / cfg.arena
+    n_kinds, s = len(OBJECT_KINDS), 2.0 / cfg.arena
 
     def put(row, kind, xy, colour, angle=None):
         f[row, kind] = 1.0
-        f[row, K:K + 2] = np.asarray(xy, np.float64) * s - 1.0
+        f[row, n_kinds:n_kinds + 2] = np.asarray(xy, np.float64) * s - 1.0
         if angle is not None:
-            f[row, K + 2:K + 4] = math.cos(4 * angle), math.sin(4 * angle)
-        f[row, K + 4:] = np.asarray(colour, np.float64) / 255.0
+            f[row, n_kinds + 2:n_kinds + 4] = math.cos(4 * angle), math.sin(4 * angle)
+        f[row, n_kinds + 4:] = np.asarray(colour, np.float64) / 255.0
 
     put(0, 0, state.agent, AGENT_COLOUR)
     for i, (x, y, angle) in enumerate(state.blocks):

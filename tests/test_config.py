@@ -75,7 +75,7 @@ def test_each_flag_parses_its_own_default():
             continue
         value = getattr(base, f.name)
         argv = [f"--{'' if value else 'no-'}{f.name.replace('_', '-')}"] if f.type is bool else \
-            [f"--{f.name.replace('_', '-')}", str(value)]
+            [f"--{f.name.replace('_', '-')}", str(value)] + (["--regime", base.regime] if f.name == "rho" else [])
         args = train.parse_args(argv + ["--methods", "baseline", "--seeds", "0"])
         assert args.cfgs[0] == base, f.name
 
@@ -94,43 +94,51 @@ def test_config_file_repeats_a_stored_run_and_flags_still_win():
         train.parse_args(["--config", "bad.json"])
 
 
-def literal_defaults() -> dict[str, set]:
-    """{field: {its literal default}} over the config dataclasses' own declarations."""
-    out = {}
-    for cls in (toy_env.EnvConfig, LangForceConfig, VLMConfig, DiTConfig, config.EvalConfig, RunConfig):
-        for f in dataclasses.fields(cls):
-            if isinstance(f.default, (int, float, str)) and not isinstance(f.default, bool):
-                out.setdefault(f.name, set()).add(f.default)
-    return out
+def numeric_defaults(cls) -> dict:
+    """{field: default} of cls's fields whose default is a number (strings name choices, such as a mode
+    or a regime, that code may pick for its own reasons)."""
+    return {f.name: f.default for f in dataclasses.fields(cls)
+            if isinstance(f.default, (int, float)) and not isinstance(f.default, bool)}
 
 
 def distinctive(value) -> bool:
-    """A literal that would be a restated default rather than a coincidence (0, 1, '' and the like are not)."""
-    return value not in (0, 1, -1, "", 0.0, 1.0) and not isinstance(value, bool)
+    """A number that would be a restated default rather than a coincidence (0 and 1 are not)."""
+    return value not in (0, 1, -1)
 
 
-def restated(paths) -> dict:
-    """{(field, default): [file:line, ...]} where a config field's literal default is written more than once:
-    as `name: T = <literal>` in a class body, `name=<literal>` in a call, `"name": <literal>` in a dict, or
-    a tuple of `x.name` compared with a tuple of literals."""
-    defaults, seen = literal_defaults(), {}
+CONFIGS = {c.__name__: c for c in (toy_env.EnvConfig, config.EvalConfig, RunConfig, LangForceConfig, VLMConfig,
+                                   DiTConfig)}
+
+
+def restated(paths) -> list[str]:
+    """Where a config field's default is written a second time: `C(x=<its default>)` for a config class C,
+    `dict(x=...)`, `replace(c, x=...)`, `{"x": ...}` or `(c.x, ...) == (<literal>, ...)` with RunConfig's
+    default of x, or a RunConfig field declared with the literal default of the field it mirrors."""
+    run, mirrored = numeric_defaults(RunConfig), {}
+    for cls, prefix in config.MIRRORED + ((toy_env.EnvConfig, ""),):
+        mirrored |= {prefix + k: v for k, v in numeric_defaults(cls).items()}
+    found = []
     for path in paths:
         for node in ast.walk(ast.parse(open(path).read())):
-            pairs = []
-            if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
-                pairs = [(node.target.id, node.value)]
-            elif isinstance(node, ast.keyword) and node.arg:
-                pairs = [(node.arg, node.value)]
+            pairs, table = [], run
+            if isinstance(node, ast.Call):
+                name = getattr(node.func, "id", getattr(node.func, "attr", ""))
+                table = numeric_defaults(CONFIGS[name]) if name in CONFIGS else run
+                pairs = [(k.arg, k.value) for k in node.keywords] if name in CONFIGS or name in ("dict", "replace") \
+                    else []
             elif isinstance(node, ast.Dict):
                 pairs = [(k.value, v) for k, v in zip(node.keys, node.values) if isinstance(k, ast.Constant)]
             elif isinstance(node, ast.Compare) and isinstance(node.left, ast.Tuple) and \
                     isinstance(node.comparators[0], ast.Tuple):
                 pairs = [(getattr(a, "attr", None), b) for a, b in zip(node.left.elts, node.comparators[0].elts)]
+            elif isinstance(node, ast.ClassDef) and node.name in ("EvalConfig", "RunConfig"):
+                table = mirrored
+                pairs = [(s.target.id, s.value) for s in node.body if isinstance(s, ast.AnnAssign)]
             for name, value in pairs:
-                if isinstance(value, ast.Constant) and value.value in defaults.get(name, ()) and \
-                        distinctive(value.value):
-                    seen.setdefault((name, value.value), []).append(f"{os.path.basename(path)}:{value.lineno}")
-    return {k: v for k, v in seen.items() if len(v) > 1}
+                if isinstance(value, ast.Constant) and name in table and value.value == table[name] and \
+                        not isinstance(value.value, bool) and distinctive(value.value):
+                    found.append(f"{name}={value.value!r} at {os.path.basename(path)}:{value.lineno}")
+    return found
 
 
 PROJECT = sorted(glob.glob(os.path.join(ROOT, "*.py")) + glob.glob(os.path.join(ROOT, "benchmarks", "*.py")))
@@ -138,10 +146,12 @@ PROJECT = sorted(glob.glob(os.path.join(ROOT, "*.py")) + glob.glob(os.path.join(
 
 def test_no_literal_default_of_a_config_field_appears_twice_in_the_code():
     """Each setting's default is written once (tests and notebooks may use literals)."""
-    assert not restated(PROJECT), f"defaults written more than once: {restated(PROJECT)}"
+    assert restated(PROJECT) == []
 
 
-def test_the_scan_finds_a_restated_default(tmp_path):
-    for text in ("f(lam=0.3)\n", "if (cfg.lam, cfg.beta) == (0.3, 0.1):\n    pass\n", "d = {'beta': 0.1}\n"):
-        (tmp_path / "x.py").write_text(text)
-        assert restated(PROJECT + [str(tmp_path / "x.py")]), text
+@pytest.mark.parametrize("text", ["GRID = dict(lam=0.3, steps=10)\n", "if (cfg.lam, cfg.beta) == (0.3, 0.1):\n    pass\n",
+                                  "d = {'beta': 0.1}\n", "c = RunConfig(steps=4000)\n", "h = DiTConfig(depth=4)\n",
+                                  "class RunConfig:\n    lam: float = 0.3\n"])
+def test_the_scan_finds_a_restated_default(tmp_path, text):
+    (tmp_path / "x.py").write_text(text)
+    assert restated([str(tmp_path / "x.py")]), text

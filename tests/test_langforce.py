@@ -325,13 +325,13 @@ def test_float64_images_give_what_float32_images_give(case):
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
-def test_non_finite_images_are_named_by_the_backbone(case, bad):
+def test_a_non_finite_observation_is_named_by_the_backbone(case, bad):
     policy = case.policy()
     images, ids, mask, actions = case.batch()
     images[1, 0, 3, 5] = bad
-    with pytest.raises(ValueError, match=r"images .*NaN or inf.*sample 1\b"):
+    with pytest.raises(ValueError, match=r"obs \(v\) holds NaN or inf in sample 1\b"):
         policy.backbone.forward_branch(images, ids, mask, None, "plain")
-    with pytest.raises(ValueError, match="images"):
+    with pytest.raises(ValueError, match=r"obs \(v\)"):
         policy.act(images, ids, mask)
 
 
