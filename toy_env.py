@@ -30,8 +30,11 @@ Tasks: t = block * n_goals + goal, instructed by one of three templates of diffe
 fixed VOCAB ("red block to left goal", "push the red block to the left goal", ...), as token ids padded
 with PAD_ID. Success: the task's block centre is in the task's goal zone and no other block centre is.
 
-The cue and H(l|v): every layout has a floor mark (a disc) of one of n_tasks cue colours, drawn
-uniformly: the cue value c. Layout and cue come from one random stream and the task from another, so a
+The cue and H(l|v): every layout has a floor mark (a disc), the cue value c drawn uniformly over the
+tasks. `cue_kind` says how the mark shows c: "colour" (the default), a disc of the c-th of n_tasks cue
+colours at a random place clear of everything; "goal_block", a disc in the middle of c's goal zone in
+the colour of c's block, so the mark names the task by its parts, as the words do (a block's colour and
+a goal). Either way the layout is the same for a seed (the same draws place every object). Layout and cue come from one random stream and the task from another, so a
 seed gives the same layout in every regime and split. With n = n_tasks:
   deterministic: task = c                         H(task|v) = 0
   ambiguous:     task ~ U(all tasks), ignores c   H(task|v) = log n
@@ -95,6 +98,7 @@ CUE_COLOURS = [(255, 140, 0), (0, 190, 190), (170, 60, 220), (250, 110, 180),
 NOVEL_CUE_COLOUR = (110, 110, 110)  # achromatic: unlike every training cue colour
 
 REGIMES = ("deterministic", "ambiguous", "graded")
+CUE_KINDS = ("colour", "goal_block")
 ACTIONS = ("delta", "target")
 OBJECT_KINDS = ("agent", "block", "goal", "cue")
 OBJECT_DIM = len(OBJECT_KINDS) + 7  # kind one-hot, x, y, cos 4 theta, sin 4 theta, r, g, b
@@ -176,6 +180,7 @@ class EnvConfig:
     # the cue
     cue_strength: float = 1.0       # blend weight of the cue colour over the floor, in [0, 1]
     cue_radius: float = 22.0        # radius of the cue mark, world units
+    cue_kind: str = "colour"        # what the mark shows, one of CUE_KINDS (the module docstring says how)
     # observation and episode
     image_size: int = 32            # side of the observed RGB image, pixels
     render_size: int = 256          # side of env.render() frames (figures)
@@ -194,7 +199,7 @@ class EnvConfig:
     agent_max_force: float = 1e5    # pivot-joint force bound: pushes two blocks, squeezes none through a wall
 
     def __post_init__(self):
-        for name, allowed in (("regime", REGIMES), ("split", SPLITS), ("action", ACTIONS)):
+        for name, allowed in (("regime", REGIMES), ("split", SPLITS), ("action", ACTIONS), ("cue_kind", CUE_KINDS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}, expected one of {allowed}")
         for name, lo, hi in (("rho", 0, 1), ("cue_strength", 0, 1), ("n_blocks", 1, len(BLOCK_NAMES)),
@@ -328,12 +333,17 @@ def _try_layout(cfg, rng):
 def sample_layout(cfg, rng, max_tries=1000):
     """(State at rest, cue index c). Rejection sampling keeps every task feasible: blocks outside all
     goals, apart, far enough from the walls to stand behind, with straight block-to-goal paths that cross
-    no other goal and pass no other block; the cue mark is clear of goals, blocks and agent."""
+    no other goal and pass no other block; a "colour" cue mark is clear of goals, blocks and agent."""
     cue = int(rng.integers(cfg.n_tasks))
     for _ in range(max_tries):
         layout = _try_layout(cfg, rng)
-        if layout is not None:
+        if layout is None:
+            continue
+        if cfg.cue_kind == "colour":
             return State(*layout, CUE_COLOURS[cue]), cue
+        agent, blocks, goals, _ = layout  # "goal_block": the mark names the task by its parts
+        block, goal = divmod(cue, cfg.n_goals)
+        return State(agent, blocks, goals, goals[goal].copy(), BLOCK_COLOURS[block]), cue
     raise ValueError(f"no feasible layout in {max_tries} tries for {cfg}: enlarge the arena or shrink objects")
 
 
@@ -538,7 +548,7 @@ class PushEnv(gymnasium.Env):
             raise ValueError(f"task={task} out of range [0, {n})")
         self.split, self.task = split, drawn if task is None else int(task)
         self.paraphrase = para if cfg.paraphrase < 0 else cfg.paraphrase
-        self.cue_task = cue if state.cue_colour in CUE_COLOURS and cfg.cue_strength > 0 else -1
+        self.cue_task = cue if state.cue_colour not in (None, NOVEL_CUE_COLOUR) and cfg.cue_strength > 0 else -1
         self.goals, self.cue_pos, self.cue_colour = state.goals, state.cue_pos, state.cue_colour
         self.instruction = encode_instruction(instruction_text(task_names(cfg)[self.task], self.paraphrase))
         self._build_space(state)

@@ -292,10 +292,11 @@ def test_check_env_and_registration():
 # ---------------------------------------------------------------- expert
 
 
-@pytest.mark.parametrize("regime, rho, noise", [("deterministic", 0.0, 0.0), ("ambiguous", 0.0, 0.0),
-                                                ("graded", 0.3, 0.0), ("graded", 0.3, 0.3)])
-def test_expert_success_rate(regime, rho, noise):
-    env = PushEnv(EnvConfig(regime=regime, rho=rho))
+@pytest.mark.parametrize("regime, rho, noise, cue_kind", [
+    ("deterministic", 0.0, 0.0, "colour"), ("ambiguous", 0.0, 0.0, "colour"), ("graded", 0.3, 0.0, "colour"),
+    ("graded", 0.3, 0.3, "colour"), ("deterministic", 0.0, 0.0, "goal_block")])
+def test_expert_success_rate(regime, rho, noise, cue_kind):
+    env = PushEnv(EnvConfig(regime=regime, rho=rho, cue_kind=cue_kind))
     rng, wins, n = np.random.default_rng(0), 0, 150
     for s in eval_seeds(2, n):
         env.reset(seed=s)
@@ -456,3 +457,29 @@ def test_target_dataset_pads_with_the_last_target_and_replays(tmp_path):
             obs, _, term, trunc, info = env.step(a)
         assert info["success"]
 
+
+
+def test_a_goal_block_cue_marks_the_cue_tasks_goal_in_its_blocks_colour_on_the_same_layout():
+    """cue_kind "goal_block": the mark lies in the middle of the cue task's goal, drawn in its block's colour;
+    everything else of the scene, and the task drawn in every split, are those of the "colour" cue."""
+    for split in ("train", "cf_both", "ood_nocue", "ood_novel"):
+        for s in eval_seeds(4, 12):
+            (oc, ic), (og, ig) = [PushEnv(EnvConfig(regime="deterministic", cue_kind=k)).reset(
+                seed=s, options={"split": split}) for k in ("colour", "goal_block")]
+            assert (ic["task"], ic["cue_task"]) == (ig["task"], ig["cue_task"])
+            assert np.array_equal(oc["objects"][:-1], og["objects"][:-1])  # agent, blocks, goals: the same
+            env = PushEnv(EnvConfig(regime="deterministic", cue_kind="goal_block"))
+            env.reset(seed=s, options={"split": split})
+            c = env.get_state()
+            if split == "ood_nocue":
+                assert c.cue_colour is None and not og["objects"][-1].any()
+                continue
+            cue = PushEnv(EnvConfig(regime="deterministic")).reset(seed=s)[1]["cue_task"]  # c, drawn from the layout
+            block, goal = divmod(cue, env.cfg.n_goals)
+            assert np.array_equal(c.cue_pos, c.goals[goal])
+            assert c.cue_colour == (NOVEL_CUE_COLOUR if split == "ood_novel" else BLOCK_COLOURS[block])
+            x, y = (c.cue_pos * (32 / env.cfg.arena)).astype(int)
+            drawn = og["pixels"][y, x]  # the mark's centre pixel: its colour over the goal, not the floor's
+            assert np.abs(drawn.astype(int) - np.asarray(c.cue_colour)).max() <= 1
+    with pytest.raises(ValueError, match="cue_kind='glow'"):
+        EnvConfig(cue_kind="glow")
