@@ -101,6 +101,7 @@ OBJECT_DIM = len(OBJECT_KINDS) + 7  # kind one-hot, x, y, cos 4 theta, sin 4 the
 ACTION_DIM = 2   # an action: a step or a target of the agent, (x, y)
 AGENT_DIM = 2    # the "agent" observation: its position (x, y) in [-1, 1]
 OBS_KINDS = ("objects", "pixels")  # the observation entries a policy may read as v
+OBS_TYPES = (None, "pixels", "pixels_agent_pos", "environment_state_agent_pos")  # PushEnv(obs_type=...)
 SPLITS = ("train", "cf_block", "cf_goal", "cf_both", "ood_nocue", "ood_novel")
 EVAL_SEED_OFFSET = 10**9  # demo seeds are < 10**9, evaluation seeds >= 10**9: disjoint by construction
 _SEEDS_PER_BASE = 10**6   # episode i of base seed s has seed s * 10**6 + i (+ the offset for evaluation)
@@ -421,21 +422,47 @@ class PushEnv(gymnasium.Env):
     step or an absolute target by cfg.action. info: task (instructed), cue_task (task the cue
     implies, -1 if none), satisfied (task the scene satisfies now: the instructed one if it is, else the
     lowest index, else -1), success, paraphrase, split. reset options: "split" (overrides cfg.split),
-    "task" (forces the instructed task). Keyword overrides of cfg fields: PushEnv(regime="ambiguous")."""
+    "task" (forces the instructed task). Keyword overrides of cfg fields: PushEnv(regime="ambiguous").
+
+    For the tools of gym-pusht and LeRobot: info["is_success"] (= success), `task_description` (the
+    instruction as text, which LeRobot's evaluation passes to the policy), and `obs_type`, one of
+    OBS_TYPES: None is the Dict above; the others use gym-pusht's names, "pixels" (the image alone),
+    "pixels_agent_pos" and "environment_state_agent_pos" (Dicts of "pixels" or "environment_state", the
+    object rows flattened to (n_objects * OBJECT_DIM,), and "agent_pos", the "agent" entry). Those carry no
+    instruction ids: the words come as text. gymnasium.make applies a TimeLimit of EnvConfig.max_steps
+    (the env truncates there itself too); with another max_steps pass max_episode_steps to make as well."""
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, cfg=None, render_mode=None, **overrides):
+    def __init__(self, cfg=None, render_mode=None, obs_type=None, **overrides):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}, expected None or 'rgb_array'")
-        self.cfg, self.render_mode = replace(cfg or EnvConfig(), **overrides), render_mode
+        if obs_type not in OBS_TYPES:
+            raise ValueError(f"obs_type={obs_type!r}, expected one of {OBS_TYPES}")
+        self.cfg, self.render_mode, self.obs_type = replace(cfg or EnvConfig(), **overrides), render_mode, obs_type
         S, spaces = self.cfg.image_size, gymnasium.spaces
-        self.observation_space = spaces.Dict({
-            "pixels": spaces.Box(0, 255, (S, S, 3), np.uint8),
-            "objects": spaces.Box(-1.0, 1.0, (self.cfg.n_objects, OBJECT_DIM), np.float32),
-            "agent": spaces.Box(-1.0, 1.0, (AGENT_DIM,), np.float32),
-            "instruction": spaces.MultiDiscrete(np.full(MAX_INSTR_LEN, len(VOCAB)), dtype=np.int64)})
+        pixels = spaces.Box(0, 255, (S, S, 3), np.uint8)
+        agent = spaces.Box(-1.0, 1.0, (AGENT_DIM,), np.float32)
+        self.observation_space = {
+            None: lambda: spaces.Dict({
+                "pixels": pixels,
+                "objects": spaces.Box(-1.0, 1.0, (self.cfg.n_objects, OBJECT_DIM), np.float32),
+                "agent": agent,
+                "instruction": spaces.MultiDiscrete(np.full(MAX_INSTR_LEN, len(VOCAB)), dtype=np.int64)}),
+            "pixels": lambda: pixels,
+            "pixels_agent_pos": lambda: spaces.Dict({"pixels": pixels, "agent_pos": agent}),
+            "environment_state_agent_pos": lambda: spaces.Dict({
+                "environment_state": spaces.Box(-1.0, 1.0, (self.cfg.n_objects * OBJECT_DIM,), np.float32),
+                "agent_pos": agent}),
+        }[obs_type]()
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.space = None
+
+    @property
+    def task_description(self):
+        """The instruction of the current episode as text, e.g. "push the red block to the left goal"."""
+        if self.space is None:
+            raise RuntimeError("call reset() before reading task_description")
+        return detokenize(self.instruction)
 
     def _build_space(self, state):
         """A fresh space, bodies always created in the same order (pymunk is deterministic given that)."""
@@ -507,12 +534,18 @@ class PushEnv(gymnasium.Env):
     def _obs(self):
         agent = np.clip(np.array(self.agent.position) * (2.0 / self.cfg.arena) - 1.0, -1.0, 1.0)
         state = self.get_state()
-        return {"pixels": render(state, self.cfg, self.cfg.image_size), "objects": object_features(state, self.cfg),
-                "agent": agent.astype(np.float32), "instruction": self.instruction.copy()}
+        if self.obs_type is None:  # the project's own Dict, as it always was
+            return {"pixels": render(state, self.cfg, self.cfg.image_size), "objects": object_features(state, self.cfg),
+                    "agent": agent.astype(np.float32), "instruction": self.instruction.copy()}
+        if self.obs_type == "pixels":
+            return render(state, self.cfg, self.cfg.image_size)
+        if self.obs_type == "pixels_agent_pos":
+            return {"pixels": render(state, self.cfg, self.cfg.image_size), "agent_pos": agent.astype(np.float32)}
+        return {"environment_state": object_features(state, self.cfg).reshape(-1), "agent_pos": agent.astype(np.float32)}
 
     def _info(self, sat):
         return {"task": self.task, "cue_task": self.cue_task, "satisfied": sat, "success": sat == self.task,
-                "paraphrase": self.paraphrase, "split": self.split}
+                "is_success": sat == self.task, "paraphrase": self.paraphrase, "split": self.split}
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -562,7 +595,9 @@ class PushEnv(gymnasium.Env):
 
 
 if "LangForcePush-v0" not in gymnasium.registry:
-    gymnasium.register(id="LangForcePush-v0", entry_point=PushEnv)
+    # max_episode_steps: gymnasium.make wraps the env in a TimeLimit, whose _max_episode_steps LeRobot's
+    # evaluation reads; the env truncates at cfg.max_steps itself, so the two agree at the default
+    gymnasium.register(id="LangForcePush-v0", entry_point=PushEnv, max_episode_steps=EnvConfig.max_steps)
 
 # -----------------------------------------------------------------------------
 # scripted expert
