@@ -53,6 +53,7 @@ class RunConfig(EvalConfig):
     n_demos: int = 1000         # expert demonstrations in the training set
     ema: float = 0.0            # largest decay of the weights' EMA that is evaluated (0: none; Diffusion Policy: 0.9999)
     eval_every: int = 1000      # closed-loop ID success every this many steps, into the log (0: only at the end)
+    dataset: str = ""           # a LeRobot v3 folder to train on (lerobot.py), not the expert data (n_demos: unused)
     # the method: langforce.LangForceConfig
     n_queries: int = LangForceConfig.n_queries
     lam: float = LangForceConfig.lam
@@ -115,6 +116,8 @@ class RunConfig(EvalConfig):
             raise ValueError(f"ema must lie in [0, 1) (0: no EMA), got {self.ema}")
         if self.eval_every < 0:
             raise ValueError(f"eval_every must be >= 0 (0: off), got {self.eval_every}")
+        if self.dataset and not os.path.isfile(os.path.join(self.dataset, "meta", "info.json")):
+            raise ValueError(f"dataset {self.dataset!r} is not a LeRobot v3 folder: it holds no meta/info.json")
         self._check_model_source()
         method_config(self)  # every config the run builds, built here: a bad value is refused now
         head_config(self, cond_dim=self.d_model)

@@ -36,6 +36,7 @@ import torch
 
 import distributed
 import evaluate
+import lerobot
 import report
 import runs
 import toy_env
@@ -134,6 +135,19 @@ def pretrain_backbone(cfg: RunConfig, cache_dir: str = "runs/cache", steps: int 
 # -----------------------------------------------------------------------------
 # stage 2: post-training
 
+def training_data(cfg: RunConfig) -> dict:
+    """The demonstrations a run trains on: the toy expert's (evaluate.load_data), or those of the LeRobot v3
+    folder cfg.dataset, read into the same arrays (lerobot.read_dataset: chunked to the horizon, frames
+    resized to the world's image_size). ValueError if the folder's actions or objects are not the world's."""
+    if not cfg.dataset:
+        return load_data(cfg, cfg.n_demos, seed=cfg.seed)
+    data = lerobot.read_dataset(cfg.dataset, cfg.horizon, image_size=cfg.image_size, action=cfg.action)
+    if cfg.obs == "objects" and data.get("objects", np.empty((0, 0, 0))).shape[1:] != (cfg.n_objects, toy_env.OBJECT_DIM):
+        raise ValueError(f"dataset {cfg.dataset}: the policy reads {cfg.n_objects} object rows, the folder holds "
+                         f"{data['objects'].shape[1:] if 'objects' in data else 'none'}")
+    return data
+
+
 def lr_at(step: int, cfg: RunConfig, peak: float) -> float:
     """The rate of a parameter group of peak rate `peak` at `step`."""
     warmup = min(100, cfg.steps // 10)
@@ -195,7 +209,7 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
     (with full weights under FSDP2); the other ranks get None."""
     d, device = distributed.current(), torch.device(cfg.device)
     distributed.check_divides(cfg.batch_size, d.world)
-    data = load_data(cfg, cfg.n_demos, seed=cfg.seed)
+    data = training_data(cfg)
     policy = make_policy(cfg, device="cpu" if cfg.fsdp else cfg.device)  # FSDP2 moves each shard to its GPU
     if pretrained:
         policy.backbone.load_state_dict(torch.load(pretrained, weights_only=True, map_location=cfg.device))
@@ -267,7 +281,7 @@ def run_one(job: tuple) -> dict | None:
         return runs.load_stored(metrics_path, cfg.saved())
     t0 = time.time()
     with distributed.main_first():  # rank 0 fills the data cache, the others read it
-        load_data(cfg, cfg.n_demos, seed=cfg.seed)  # generated (or read from the cache) here, to time it apart
+        training_data(cfg)  # generated (or read from the cache) here, to time it apart
     t_data = time.time()
     policy = train_policy(cfg, out_dir, resume=resume, pretrained=pretrained if cfg.pretrain else None)
     t_train = time.time()

@@ -2,8 +2,8 @@
 
 Layers, top to bottom: claims -> train -> report (tables, plots) -> runs (results folders, checkpoints, many
 runs) -> config (every setting of a run) -> distributed (the ranks of torchrun) -> evaluate (the measures
-and the rollout) -> the two backbones -> langforce (the method and its interface) -> queries, dit; toy_env
-(the world) beside them.
+and the rollout) -> the two backbones -> langforce (the method and its interface), lerobot (the LeRobot v3 dataset format) -> queries, dit;
+toy_env (the world) beside them.
 Every import of one of our modules, anywhere in a file (function bodies and __main__ demos included), must
 point to a lower layer.
 """
@@ -14,7 +14,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LAYER = dict(claims=9, train=8, report=7, runs=6, config=5, distributed=4, evaluate=3, tiny_vlm=2, qwen3vl=2,
-             langforce=1, queries=0, dit=0, toy_env=0)
+             langforce=1, lerobot=1, queries=0, dit=0, toy_env=0)
 
 
 def imports_of(module: str) -> set[str]:
@@ -41,3 +41,10 @@ def test_imports_point_down_only(module):
 
 def test_the_world_and_the_head_import_nothing_of_ours():
     assert imports_of("toy_env") == imports_of("dit") == set()
+
+
+def test_the_dataset_format_needs_only_the_world_and_its_file_libraries():
+    tree = ast.parse(open(os.path.join(ROOT, "lerobot.py")).read())
+    top = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names} | \
+        {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level == 0}
+    assert top - {"io", "json", "pathlib"} == {"toy_env", "numpy", "pyarrow", "PIL"}

@@ -1,0 +1,138 @@
+"""lerobot.py: the expert data out as a LeRobot v3 dataset and back in, bit for bit; the schema against
+LeRobot's definition of v3 (the literals below are read off huggingface/lerobot's
+src/lerobot/datasets/utils.py, not off lerobot.py); train.py training from such a folder."""
+import dataclasses
+import io
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from PIL import Image
+
+import lerobot
+import toy_env
+import train
+from toy_env import EnvConfig
+
+# LeRobot's own v3 definitions (utils.py): path templates and the five features every frame has
+LEROBOT_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+LEROBOT_EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+LEROBOT_IMAGE_PATH = "images/{image_key}/episode-{episode_index:06d}/frame-{frame_index:06d}.png"
+LEROBOT_DEFAULT_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64",
+                            "index": "int64", "task_index": "int64"}
+LEROBOT_INFO_KEYS = {"codebase_version", "robot_type", "total_episodes", "total_frames", "total_tasks", "chunks_size",
+                     "data_files_size_in_mb", "video_files_size_in_mb", "fps", "splits", "data_path", "video_path",
+                     "features"}
+LEROBOT_EPISODE_COLUMNS = {"episode_index", "tasks", "length", "data/chunk_index", "data/file_index",
+                           "dataset_from_index", "dataset_to_index", "meta/episodes/chunk_index",
+                           "meta/episodes/file_index"}
+
+
+@pytest.fixture(params=["target", "delta"])
+def exported(request, tmp_path):
+    cfg = EnvConfig(regime="ambiguous", action=request.param)
+    data = toy_env.generate_dataset(cfg, n_demos=5, horizon=8, seed=3, cache_dir=tmp_path / "cache", progress=False)
+    return cfg, data, lerobot.write_dataset(data, cfg, tmp_path / "ds")
+
+
+def test_round_trip_gives_the_cache_exactly(exported):
+    cfg, data, root = exported
+    back = lerobot.read_dataset(root, horizon=8, action=cfg.action)
+    assert set(back) == set(data)
+    for k in data:
+        assert back[k].dtype == data[k].dtype and back[k].shape == data[k].shape, k
+        assert np.array_equal(back[k], data[k]), k
+
+
+def test_a_shorter_horizon_chunks_the_same_frames(exported, tmp_path):
+    cfg, _, root = exported
+    want = toy_env.generate_dataset(cfg, n_demos=5, horizon=3, seed=3, cache_dir=tmp_path / "cache", progress=False)
+    back = lerobot.read_dataset(root, horizon=3)
+    for k in ("actions", "action_is_pad"):
+        assert np.array_equal(back[k], want[k]), k
+
+
+def test_the_schema_is_lerobots_v3(exported):
+    cfg, data, root = exported
+    info = json.loads((root / "meta/info.json").read_text())
+    assert set(info) == LEROBOT_INFO_KEYS and info["codebase_version"] == "v3.0" and info["fps"] == 10
+    assert info["data_path"] == LEROBOT_DATA_PATH and info["video_path"] is None
+    n_ep, N = len(data["episode_seed"]), len(data["task"])
+    assert (info["total_episodes"], info["total_frames"], info["splits"]) == (n_ep, N, {"train": f"0:{n_ep}"})
+    feats = info["features"]
+    for k, dtype in LEROBOT_DEFAULT_FEATURES.items():
+        assert feats[k] == {"dtype": dtype, "shape": [1], "names": None}
+    assert feats["observation.image"] == {"dtype": "image", "shape": [32, 32, 3], "names": ["height", "width", "channels"]}
+    assert feats["observation.environment_state"]["shape"] == [cfg.n_objects * toy_env.OBJECT_DIM]
+    assert feats["action"]["names"] == (["target_x", "target_y"] if cfg.action == "target" else ["dx", "dy"])
+    frames = pq.read_table(root / LEROBOT_DATA_PATH.format(chunk_index=0, file_index=0)).to_pydict()
+    assert set(frames) == set(feats)
+    # frame_index counts within an episode, index over the dataset, timestamp = frame_index / fps
+    starts = np.searchsorted(data["episode"], np.arange(n_ep))
+    frame = np.arange(N) - starts[data["episode"]]
+    assert frames["frame_index"] == frame.tolist() and frames["index"] == list(range(N))
+    assert np.array_equal(np.float32(frames["timestamp"]), np.float32(frame / 10.0))
+    # each frame's image: the PNG in the row and the file at LeRobot's image path, both the pixels
+    for i in (0, N - 1):
+        cell = frames["observation.image"][i]
+        assert cell["path"] == LEROBOT_IMAGE_PATH.format(image_key="observation.image",
+                                                         episode_index=data["episode"][i], frame_index=frame[i])
+        for src in (io.BytesIO(cell["bytes"]), root / cell["path"]):
+            assert np.array_equal(np.asarray(Image.open(src).convert("RGB")), data["pixels"][i])
+    # the instruction strings, and each frame's task_index names its episode's words
+    tasks = pq.read_table(root / "meta/tasks.parquet").to_pydict()
+    assert json.loads(pq.read_schema(root / "meta/tasks.parquet").metadata[b"pandas"])["index_columns"] == ["task"]
+    for i in range(N):
+        assert tasks["task"][tasks["task_index"].index(frames["task_index"][i])] == \
+            toy_env.detokenize(data["instruction"][i])
+    episodes = pq.read_table(root / LEROBOT_EPISODES_PATH.format(chunk_index=0, file_index=0)).to_pydict()
+    assert LEROBOT_EPISODE_COLUMNS <= set(episodes)
+    assert episodes["length"] == np.bincount(data["episode"]).tolist()
+    assert episodes["dataset_from_index"] == starts.tolist()
+    # stats: numpy over the cache's own arrays
+    stats = json.loads((root / "meta/stats.json").read_text())
+    np.testing.assert_allclose(stats["action"]["mean"], data["actions"][:, 0].mean(0), rtol=1e-6)
+    np.testing.assert_allclose(stats["observation.state"]["std"], data["agent"].astype(np.float64).std(0), rtol=1e-6)
+    np.testing.assert_allclose(np.ravel(stats["observation.image"]["max"]), data["pixels"].max((0, 1, 2)) / 255.0)
+    assert np.shape(stats["observation.image"]["mean"]) == (3, 1, 1) and stats["index"]["count"] == [N]
+
+
+def test_images_are_resized_and_foreign_folders_read(exported):
+    cfg, data, root = exported
+    back = lerobot.read_dataset(root, horizon=8, image_size=16)
+    assert back["pixels"].shape == (len(data["task"]), 16, 16, 3)
+    # a bilinear reduction keeps each image's mean colour to within a grey level or two
+    np.testing.assert_allclose(back["pixels"].mean((1, 2)), data["pixels"].mean((1, 2)), atol=3)
+    # a folder without the toy's own columns (as LeRobot's hub datasets are): the world's task unknown
+    ep_path = root / LEROBOT_EPISODES_PATH.format(chunk_index=0, file_index=0)
+    table = pq.read_table(ep_path)
+    pq.write_table(table.select([c for c in table.column_names if not c.startswith("langforce/")]), ep_path)
+    back = lerobot.read_dataset(root, horizon=8)
+    assert (back["task"] == -1).all() and np.array_equal(back["actions"], data["actions"])
+
+
+def test_bad_folders_are_refused_naming_the_fault(exported, tmp_path):
+    cfg, data, root = exported
+    with pytest.raises(ValueError, match="meta/info.json"):
+        lerobot.read_dataset(tmp_path / "nowhere", horizon=8)
+    other = "delta" if cfg.action == "target" else "target"
+    with pytest.raises(ValueError, match=f"the run's are '{other}'"):
+        lerobot.read_dataset(root, horizon=8, action=other)
+    with pytest.raises(FileExistsError, match="exists"):
+        lerobot.write_dataset(data, cfg, root)
+
+
+def test_train_py_trains_from_the_folder_as_from_the_cache(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    torch.set_num_threads(1)
+    cfg = train.RunConfig(mode="baseline", regime="ambiguous", steps=3, batch_size=8, n_demos=4, eval_episodes=1,
+                          cmi_states=0)
+    lerobot.write_dataset(train.load_data(cfg, cfg.n_demos, cfg.seed), cfg.env_config(), "ds")
+    a = train.train_policy(cfg, "runs/a")
+    b = train.train_policy(dataclasses.replace(cfg, dataset="ds"), "runs/b")
+    for (k, p), q in zip(a.state_dict().items(), b.state_dict().values()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0, equal_nan=True, msg=k)
+    with pytest.raises(ValueError, match="no meta/info.json"):
+        dataclasses.replace(cfg, dataset="runs")
