@@ -1,6 +1,6 @@
 """The import graph of the project's files runs one way, read from their source with ast (nothing is imported).
 
-Layers, top to bottom: claims -> train -> report (tables, plots) -> runs (results folders, checkpoints, many
+Layers, top to bottom: claims, export (a trained policy as LeRobot's files and interface) -> train -> report (tables, plots) -> runs (results folders, checkpoints, many
 runs) -> config (every setting of a run) -> distributed (the ranks of torchrun) -> evaluate (the measures
 and the rollout) -> the two backbones -> langforce (the method and its interface), lerobot (the LeRobot v3 dataset format) -> queries, dit;
 toy_env (the world) beside them.
@@ -13,7 +13,7 @@ import os
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-LAYER = dict(claims=9, train=8, report=7, runs=6, config=5, distributed=4, evaluate=3, tiny_vlm=2, qwen3vl=2,
+LAYER = dict(claims=9, export=9, train=8, report=7, runs=6, config=5, distributed=4, evaluate=3, tiny_vlm=2, qwen3vl=2,
              langforce=1, lerobot=1, queries=0, dit=0, toy_env=0)
 
 
