@@ -212,13 +212,17 @@ def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=Non
                    instruction_override=override, obs=cfg.obs)
 
 
-def record_episode(policy, cfg: EvalConfig, split: str, seed: int = toy_env.SEEDS["closed_loop"]) -> dict:
-    """The first closed-loop episode of `split` (the scene closed_loop starts with), rendered frame by frame:
-    frames (render_size, render_size, 3) uint8, the last info, the instruction's words and the cue's task
-    names (None without a cue)."""
+def record_episode(policy, cfg: EvalConfig, split: str, seed: int = toy_env.SEEDS["closed_loop"],
+                   episode: int = 0) -> dict:
+    """Closed-loop episode `episode` of `split` (0: the scene closed_loop starts with), rendered frame by
+    frame: frames (render_size, render_size, 3) uint8, the last info, the instruction's words and the
+    cue's task names (None without a cue). The policy runs on this scene alone, with closed_loop's noise
+    seed: the scene is closed_loop's, the noise draws are not (those are shared over its batch)."""
+    if episode < 0:
+        raise ValueError(f"episode={episode} must be >= 0")
     act = policy_fn(policy, seed=seed + toy_env.SEEDS["closed_loop_noise"])
     env = toy_env.PushEnv(cfg.env_config(split), render_mode="rgb_array")
-    obs, info = env.reset(seed=toy_env.eval_seeds(seed, 1)[0])
+    obs, info = env.reset(seed=toy_env.eval_seeds(seed, episode + 1)[episode])
     frames, done = [env.render()], False
     while not done:
         chunk = act(obs[cfg.obs][None], obs["agent"][None], obs["instruction"][None])[0]

@@ -176,6 +176,34 @@ def filmstrip(rows: list[tuple[str, list, str]], title: str, path: str, n_frames
     return path
 
 
+def gif(panels: list[tuple[str, list, str]], title: str, path: str, fps: float, key: str = "") -> str:
+    """Episodes side by side as an animated GIF (Pillow), one panel per (label, frames, outcome), a header
+    with `title` and each panel's label and outcome, and `key` below. Shorter episodes hold their last
+    frame; `fps` is the env's render_fps, so the GIF plays at the speed the env steps."""
+    from PIL import Image, ImageDraw, ImageFont
+    font, pad, line = ImageFont.load_default(size=12), 6, 16
+    side = panels[0][1][0].shape[0]
+    width = len(panels) * side + (len(panels) + 1) * pad
+    head, foot = 2 * line + pad, (key.count("\n") + 1) * line + pad if key else pad
+    images = []
+    for t in range(max(len(f) for _, f, _ in panels)):
+        canvas = Image.new("RGB", (width, head + side + foot), "white")
+        draw = ImageDraw.Draw(canvas)
+        draw.text((pad, 2), title, fill="black", font=font)
+        for i, (label, frames, outcome) in enumerate(panels):
+            x = pad + i * (side + pad)
+            draw.text((x, line + 2), f"{label}: {outcome}" if t >= len(frames) - 1 else f"{label} (t={t})",
+                      fill="black", font=font)
+            canvas.paste(Image.fromarray(frames[min(t, len(frames) - 1)]), (x, head))
+        if key:
+            draw.text((pad, head + side + 3), key, fill="dimgray", font=font)
+        images.append(canvas)
+    images += [images[-1]] * int(fps)  # hold the outcome for a second before the loop starts again
+    atomic_write(path, lambda p: images[0].save(p, format="GIF", save_all=True, append_images=images[1:],
+                                                duration=round(1000 / fps), loop=0, optimize=True))
+    return path
+
+
 def time_breakdown(results: list[dict], run_dirs: list[str]) -> str:
     """Seconds per stage summed over the runs this invocation timed (seconds.json of each run folder, in
     the order of `results`), and per run on average by method: where the wall time went."""

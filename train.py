@@ -334,6 +334,17 @@ def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
         parser.error(f"--workers must be between 1 and {cores} (the cores of this machine), got {workers}")
 
 
+def episode_count(text: str) -> int:
+    """--video's N: an integer >= 0 (argparse turns the error into a usage error naming the value)."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0], allow_abbrev=False,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -354,6 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parallel one-thread processes, at most the machine's cores (default: 2 or the cores if "
                         "fewer; under torchrun 1, the only choice: the ranks share each run)")
     g.add_argument("--out", default=None, help="output directory (default runs/<name>)")
+    g.add_argument("--video", type=episode_count, default=0, metavar="N",
+                   help="write GIFs of the first N closed-loop episodes of each split, for the first seed of each "
+                        "method (out/videos), and the filmstrip's episode side by side")
     g.add_argument("--resume", action="store_true",
                    help="continue interrupted runs from their checkpoints, and reuse finished ones; refused if a "
                         "stored run was made with other settings")
@@ -431,6 +445,31 @@ def main(argv=None):
         distributed.teardown()
 
 
+GIF_KEY = "dark disc: the agent; grey discs: goal zones; pale disc on the floor: the cue mark"
+
+
+def outcome(info: dict) -> str:
+    """How an episode ended, from its last info."""
+    return "success" if info["success"] else "another task" if info["satisfied"] >= 0 else "no task done"
+
+
+def write_videos(base: RunConfig, methods: list[str], seed: int, out: str, n: int) -> None:
+    """--video N: the first n closed-loop episodes of every split, of each method's run of `seed`, as GIFs
+    in out/videos, played at the env's render_fps."""
+    fps = toy_env.PushEnv.metadata["render_fps"]
+    for m in methods:
+        policy, cfg = load_policy(os.path.join(runs.run_folder(dataclasses.replace(base, mode=m, seed=seed), out),
+                                               "checkpoint.pt"))
+        for split in toy_env.SPLITS:
+            for i in range(n):
+                ep = evaluate.record_episode(policy, cfg, split, episode=i)
+                cue = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if ep["cue"] else "no cue"
+                report.gif([(f"{m}, seed {seed}", ep["frames"], outcome(ep["info"]))], f'"{ep["words"]}"',
+                           os.path.join(out, "videos", f"{m}_s{seed}_{split}_{i}.gif"), fps,
+                           key=f"split {split}, episode {i}: {cue}")
+    print(f"wrote {n} episode(s) of each split of each method to {out}/videos", flush=True)
+
+
 def run_main(args) -> None:
     """Every run of the command line, then (on rank 0) the report, the plots and the filmstrip."""
     torch.set_num_threads(1)
@@ -450,12 +489,16 @@ def run_main(args) -> None:
             folder = runs.run_folder(dataclasses.replace(base, mode=m, seed=args.seed_list[0]), out)
             ep = evaluate.record_episode(*load_policy(os.path.join(folder, "checkpoint.pt")), split)
             done = ep["info"]
-            rows.append((m, ep["frames"], "success" if done["success"] else "another task" if done["satisfied"] >= 0
-                         else "no task done"))
+            rows.append((m, ep["frames"], outcome(done)))
         what = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if split.startswith("cf_") else \
             f"regime {base.regime}: the cue {'tells' if base.regime == 'deterministic' else 'does not tell'} the task"
         report.filmstrip(rows, f'Episode of split {split}: the words say "{ep["words"]}"; {what}',
                          os.path.join(out, f"{split}_filmstrip.png"))
+        if args.video:  # the same episode as a video, side by side
+            report.gif(rows, f'the words: "{ep["words"]}"', os.path.join(out, f"{split}_side_by_side.gif"),
+                       toy_env.PushEnv.metadata["render_fps"], key=f"split {split}, {what}\n{GIF_KEY}")
+    if args.video:
+        write_videos(base, methods, args.seed_list[0], out, args.video)
     print(f"\n{table}\n\nwrote {out}/metrics.json, {out}/results.md and plots ({time.time() - t0:.0f} s)")
 
 

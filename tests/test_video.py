@@ -1,0 +1,78 @@
+"""Rollout videos: record_episode plays closed_loop's scene i, the GIF holds every frame at the env's fps,
+and --video N writes N episodes of every split for each method."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image, ImageSequence
+
+import evaluate
+import report
+import runs
+import toy_env
+import train
+
+CFG = train.RunConfig(mode="baseline", regime="ambiguous", steps=2, batch_size=8, n_demos=4, eval_episodes=1,
+                      cmi_states=0, render_size=64)
+
+
+@pytest.fixture(autouse=True)
+def in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    torch.set_num_threads(1)
+
+
+@pytest.fixture
+def policy():
+    return train.make_policy(CFG).eval()
+
+
+def test_record_episode_i_starts_on_closed_loops_scene_i_and_runs_as_the_rollout(policy):
+    for i in (0, 2):
+        ep = evaluate.record_episode(policy, CFG, "train", episode=i)
+        env = toy_env.PushEnv(CFG.env_config("train"), render_mode="rgb_array")
+        env.reset(seed=toy_env.eval_seeds(0, 3)[i])
+        assert np.array_equal(ep["frames"][0], env.render()) and ep["words"] == env.task_description
+    # episode 0, alone with closed_loop's noise seed: as long as the batched rollout of that scene alone
+    ref = evaluate.rollout(evaluate.policy_fn(policy, seed=toy_env.SEEDS["closed_loop_noise"]), CFG.env_config("train"),
+                           n_episodes=1, n_action_steps=CFG.n_action_steps, obs=CFG.obs)[0]
+    ep = evaluate.record_episode(policy, CFG, "train")
+    assert len(ep["frames"]) - 1 == ref["steps"] and ep["info"]["success"] == ref["success"]
+    with pytest.raises(ValueError, match="episode=-1"):
+        evaluate.record_episode(policy, CFG, "train", episode=-1)
+
+
+def test_the_gif_holds_every_frame_side_by_side_at_the_envs_fps(tmp_path):
+    rng = np.random.default_rng(0)
+    a = [np.full((64, 64, 3), c, np.uint8) for c in (0, 80, 160, 240)]       # 4 flat grey frames
+    b = [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)[:, :, [0, 0, 0]] for _ in range(2)]  # 2 grey noise
+    fps = toy_env.PushEnv.metadata["render_fps"]
+    path = report.gif([("left", a, "success"), ("right", b, "no task done")], "title", str(tmp_path / "x.gif"),
+                      fps, key="a key\nline two")
+    frames, durations = [], []
+    for f in ImageSequence.Iterator(Image.open(path)):
+        frames.append(np.asarray(f.convert("RGB")))
+        durations.append(f.info["duration"])
+    # a frame per step of the longer episode at 1 / fps, then its outcome held for a second (Pillow
+    # writes identical frames once, for their summed duration)
+    assert len(frames) == 4 and durations == [1000 // fps] * 3 + [1000 // fps * (1 + fps)]
+    pad, head = 6, 2 * 16 + 6
+    assert frames[0].shape[1] == 2 * 64 + 3 * pad
+    for t in range(4):
+        left = frames[t][head:head + 64, pad:pad + 64].astype(int)
+        right = frames[t][head:head + 64, 2 * pad + 64:2 * pad + 128].astype(int)
+        assert np.abs(left - a[t]).max() <= 2                              # greys survive the palette
+        assert np.abs(right - b[min(t, 1)]).mean() <= 2                    # the shorter one holds its last frame
+
+
+def test_video_writes_n_episodes_of_every_split_for_each_method():
+    out = "runs/v"
+    for m in ("baseline", "vision_only"):
+        cfg = dataclasses.replace(CFG, mode=m)
+        train.train_policy(cfg, runs.run_folder(cfg, out))
+    train.write_videos(CFG, ["baseline", "vision_only"], 0, out, 1)
+    import glob
+    got = sorted(glob.glob(f"{out}/videos/*.gif"))
+    assert got == sorted(f"{out}/videos/{m}_s0_{s}_0.gif" for m in ("baseline", "vision_only") for s in toy_env.SPLITS)
+    assert train.parse_args(["--video", "2", "--out", out]).video == 2
