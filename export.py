@@ -100,7 +100,8 @@ class LeRobotPolicy:
             x = batch["observation.environment_state"].float().reshape(-1, cfg.n_objects, toy_env.OBJECT_DIM)
         else:
             if "observation.image" not in batch:
-                raise KeyError(f"the policy reads images: the batch needs 'observation.image', it holds {sorted(batch)}")
+                raise KeyError(f"the policy reads images: the batch needs 'observation.image', it holds "
+                               f"{sorted(batch)}")
             x = batch["observation.image"].float()
         ids = torch.as_tensor(np.stack([toy_env.encode_instruction(t) for t in batch["task"]]), dtype=torch.long)
         return (x.to(self.device), ids.to(self.device), (ids != toy_env.PAD_ID).to(self.device),

@@ -126,7 +126,8 @@ def write_dataset(data: dict, cfg: "toy_env.EnvConfig", root, fps: int | None = 
                 "meta/episodes/file_index": np.zeros(len(starts), np.int64),
                 **{f"langforce/{k}": (data[k] if k == "episode_seed" else data[k][starts]).astype(np.int64)
                    for k in EXTRA}}
-    _write(pa.table({k: pa.array(v) for k, v in episodes.items()}), root / EPISODES_PATH.format(chunk_index=0, file_index=0))
+    _write(pa.table({k: pa.array(v) for k, v in episodes.items()}),
+           root / EPISODES_PATH.format(chunk_index=0, file_index=0))
     # the strings are the index of the DataFrame LeRobot reads (pandas metadata), task_index its one column
     pandas_meta = {"index_columns": ["task"], "column_indexes": [], "columns": [
         {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
@@ -220,7 +221,8 @@ def read_dataset(root, horizon: int, image_size: int | None = None, image_key: s
     if "observation.environment_state" in feats:
         out["objects"] = _column(table, "observation.environment_state", np.float32).reshape(N, -1, toy_env.OBJECT_DIM)
     ep_files = sorted((root / "meta/episodes").glob("*/*.parquet"))
-    episodes = pa.concat_tables([pq.read_table(f) for f in ep_files]).sort_by("episode_index").to_pydict() if ep_files else {}
+    episodes = {} if not ep_files else \
+        pa.concat_tables([pq.read_table(f) for f in ep_files]).sort_by("episode_index").to_pydict()
     for k in EXTRA:  # the toy's own columns; a dataset made elsewhere has none
         v = np.asarray(episodes.get(f"langforce/{k}", [-1] * len(starts)), np.int64)
         out[k] = v if k == "episode_seed" else v[seg]

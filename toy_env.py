@@ -541,7 +541,8 @@ class PushEnv(gymnasium.Env):
             return render(state, self.cfg, self.cfg.image_size)
         if self.obs_type == "pixels_agent_pos":
             return {"pixels": render(state, self.cfg, self.cfg.image_size), "agent_pos": agent.astype(np.float32)}
-        return {"environment_state": object_features(state, self.cfg).reshape(-1), "agent_pos": agent.astype(np.float32)}
+        return {"environment_state": object_features(state, self.cfg).reshape(-1),
+                "agent_pos": agent.astype(np.float32)}
 
     def _info(self, sat):
         return {"task": self.task, "cue_task": self.cue_task, "satisfied": sat, "success": sat == self.task,

@@ -142,9 +142,10 @@ def training_data(cfg: RunConfig) -> dict:
     if not cfg.dataset:
         return load_data(cfg, cfg.n_demos, seed=cfg.seed)
     data = lerobot.read_dataset(cfg.dataset, cfg.horizon, image_size=cfg.image_size, action=cfg.action)
-    if cfg.obs == "objects" and data.get("objects", np.empty((0, 0, 0))).shape[1:] != (cfg.n_objects, toy_env.OBJECT_DIM):
-        raise ValueError(f"dataset {cfg.dataset}: the policy reads {cfg.n_objects} object rows, the folder holds "
-                         f"{data['objects'].shape[1:] if 'objects' in data else 'none'}")
+    rows = data["objects"].shape[1:] if "objects" in data else "none"
+    if cfg.obs == "objects" and rows != (cfg.n_objects, toy_env.OBJECT_DIM):
+        raise ValueError(f"dataset {cfg.dataset}: the policy reads {cfg.n_objects} object rows of "
+                         f"{toy_env.OBJECT_DIM}, the folder holds {rows}")
     return data
 
 

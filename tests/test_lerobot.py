@@ -64,7 +64,8 @@ def test_the_schema_is_lerobots_v3(exported):
     feats = info["features"]
     for k, dtype in LEROBOT_DEFAULT_FEATURES.items():
         assert feats[k] == {"dtype": dtype, "shape": [1], "names": None}
-    assert feats["observation.image"] == {"dtype": "image", "shape": [32, 32, 3], "names": ["height", "width", "channels"]}
+    assert feats["observation.image"] == {"dtype": "image", "shape": [32, 32, 3],
+                                          "names": ["height", "width", "channels"]}
     assert feats["observation.environment_state"]["shape"] == [cfg.n_objects * toy_env.OBJECT_DIM]
     assert feats["action"]["names"] == (["target_x", "target_y"] if cfg.action == "target" else ["dx", "dy"])
     frames = pq.read_table(root / LEROBOT_DATA_PATH.format(chunk_index=0, file_index=0)).to_pydict()
@@ -136,3 +137,7 @@ def test_train_py_trains_from_the_folder_as_from_the_cache(tmp_path, monkeypatch
         torch.testing.assert_close(p, q, rtol=0, atol=0, equal_nan=True, msg=k)
     with pytest.raises(ValueError, match="no meta/info.json"):
         dataclasses.replace(cfg, dataset="runs")
+    one_goal = EnvConfig(n_goals=1, action="target")  # 5 object rows, where the run's world has 6
+    lerobot.write_dataset(toy_env.generate_dataset(one_goal, 2, 8, cache_dir="data", progress=False), one_goal, "ds1")
+    with pytest.raises(ValueError, match=r"reads 6 object rows of 11, the folder holds \(5, 11\)"):
+        train.training_data(dataclasses.replace(cfg, dataset="ds1"))
