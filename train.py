@@ -446,7 +446,7 @@ def main(argv=None):
         distributed.teardown()
 
 
-GIF_KEY = "dark disc: the agent; grey discs: goal zones; pale disc on the floor: the cue mark"
+GIF_KEY = "dark disc: the agent; grey discs: the goal zones; the other disc: the cue mark on the floor"
 
 
 def outcome(info: dict) -> str:
