@@ -36,6 +36,7 @@ import torch
 
 import distributed
 import evaluate
+import lerobot
 import report
 import runs
 import toy_env
@@ -134,6 +135,20 @@ def pretrain_backbone(cfg: RunConfig, cache_dir: str = "runs/cache", steps: int 
 # -----------------------------------------------------------------------------
 # stage 2: post-training
 
+def training_data(cfg: RunConfig) -> dict:
+    """The demonstrations a run trains on: the toy expert's (evaluate.load_data), or those of the LeRobot v3
+    folder cfg.dataset, read into the same arrays (lerobot.read_dataset: chunked to the horizon, frames
+    resized to the world's image_size). ValueError if the folder's actions or objects are not the world's."""
+    if not cfg.dataset:
+        return load_data(cfg, cfg.n_demos, seed=cfg.seed)
+    data = lerobot.read_dataset(cfg.dataset, cfg.horizon, image_size=cfg.image_size, action=cfg.action)
+    rows = data["objects"].shape[1:] if "objects" in data else "none"
+    if cfg.obs == "objects" and rows != (cfg.n_objects, toy_env.OBJECT_DIM):
+        raise ValueError(f"dataset {cfg.dataset}: the policy reads {cfg.n_objects} object rows of "
+                         f"{toy_env.OBJECT_DIM}, the folder holds {rows}")
+    return data
+
+
 def lr_at(step: int, cfg: RunConfig, peak: float) -> float:
     """The rate of a parameter group of peak rate `peak` at `step`."""
     warmup = min(100, cfg.steps // 10)
@@ -195,7 +210,7 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
     (with full weights under FSDP2); the other ranks get None."""
     d, device = distributed.current(), torch.device(cfg.device)
     distributed.check_divides(cfg.batch_size, d.world)
-    data = load_data(cfg, cfg.n_demos, seed=cfg.seed)
+    data = training_data(cfg)
     policy = make_policy(cfg, device="cpu" if cfg.fsdp else cfg.device)  # FSDP2 moves each shard to its GPU
     if pretrained:
         policy.backbone.load_state_dict(torch.load(pretrained, weights_only=True, map_location=cfg.device))
@@ -267,7 +282,7 @@ def run_one(job: tuple) -> dict | None:
         return runs.load_stored(metrics_path, cfg.saved())
     t0 = time.time()
     with distributed.main_first():  # rank 0 fills the data cache, the others read it
-        load_data(cfg, cfg.n_demos, seed=cfg.seed)  # generated (or read from the cache) here, to time it apart
+        training_data(cfg)  # generated (or read from the cache) here, to time it apart
     t_data = time.time()
     policy = train_policy(cfg, out_dir, resume=resume, pretrained=pretrained if cfg.pretrain else None)
     t_train = time.time()
@@ -320,6 +335,17 @@ def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
         parser.error(f"--workers must be between 1 and {cores} (the cores of this machine), got {workers}")
 
 
+def episode_count(text: str) -> int:
+    """--video's N: an integer >= 0 (argparse turns the error into a usage error naming the value)."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0], allow_abbrev=False,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -340,6 +366,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parallel one-thread processes, at most the machine's cores (default: 2 or the cores if "
                         "fewer; under torchrun 1, the only choice: the ranks share each run)")
     g.add_argument("--out", default=None, help="output directory (default runs/<name>)")
+    g.add_argument("--video", type=episode_count, default=0, metavar="N",
+                   help="write GIFs of the first N closed-loop episodes of each split, for the first seed of each "
+                        "method (out/videos), and the filmstrip's episode side by side")
     g.add_argument("--resume", action="store_true",
                    help="continue interrupted runs from their checkpoints, and reuse finished ones; refused if a "
                         "stored run was made with other settings")
@@ -417,6 +446,31 @@ def main(argv=None):
         distributed.teardown()
 
 
+GIF_KEY = "dark disc: the agent; grey discs: the goal zones; the other disc: the cue mark on the floor"
+
+
+def outcome(info: dict) -> str:
+    """How an episode ended, from its last info."""
+    return "success" if info["success"] else "another task" if info["satisfied"] >= 0 else "no task done"
+
+
+def write_videos(base: RunConfig, methods: list[str], seed: int, out: str, n: int) -> None:
+    """--video N: the first n closed-loop episodes of every split, of each method's run of `seed`, as GIFs
+    in out/videos, played at the env's render_fps."""
+    fps = toy_env.PushEnv.metadata["render_fps"]
+    for m in methods:
+        policy, cfg = load_policy(os.path.join(runs.run_folder(dataclasses.replace(base, mode=m, seed=seed), out),
+                                               "checkpoint.pt"))
+        for split in toy_env.SPLITS:
+            for i in range(n):
+                ep = evaluate.record_episode(policy, cfg, split, episode=i)
+                cue = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if ep["cue"] else "no cue"
+                report.gif([(f"{m}, seed {seed}", ep["frames"], outcome(ep["info"]))], f'"{ep["words"]}"',
+                           os.path.join(out, "videos", f"{m}_s{seed}_{split}_{i}.gif"), fps,
+                           key=f"split {split}, episode {i}: {cue}")
+    print(f"wrote {n} episode(s) of each split of each method to {out}/videos", flush=True)
+
+
 def run_main(args) -> None:
     """Every run of the command line, then (on rank 0) the report, the plots and the filmstrip."""
     torch.set_num_threads(1)
@@ -436,12 +490,16 @@ def run_main(args) -> None:
             folder = runs.run_folder(dataclasses.replace(base, mode=m, seed=args.seed_list[0]), out)
             ep = evaluate.record_episode(*load_policy(os.path.join(folder, "checkpoint.pt")), split)
             done = ep["info"]
-            rows.append((m, ep["frames"], "success" if done["success"] else "another task" if done["satisfied"] >= 0
-                         else "no task done"))
+            rows.append((m, ep["frames"], outcome(done)))
         what = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if split.startswith("cf_") else \
             f"regime {base.regime}: the cue {'tells' if base.regime == 'deterministic' else 'does not tell'} the task"
         report.filmstrip(rows, f'Episode of split {split}: the words say "{ep["words"]}"; {what}',
                          os.path.join(out, f"{split}_filmstrip.png"))
+        if args.video:  # the same episode as a video, side by side
+            report.gif(rows, f'the words: "{ep["words"]}"', os.path.join(out, f"{split}_side_by_side.gif"),
+                       toy_env.PushEnv.metadata["render_fps"], key=f"split {split}, {what}\n{GIF_KEY}")
+    if args.video:
+        write_videos(base, methods, args.seed_list[0], out, args.video)
     print(f"\n{table}\n\nwrote {out}/metrics.json, {out}/results.md and plots ({time.time() - t0:.0f} s)")
 
 
