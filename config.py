@@ -19,6 +19,7 @@ import json
 import math
 import os
 import re
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -217,6 +218,24 @@ def section(name: str) -> str:
     return "the run"
 
 
+def from_stored(stored: dict, source: str) -> RunConfig:
+    """The RunConfig of a stored run (its `saved()` dict, from a checkpoint or metrics.json at `source`).
+    A key this RunConfig does not know (written by another version) is dropped, and a field of the first
+    stored format that is missing takes its default, each with a warning naming the keys; a value this
+    version refuses is a ValueError naming the file."""
+    known = {f.name for f in dataclasses.fields(RunConfig)}
+    unknown, missing = sorted(set(stored) - known), sorted(FIRST_FORMAT - set(stored))
+    if unknown:
+        warnings.warn(f"{source}: ignoring stored settings this version does not know: {', '.join(unknown)}",
+                      stacklevel=2)
+    if missing:
+        warnings.warn(f"{source}: stored config lacks {', '.join(missing)}: taking the defaults", stacklevel=2)
+    try:
+        return RunConfig(**{k: v for k, v in stored.items() if k in known})
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{source}: its stored config is refused by this version: {e}") from e
+
+
 def stored_defaults(path: str) -> dict:
     """The flags' defaults from a stored config (ValueError naming what is wrong with it)."""
     try:
@@ -227,5 +246,8 @@ def stored_defaults(path: str) -> dict:
     unknown = sorted(set(stored) - {f.name for f in dataclasses.fields(RunConfig)})
     if unknown:
         raise ValueError(f"--config {path} holds settings this RunConfig does not know: {', '.join(unknown)}")
+    missing = sorted(FIRST_FORMAT - set(stored))
+    if missing:
+        warnings.warn(f"--config {path} lacks {', '.join(missing)}: those take the flags' defaults", stacklevel=2)
     out = {k: v for k, v in stored.items() if k not in NOT_FLAGS}
     return out | {k: str(stored[f]) for k, f in (("methods", "mode"), ("seeds", "seed")) if f in stored}

@@ -57,7 +57,8 @@ FM_GROWTH = 2.0   # a final FM loss above this multiple of its first logged valu
 def divergence(metrics: dict) -> str:
     """Why a finished run's figures are impossible for a run that trained ('' if they are not)."""
     why = []
-    if metrics.get("cmi_frac", float("nan")) < CMI_FLOOR:
+    cmi = metrics.get("cmi_frac")  # NaN in memory, None in metrics.json: not measured
+    if cmi is not None and cmi < CMI_FLOOR:
         why.append(f"I(l;a|v)/log n = {metrics['cmi_frac']:.4g} < {CMI_FLOOR:g}")
     first = metrics["log"][0]["fm_post"]
     if metrics["fm_post_final"] > FM_GROWTH * first:
@@ -105,7 +106,8 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
         for m in methods:
             logs = [r["log"] for r in results if r["config"]["mode"] == m]
             steps = [e["step"] for e in logs[0]]
-            vals = np.array([[e[term] for e in lg] for lg in logs])  # (seeds, points); NaN: not this mode's term
+            vals = np.array([[e[term] for e in lg] for lg in logs], dtype=float)  # (seeds, points); NaN (or
+            # None, as metrics.json stores it): not this mode's term
             if not np.isnan(vals).all():
                 vals = vals.mean(0)
                 ax.plot(steps, vals, label=m, color=colors[m])

@@ -3,7 +3,10 @@
 A command (train.py, claims.py) trains many runs, one folder each (`run_folder`), and writes every file
 atomically (`atomic_write`: a temporary file, then a rename), so an interrupted command never leaves half
 a file. `--resume` reuses what a folder holds only if it was made with the same settings (`load_stored`
-compares the whole stored config, field by field). `run_parallel` runs jobs in one-thread processes
+compares the whole stored config, field by field). A folder belongs to one command at a time (`Lock`:
+a lock file holding its pid, taken atomically), and without --resume a folder that holds results of other
+settings is refused, or moved aside with --overwrite (`claim`), so no result is lost without a word. Every
+JSON file is strict JSON (`strict`: NaN and inf written as null), which any parser reads. `run_parallel` runs jobs in one-thread processes
 (processes x threads <= the machine's cores: small models do not scale across threads, docs/notes.md).
 
 A checkpoint holds everything a run needs to continue exactly where an uninterrupted run would be
@@ -12,8 +15,10 @@ knows runs by their folders, files and configs as stored; what a run does is the
 (train.run_one), so nothing here imports the training code.
 """
 import json
+import math
 import multiprocessing as mp
 import os
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -34,8 +39,22 @@ def atomic_write(path: str, write) -> None:
     os.replace(tmp, path)
 
 
+def strict(obj):
+    """obj with every NaN or infinite float as None (null), tuples as lists: strict JSON, which Python's
+    json would otherwise write as the bare NaN that other parsers (JavaScript's JSON.parse) refuse. A
+    missing figure reads null, and the readers (report.py) take None as "not measured"."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict(v) for v in obj]
+    return obj
+
+
 def save_json(obj, path: str) -> None:
-    atomic_write(path, lambda p: open(p, "w").write(json.dumps(obj, indent=1, sort_keys=True)))
+    text = json.dumps(strict(obj), indent=1, sort_keys=True, allow_nan=False)
+    atomic_write(path, lambda p: open(p, "w").write(text))
 
 
 def check_writable(out_dir: str) -> None:
@@ -51,21 +70,42 @@ def load_stored(path: str, want: dict, device: str = "cpu"):
     """A run's metrics.json or checkpoint.pt, for --resume: refused (ValueError) if it cannot be read, or
     if it was made with settings other than `want` (the config as the run stores it, compared field by
     field)."""
-    try:
-        stored = json.load(open(path)) if path.endswith(".json") else \
-            torch.load(path, weights_only=True, map_location=device)
-    except (OSError, EOFError, RuntimeError, ValueError) as e:  # torch's "file is corrupted" names no path
-        said = str(e).splitlines()[0] if str(e) else "no data"
-        raise ValueError(f"{path} cannot be read ({type(e).__name__}: {said}); it is truncated or corrupt: "
-                         f"delete it to redo that run, or run without --resume") from e
-    want = json.loads(json.dumps(want))  # as metrics.json holds it (tuples as lists)
-    have = stored.get("config", {})
-    diff = [f"{k} {have.get(k, '(absent)')!r} there, {want.get(k, '(absent)')!r} now"
-            for k in sorted(want.keys() | have.keys()) if have.get(k, "(absent)") != want.get(k, "(absent)")]
+    todo = "delete it to redo that run, or run without --resume"
+    if path.endswith(".json"):
+        try:
+            stored = json.load(open(path))
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{path} cannot be read ({type(e).__name__}: {e}); it is truncated or corrupt: "
+                             f"{todo}") from e
+    else:
+        stored = read_checkpoint(path, todo, device)
+    diff = config_diff(stored.get("config", {}), want)
     if diff:
-        raise ValueError(f"--resume: {path} was made with other settings: {'; '.join(diff)}. Give another --out, "
+        raise ValueError(f"--resume: {path} was made with other settings: {diff}. Give another --out, "
                          f"or run without --resume to redo it")
     return stored
+
+
+def read_checkpoint(path: str, todo: str, device: str = "cpu") -> dict:
+    """torch.load(path) of a checkpoint this code wrote (weights_only: plain values and tensors only), or a
+    ValueError naming the file and `todo`, what the user can do about it. Any failure counts (a missing,
+    empty, truncated or foreign file, pickle errors included), and torch's own message is cut to its first
+    line, never passed on whole: for a file that is not plain tensors it advises loading with
+    weights_only=False, which would run whatever code the file holds."""
+    try:
+        return torch.load(path, weights_only=True, map_location=device)
+    except Exception as e:  # noqa: BLE001 -- every way a file can fail to be a checkpoint
+        said = "it holds objects other than tensors and plain values" if "weights_only" in str(e) else \
+            str(e).strip().splitlines()[0] if str(e).strip() else "no data"
+        raise ValueError(f"{path} cannot be read ({type(e).__name__}: {said}); it is truncated, corrupt or not "
+                         f"a checkpoint of train.py: {todo}") from None
+
+
+def config_diff(have: dict, want: dict) -> str:
+    """The fields in which a stored config `have` differs from `want`, 'k x there, y now; ...' ('' if none)."""
+    want = strict(want)  # as metrics.json holds it (tuples as lists, NaN as None)
+    return "; ".join(f"{k} {have.get(k, '(absent)')!r} there, {want.get(k, '(absent)')!r} now"
+                     for k in sorted(want.keys() | have.keys()) if have.get(k, "(absent)") != want.get(k, "(absent)"))
 
 
 def check_resumable(want: dict, run_dir: str) -> None:
@@ -73,6 +113,91 @@ def check_resumable(want: dict, run_dir: str) -> None:
     for name in ("metrics.json", "checkpoint.pt"):
         if os.path.exists(os.path.join(run_dir, name)):
             load_stored(os.path.join(run_dir, name), want)
+
+
+class FolderError(ValueError):
+    """A results folder this command may not write: taken by another command, or holding other results."""
+
+
+def other_settings(want: dict, run_dir: str) -> str:
+    """'' if `run_dir` holds no results made with settings other than `want`; else the fields that differ.
+    A file that cannot be read is no result: redoing the run replaces it."""
+    for name in ("metrics.json", "checkpoint.pt"):
+        path = os.path.join(run_dir, name)
+        if os.path.exists(path):
+            try:
+                stored = json.load(open(path)) if name.endswith(".json") else read_checkpoint(path, "")
+                diff = config_diff(stored.get("config", {}), want)
+            except (OSError, ValueError, AttributeError):  # unreadable, or not a run's: no result to keep
+                continue
+            if diff:
+                return diff
+    return ""
+
+
+def check_foreign(jobs: list[tuple[dict, str]], overwrite: bool = False) -> None:
+    """Without --resume, before a command writes: refuse (FolderError) a run folder of `jobs` ((saved config,
+    folder) pairs) that holds the results of other settings, naming the fields that differ, since the
+    command would overwrite them; with `overwrite`, move each such folder aside to <folder>.old<N> (and say
+    so) instead."""
+    for want, run_dir in jobs:
+        diff = other_settings(want, run_dir)
+        if not diff:
+            continue
+        if not overwrite:
+            raise FolderError(f"{run_dir} holds the results of other settings ({diff}): give another --out, "
+                              f"or --overwrite to move them aside")
+        n = 1
+        while os.path.exists(f"{run_dir}.old{n}"):
+            n += 1
+        os.replace(run_dir, f"{run_dir}.old{n}")
+        print(f"--overwrite: moved {run_dir} (other settings: {diff}) to {run_dir}.old{n}", flush=True)
+
+
+class Lock:
+    """A results folder belongs to one command at a time: `with Lock(out_dir):` creates out_dir/.lock
+    atomically (O_CREAT | O_EXCL: of two commands started together, exactly one gets it), holding the pid
+    and the command line, and removes it on exit, Ctrl-C included. A lock whose process has gone (killed,
+    the machine restarted) is stale: refused too, naming the file to delete, since only the user knows
+    that no command on another machine writes the folder. Raises FolderError when the folder is taken."""
+    NAME = ".lock"
+
+    def __init__(self, out_dir: str):
+        self.path = os.path.join(out_dir, self.NAME)
+
+    def __enter__(self):
+        os.makedirs(os.path.dirname(self.path), exist_ok=True)
+        try:
+            fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            raise FolderError(self._held()) from None
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{os.getpid()} {' '.join(sys.argv)}\n")
+        return self
+
+    def _held(self) -> str:
+        try:
+            pid, _, command = open(self.path).read().strip().partition(" ")
+            pid = int(pid)
+        except (OSError, ValueError):
+            return f"{self.path} is there but unreadable: if no command uses this folder, delete it and run again"
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return (f"{self.path} is stale: process {pid} ({command}) that took it is no longer running; if no "
+                    f"other command uses this folder, delete {self.path} and run again (with --resume to continue)")
+        except PermissionError:  # a process of another user holds it
+            pass
+        return (f"{os.path.dirname(self.path)} is in use by process {pid} ({command}): wait for it to end, or "
+                f"give another --out")
+
+    def __exit__(self, *exc):
+        try:
+            if open(self.path).read().split(" ")[0] == str(os.getpid()):
+                os.remove(self.path)
+        except OSError:
+            pass
+        return False
 
 
 def run_folder(cfg, out_dir: str) -> str:

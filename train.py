@@ -39,8 +39,8 @@ import evaluate
 import report
 import runs
 import toy_env
-from config import NOT_FLAGS, RunConfig, field_help, head_config, method_config, section, stored_defaults, \
-    vlm_config
+from config import NOT_FLAGS, RunConfig, field_help, from_stored, head_config, method_config, section, \
+    stored_defaults, vlm_config
 from evaluate import caption_dataset, closed_loop, load_data, rate, to_model_inputs
 from langforce import MODES, LangForcePolicy
 from tiny_vlm import TinyVLM
@@ -73,10 +73,17 @@ def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
 
 def load_policy(path: str) -> tuple[LangForcePolicy, RunConfig]:
     """The trained policy of a run's checkpoint.pt (its EMA weights where it kept one), in eval mode."""
-    ck = torch.load(path, weights_only=True, map_location="cpu")
-    cfg = RunConfig(**ck["config"])
+    ck = runs.read_checkpoint(path, "train that run again, or give the checkpoint.pt of another")
+    if not isinstance(ck, dict) or not {"config", "model"} <= set(ck):
+        raise ValueError(f"{path} is not a checkpoint of train.py (it holds no config and weights): train that "
+                         f"run again, or give the checkpoint.pt of another")
+    cfg = from_stored(ck["config"], path)
     policy = make_policy(cfg)
-    policy.load_state_dict(ck.get("ema", ck["model"]))
+    try:
+        policy.load_state_dict(ck.get("ema", ck["model"]))
+    except RuntimeError as e:  # the weights of another architecture
+        raise ValueError(f"{path}: its weights do not fit the policy of its config "
+                         f"({str(e).splitlines()[0]}); train that run again") from None
     return policy.eval(), cfg
 
 
@@ -343,6 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true",
                    help="continue interrupted runs from their checkpoints, and reuse finished ones; refused if a "
                         "stored run was made with other settings")
+    g.add_argument("--overwrite", action="store_true",
+                   help="without --resume: move run folders that hold results of other settings aside "
+                        "(<folder>.old<N>) instead of refusing the command")
     quick = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items())
     g.add_argument("--quick", action="store_true",
                    help=f"a smoke test of the whole path (CI): sets {quick}, except the flags given explicitly; "
@@ -399,12 +409,15 @@ def parse_args(argv=None):
         runs.check_writable(args.out)
     except OSError as e:
         p.error(f"--out {args.out} cannot hold the results: {e}")
-    if args.resume:
-        try:
-            for c in args.cfgs:
-                runs.check_resumable(c.saved(), runs.run_folder(c, args.out))
-        except ValueError as e:
-            p.error(str(e))
+    if args.resume and args.overwrite:
+        p.error("--resume keeps stored results and --overwrite moves them aside: give one of them")
+    try:
+        for c in args.cfgs if args.resume else ():
+            runs.check_resumable(c.saved(), runs.run_folder(c, args.out))
+        if not args.resume and not args.overwrite:  # nothing of other settings overwritten without a word
+            runs.check_foreign([(c.saved(), runs.run_folder(c, args.out)) for c in args.cfgs])
+    except ValueError as e:
+        p.error(str(e))
     return args
 
 
@@ -412,7 +425,16 @@ def main(argv=None):
     args = parse_args(argv)
     distributed.setup(args.base.device)  # joins the torchrun job, if any
     try:
-        run_main(args)
+        if not distributed.current().main:
+            return run_main(args)
+        try:  # the folder is this command's until it ends; checked again under the lock (a command may
+            with runs.Lock(args.out):  # have written it since the flags were read)
+                if not args.resume:
+                    runs.check_foreign([(c.saved(), runs.run_folder(c, args.out)) for c in args.cfgs],
+                                       overwrite=args.overwrite)
+                run_main(args)
+        except runs.FolderError as e:
+            sys.exit(f"train.py: error: {e}")
     finally:
         distributed.teardown()
 

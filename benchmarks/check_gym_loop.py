@@ -22,7 +22,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import toy_env  # noqa: E402
 from evaluate import policy_fn, rollout, to_model_inputs  # noqa: E402
-from train import RunConfig, make_policy  # noqa: E402
+from train import RunConfig, load_policy  # noqa: E402
 
 UNUSED_BASE = toy_env.SEEDS["gym_loop_check"]  # a base seed of toy_env.eval_seeds that no measure uses
 
@@ -62,11 +62,10 @@ def main(argv=None):
     if not os.path.exists(path):
         p.error(f"no checkpoint.pt in {args.run!r}")
     torch.set_num_threads(1)
-    ck = torch.load(path, weights_only=True)
-    cfg = RunConfig(**ck["config"])
-    policy = make_policy(cfg)
-    policy.load_state_dict(ck.get("ema", ck["model"]))
-    policy.eval()
+    try:
+        policy, cfg = load_policy(path)
+    except ValueError as e:
+        p.error(str(e))
     seeds = toy_env.eval_seeds(UNUSED_BASE, args.episodes)
     rows = [("gymnasium loop, unused scenes", gym_loop(policy, cfg, seeds))]
     for name, base in (("batched evaluate, same scenes", UNUSED_BASE), ("batched evaluate, its own scenes", 0)):

@@ -145,7 +145,8 @@ def test_resume_refuses_stored_runs_made_with_other_settings(capsys):
     open(f"{run}/checkpoint.pt", "wb").write(data[:len(data) // 2])
     line = usage_error(TINY + ["--out", "x", "--resume"], capsys)
     assert line.startswith(f"train.py: error: {run}/checkpoint.pt cannot be read (RuntimeError: ")
-    assert line.endswith("it is truncated or corrupt: delete it to redo that run, or run without --resume")
+    assert line.endswith("it is truncated, corrupt or not a checkpoint of train.py: delete it to redo that run, "
+                         "or run without --resume")
 
 
 # -----------------------------------------------------------------------------
