@@ -15,7 +15,6 @@ import numpy as np
 from langforce import MODES, LangForceConfig
 from runs import atomic_write, save_json
 
-T_95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 METHOD_DEFAULTS = LangForceConfig()  # runs at the method's defaults are named by their mode alone
 PALETTE = ["tab:blue", "tab:orange", "tab:gray", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink"]
 SEED_STYLES = ["-", "--", ":", "-."]  # one line style per seed in the learning curves
@@ -24,6 +23,43 @@ SEED_STYLES = ["-", "--", ":", "-."]  # one line style per seed in the learning 
 # -----------------------------------------------------------------------------
 # statistics
 
+def betainc(a: float, b: float, x: float) -> float:
+    """The regularized incomplete beta function I_x(a, b), by its continued fraction (Lentz's method), which
+    converges fast for x < (a + 1) / (a + b + 2); above that, through I_x(a, b) = 1 - I_(1-x)(b, a)."""
+    if x <= 0.0 or x >= 1.0:
+        return max(0.0, min(1.0, x))
+    if x > (a + 1) / (a + b + 2):
+        return 1.0 - betainc(b, a, 1.0 - x)
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)) / a
+    tiny, f, c, d = 1e-300, 1.0, 1.0, 0.0
+    for i in range(1000):
+        m = i // 2
+        num = 1.0 if i == 0 else m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)) if i % 2 == 0 else \
+            -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))
+        d = 1.0 + num * d
+        d = 1.0 / (d if abs(d) > tiny else tiny)
+        c = 1.0 + num / c if abs(c) > tiny else tiny
+        f *= c * d
+        if abs(1.0 - c * d) < 1e-15:
+            break
+    return front * (f - 1.0)
+
+
+def t_quantile(q: float, df: float) -> float:
+    """The q-quantile of Student's t with `df` degrees of freedom, q in (0.5, 1), by bisection on its CDF,
+    P(T <= t) = 1 - I_(df / (df + t^2))(df / 2, 1 / 2) / 2 for t >= 0 (exact for any df, no table)."""
+    if not (0.5 < q < 1 and df > 0):
+        raise ValueError(f"t_quantile needs 0.5 < q < 1 and df > 0, got q={q}, df={df}")
+    tail = lambda t: 0.5 * betainc(df / 2, 0.5, df / (df + t * t))  # noqa: E731 -- P(T > t)
+    lo, hi = 0.0, 1.0
+    while tail(hi) > 1 - q:
+        lo, hi = hi, 2 * hi
+    for _ in range(100):  # to float precision
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if tail(mid) > 1 - q else (lo, mid)
+    return (lo + hi) / 2
+
+
 def mean_ci(values) -> tuple[float, float]:
     """Mean and half-width of the 95% t-interval (NaN half-width for a single value)."""
     v = np.asarray([x for x in values if x is not None and not math.isnan(x)], dtype=float)
@@ -31,7 +67,7 @@ def mean_ci(values) -> tuple[float, float]:
         return float("nan"), float("nan")
     if len(v) == 1:
         return float(v[0]), float("nan")
-    return float(v.mean()), float(T_95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v)))
+    return float(v.mean()), float(t_quantile(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
 
 
 def num(x: float, digits: int = 2) -> str:

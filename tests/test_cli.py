@@ -176,7 +176,7 @@ def test_impossible_figures_mark_a_run_diverged_and_out_of_the_means():
     s = report.summarise(runs)["baseline"]
     assert s["n_seeds"][0] == 2 and s["n_diverged"][0] == 2
     assert s["id_success"][0] == pytest.approx(0.3)
-    assert s["id_success"][1] == pytest.approx(12.706 * np.std([0.2, 0.4], ddof=1) / math.sqrt(2))
+    assert s["id_success"][1] == pytest.approx(12.706 * np.std([0.2, 0.4], ddof=1) / math.sqrt(2), rel=1e-4)
     header, rule, row = report.results_table(report.summarise(runs)).splitlines()
     assert header.startswith("| method | seeds | diverged | ID choice |") and row.startswith("| baseline | 2 | 2 | ")
     cells = lambda line: re.split(r"(?<!\\)\|", line)[1:-1]  # markdown: an escaped \| stays inside its cell

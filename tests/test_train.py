@@ -47,8 +47,26 @@ def test_mean_ci_is_the_t_interval():
     x = [0.2, 0.4, 0.9]
     mean, half = report.mean_ci(x)
     assert mean == pytest.approx(0.5)
-    assert half == pytest.approx(4.303 * np.std(x, ddof=1) / math.sqrt(3))
+    assert half == pytest.approx(4.303 * np.std(x, ddof=1) / math.sqrt(3), rel=1e-4)  # t_0.975 at 2 dof: 4.3027
     assert math.isnan(report.mean_ci([0.3])[1])
+
+
+@pytest.mark.parametrize("df, t", [(1, 12.706), (2, 4.303), (5, 2.571), (9, 2.262), (10, 2.228), (11, 2.201),
+                                   (20, 2.086), (30, 2.042), (60, 2.000), (100, 1.984), (1000, 1.962)])
+def test_the_t_quantile_holds_for_any_number_of_seeds(df, t):
+    # the tabulated two-sided 95% values (t_0.975); the table stopped at 9 dof and fell back to 1.96
+    assert report.t_quantile(0.975, df) == pytest.approx(t, abs=5e-4)
+    assert report.mean_ci(list(range(df + 1)))[1] == pytest.approx(
+        report.t_quantile(0.975, df) * np.std(range(df + 1), ddof=1) / math.sqrt(df + 1))
+
+
+def test_the_t_quantile_holds_at_other_levels():
+    assert report.t_quantile(0.995, 1) == pytest.approx(63.657, abs=1e-3)
+    assert report.t_quantile(0.9995, 1) == pytest.approx(636.619, abs=1e-3)
+    assert report.t_quantile(0.6, 5) == pytest.approx(0.2672, abs=1e-4)
+    assert report.betainc(2.0, 3.0, 0.4) == pytest.approx(0.5248)  # 1 - sum_{j<2} C(4, j) 0.4^j 0.6^(4-j)
+    with pytest.raises(ValueError, match="t_quantile needs 0.5 < q < 1 and df > 0, got q=0.4, df=3"):
+        report.t_quantile(0.4, 3)
 
 
 @pytest.mark.parametrize("argv,needle", [(["--rho", "1.5"], "1.5"), (["--methods", "baseline,magic"], "magic"),
