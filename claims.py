@@ -314,7 +314,8 @@ def study(out: str = "runs/claims", workers: int = 2) -> list[dict]:
         calibrate(workers=workers)
     cue = json.load(open(cal_path))["chosen_cue_strength"]
     cfgs = grid(cue)
-    results = train.run_all(cfgs, out, resume=True, workers=workers, deadline=t0 + STUDY_MINUTES * 60)
+    results = [r for r in train.run_all(cfgs, out, resume=True, workers=workers, deadline=t0 + STUDY_MINUTES * 60)
+               if r is not None]  # None: a run that diverged (train.run_guarded reported it)
     claims = judge(results)
     wall = time.time() - t0
     # the paper's pilot figure (vision-only vs full on goal-driven data) and the method comparison

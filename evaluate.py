@@ -49,6 +49,7 @@ method's interface and the world, never train.py.
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,9 +106,18 @@ def to_model_inputs(vision: np.ndarray, instr: np.ndarray, agent: np.ndarray | N
     return x, ids, ids != toy_env.PAD_ID, state
 
 
+DATA_DIR = "LANGFORCE_DATA_DIR"  # the environment variable naming the cache folder (train.py's --data-dir)
+
+
+def data_dir() -> str:
+    """The folder of the cached datasets and pretrained backbones: $LANGFORCE_DATA_DIR, else data/ in the
+    working directory. An environment variable, so that the spawned processes of a command see it too."""
+    return os.environ.get(DATA_DIR) or "data"
+
+
 def load_data(cfg: EvalConfig, n_demos: int, seed: int) -> dict:
     return toy_env.generate_dataset(cfg.env_config(), n_demos=n_demos, horizon=cfg.horizon, seed=seed,
-                                    cache_dir="data", progress=False)
+                                    cache_dir=data_dir(), progress=False)
 
 
 def caption_dataset(env_cfg, n_scenes: int, seed: int, obs: str = "objects") -> tuple[np.ndarray, np.ndarray]:

@@ -27,7 +27,9 @@ NOTE (deviations, all deliberate):
 - The paper extends the VLM vocabulary with K tokens; here Q is a separate parameter (queries.py) written
   into the input embeddings, which is equivalent and leaves the vocabulary alone.
 - An instruction without a real token (all pads, L = 0) raises in `loss` and `llr` (check_scored)
-  instead of scoring 0; `act` takes it (a blank instruction is an evaluation input).
+  instead of scoring 0; `act` takes it (a blank instruction is an evaluation input). Both refuse an empty
+  batch, a non-finite state and a pad id under a True mask, and cast float64 actions and states
+  (check_batch).
 - The public code's extras are options, off by default: hard-token LLR (mean over the k instruction tokens
   with the highest posterior NLL) and the shortcut gate LLR_b * sigmoid((tau - NLL_post_b) / temp) with
   tau = ratio * EMA of the batch-mean posterior NLL.
@@ -99,6 +101,36 @@ def check_obs(obs: torch.Tensor) -> None:
     bad = ~torch.isfinite(obs).flatten(1).all(1)
     if bad.any():
         raise ValueError(f"obs (v) holds NaN or inf in {_samples(bad)}")
+
+
+PAD_ID = 0  # word id 0 is the pad in every backbone's vocabulary (tiny_vlm.TinyVLM, qwen3vl's word map)
+
+
+def check_batch(obs, instr_ids, instr_mask, state=None, actions=None, dtype=torch.float32):
+    """The inputs of `loss` and `act` refused (ValueError naming the value) where a backbone would compute on
+    them silently: an empty batch (B = 0: every mean would be NaN), a state with NaN or inf (the head reads
+    it as a token), a pad id under a True instr_mask (it would be scored and attended to as a word), actions
+    not (B, T, A). Returns state and actions in the weights' float `dtype` (float64 ones cast, as
+    images are)."""
+    B = obs.shape[0] if obs.dim() else 0
+    if B == 0:
+        raise ValueError(f"empty batch: obs has shape {tuple(obs.shape)} (B = 0); give at least one sample")
+    if instr_ids.dim() == 2 and instr_mask.shape == instr_ids.shape and (instr_mask & (instr_ids == PAD_ID)).any():
+        raise ValueError(f"pad id {PAD_ID} under a True instr_mask in "
+                         f"{_samples((instr_mask & (instr_ids == PAD_ID)).any(1))}: mark pads False in instr_mask "
+                         f"(evaluate.to_model_inputs does: instr_ids != PAD_ID)")
+    if state is not None:
+        if not state.is_floating_point():
+            raise ValueError(f"state must be a float tensor (B, state_dim), got dtype {state.dtype}")
+        if not torch.isfinite(state).flatten(1).all(1).all():
+            raise ValueError(f"state holds NaN or inf in {_samples(~torch.isfinite(state).flatten(1).all(1))}")
+        state = state.to(dtype)
+    if actions is not None:
+        if actions.dim() != 3 or not actions.is_floating_point():
+            raise ValueError(f"actions must be a float chunk (B, T, A), got shape {tuple(actions.shape)} dtype "
+                             f"{actions.dtype}")
+        actions = actions.to(dtype)
+    return state, actions
 
 
 def check_scored(instr_mask: torch.Tensor) -> None:
@@ -201,6 +233,10 @@ class LangForcePolicy(nn.Module):
         return out.h_q, None                      # (B, K, D): H_Q^post
 
     @property
+    def head_dtype(self) -> torch.dtype:
+        return next(self.head.parameters()).dtype
+
+    @property
     def acting_order(self) -> str:
         """The branch that serves pi(a | v, l): posterior with queries, plain [v, l] without."""
         return "posterior" if self.cfg.uses_queries else "plain"
@@ -237,8 +273,8 @@ class LangForcePolicy(nn.Module):
         Terms a mode does not compute are NaN, so a log can never mistake 'absent' for 'zero'. Every
         sample needs a real instruction token (check_scored), in every mode: each logs the NLL of l.
         """
+        state, actions = check_batch(obs, instr_ids, instr_mask, state, actions, self.head_dtype)
         check_scored(instr_mask)
-        B, T, A = actions.shape
         nan = torch.tensor(float("nan"))
         langforce = self.cfg.mode == "langforce"
         post, *prior = self.branches(obs, instr_ids, instr_mask,
@@ -268,6 +304,7 @@ class LangForcePolicy(nn.Module):
         guidance=w (langforce only) also runs the prior branch and samples with
         v = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)); w = 1 is plain posterior sampling.
         """
+        state, _ = check_batch(obs, instr_ids, instr_mask, state, dtype=self.head_dtype)
         if guidance is None:
             cond, cond_mask = self.condition(obs, instr_ids, instr_mask)
             return self.head.sample(cond, cond_mask=cond_mask, state=state, steps=steps, generator=generator)

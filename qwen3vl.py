@@ -191,7 +191,16 @@ class Qwen3VLBackbone(Backbone):
         resize_to; a resize_to given here must equal the saved one, None takes it).
 
         hf_kwargs go to Qwen3VLForConditionalGeneration.from_pretrained (e.g. dtype=torch.bfloat16)."""
-        model = Qwen3VLForConditionalGeneration.from_pretrained(model_id_or_dir, **hf_kwargs)
+        try:
+            model = Qwen3VLForConditionalGeneration.from_pretrained(model_id_or_dir, **hf_kwargs)
+        except OSError as e:  # transformers' message runs over many lines; its first says what failed
+            said = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            offline = os.environ.get("HF_HUB_OFFLINE", "0") not in ("", "0") or "couldn't connect" in said
+            raise ValueError(f"model_id {model_id_or_dir!r} cannot be loaded: {said} "
+                             + ("A hub id needs the internet once, to download it into the cache (HF_HUB_OFFLINE=1 "
+                                "then reads it from there); or give a local folder written by save_pretrained"
+                                if offline else "Give a hub id ('org/name') or a folder written by save_pretrained")
+                             ) from None
         saved = os.path.join(str(model_id_or_dir), ADAPTER_FILE)
         if os.path.isfile(saved):
             with open(saved) as f:

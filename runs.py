@@ -14,12 +14,15 @@ A checkpoint holds everything a run needs to continue exactly where an uninterru
 knows runs by their folders, files and configs as stored; what a run does is the caller's function
 (train.run_one), so nothing here imports the training code.
 """
+import contextlib
 import json
 import math
 import multiprocessing as mp
 import os
+import signal
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -113,6 +116,11 @@ def check_resumable(want: dict, run_dir: str) -> None:
     for name in ("metrics.json", "checkpoint.pt"):
         if os.path.exists(os.path.join(run_dir, name)):
             load_stored(os.path.join(run_dir, name), want)
+
+
+class RunFault(Exception):
+    """A fault that every run of the command would meet (the model cannot be loaded): the command ends
+    with its one line."""
 
 
 class FolderError(ValueError):
@@ -263,24 +271,85 @@ def checkpoint(t: Trainee, path: str, device: torch.device) -> None:
 # -----------------------------------------------------------------------------
 # many runs
 
+class Interrupted(Exception):
+    """Ctrl-C: the runs in flight stopped at a step boundary after a checkpoint; the message says what
+    was saved and what was not started."""
+
+
+_STOP = None  # an Event, set on the first Ctrl-C: every run checks it between steps (stop_requested)
+
+
+def stop_requested() -> bool:
+    return _STOP is not None and _STOP.is_set()
+
+
+def _worker_init(stop) -> None:
+    """A worker ignores SIGINT (a terminal's Ctrl-C reaches every process of the group) and stops when the
+    command's parent sets `stop`, so that it checkpoints instead of dying mid-step with a traceback."""
+    global _STOP
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _STOP = stop
+
+
+@contextlib.contextmanager
+def stop_on_ctrl_c(stop):
+    """The first Ctrl-C sets `stop` (the runs checkpoint and stop at their next step); the second stops at
+    once. Only where a handler can be installed (the main thread of a process without torchrun)."""
+    global _STOP
+    if threading.current_thread() is not threading.main_thread() or distributed.launched():
+        yield
+        return
+
+    def first(signum, frame):
+        stop.set()
+        signal.signal(signal.SIGINT, previous)
+        print("\nCtrl-C: checkpointing the runs in flight (Ctrl-C again to stop at once, losing their last "
+              "steps)", file=sys.stderr, flush=True)
+
+    previous, _STOP = signal.signal(signal.SIGINT, first), stop
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        _STOP = None
+
+
 def run_parallel(fn, jobs: list, workers: int, deadline: float | None = None) -> list:
     """fn(job) for every job, in `workers` one-thread processes (in this process if workers is 1), results
     in the order of `jobs`. With a `deadline` (a time.time() value) no job is waited for past it: the
-    results of the jobs finished by then return. `fn` must be importable by name (spawned processes)."""
-    if workers == 1 or len(jobs) == 1:
-        return [fn(j) for j in jobs]
-    results = []
-    with mp.get_context("spawn").Pool(workers) as pool:
-        pending = [pool.apply_async(fn, (j,)) for j in jobs]
-        for i, p in enumerate(pending, 1):
-            left = None if deadline is None else deadline - time.time()
-            if left is not None and left <= 0:
-                break
-            try:
-                results.append(p.get(timeout=left))
-            except mp.TimeoutError:
-                break
-            print(f"[{i}/{len(jobs)}] finished", flush=True)
+    results of the jobs finished by then return. `fn` must be importable by name (spawned processes).
+    On Ctrl-C, no job starts any more and the ones in flight return once they have checkpointed (`fn`
+    checks stop_requested())."""
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    with stop_on_ctrl_c(stop):
+        if workers == 1 or len(jobs) == 1:
+            return [fn(j) for j in jobs]
+        results = []
+        # the workers start with SIGINT ignored (inherited through exec), so that a Ctrl-C while they
+        # import torch, before _worker_init, does not kill them either
+        handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if threading.current_thread() is \
+            threading.main_thread() else None
+        try:
+            pool = ctx.Pool(workers, initializer=_worker_init, initargs=(stop,))
+        finally:
+            if handler is not None:
+                signal.signal(signal.SIGINT, handler)
+        with pool:
+            pending = [pool.apply_async(fn, (j,)) for j in jobs]
+            for i, p in enumerate(pending, 1):
+                left = None if deadline is None else deadline - time.time()
+                if left is not None and left <= 0:
+                    break
+                try:
+                    results.append(p.get(timeout=left))
+                except mp.TimeoutError:
+                    break
+                if not stop.is_set():
+                    print(f"[{i}/{len(jobs)}] finished", flush=True)
+            if len(results) == len(jobs):  # let the workers exit on their own: terminated, they would leave
+                pool.close()               # their semaphores (tqdm's lock) to the resource tracker's warning
+                pool.join()
     if len(results) < len(jobs):
         print(f"deadline reached: {len(results)} of {len(jobs)} runs finished", flush=True)
     return results

@@ -516,10 +516,17 @@ class PushEnv(gymnasium.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
+        if options is not None and not isinstance(options, dict):  # refused before anything is drawn
+            raise TypeError(f"reset options must be a dict such as {{'split': 'cf_both', 'task': 2}} or None, got "
+                            f"{type(options).__name__} {options!r}")
         options, cfg, n = dict(options or {}), self.cfg, self.cfg.n_tasks
         split, task = options.pop("split", cfg.split), options.pop("task", None)
         if options:
             raise ValueError(f"unknown reset options {sorted(options)}")
+        if not isinstance(split, str):
+            raise TypeError(f"reset option split must be a str, one of {SPLITS}, got {type(split).__name__} {split!r}")
+        if task is not None and (isinstance(task, bool) or not isinstance(task, (int, np.integer))):
+            raise TypeError(f"reset option task must be an int in [0, {n}), got {type(task).__name__} {task!r}")
         if split != cfg.split:
             replace(cfg, split=split)  # validates the split
         # layout and task from separate streams: a seed fixes the layout whatever the regime and split
@@ -644,8 +651,13 @@ def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0,
     if path.exists():
         try:
             with np.load(path) as f:
-                return {k: f[k] for k in f.files}
-        except (zipfile.BadZipFile, EOFError, ValueError, zlib.error) as e:  # a cache: made again, not mended
+                data = {k: f[k] for k in f.files}
+            wrong = _dataset_problem(data, cfg, n_demos, horizon)
+            if not wrong:
+                return data
+            warnings.warn(f"dataset cache {path} is not a dataset of these settings ({wrong}); generating it again",
+                          stacklevel=2)
+        except (zipfile.BadZipFile, EOFError, ValueError, zlib.error, OSError) as e:  # a cache: made again, not mended
             warnings.warn(f"dataset cache {path} is unreadable ({type(e).__name__}: {e}); generating it again",
                           stacklevel=2)
     env, episodes, ep_seeds = PushEnv(cfg), [], []
@@ -678,11 +690,38 @@ def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0,
             bar.update(1)
     data = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
     data["episode_seed"] = np.array(ep_seeds, np.int64)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")  # write then rename: parallel runs may race
-    np.savez_compressed(tmp, **data)
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(tmp, **data)
+        os.replace(tmp, path)
+    except OSError as e:  # a full or read-only folder: the data are here, only the cache is lost
+        tmp.unlink(missing_ok=True)
+        warnings.warn(f"dataset cache {path} cannot be written ({type(e).__name__}: {e}); the data are used "
+                      f"uncached and generated again next time: free space there, or choose another folder "
+                      f"(train.py --data-dir)", stacklevel=2)
     return data
+
+
+def _dataset_problem(data, cfg, n_demos, horizon):
+    """What makes `data` other than generate_dataset's output for these arguments ('' if nothing): a missing
+    or extra key, a dtype, a shape, or a value that is not finite."""
+    S, N = cfg.image_size, len(data.get("task", ()))
+    want = {"pixels": (np.uint8, (N, S, S, 3)), "objects": (np.float32, (N, cfg.n_objects, OBJECT_DIM)),
+            "agent": (np.float32, (N, AGENT_DIM)), "instruction": (np.int64, (N, MAX_INSTR_LEN)),
+            "task": (np.int64, (N,)), "cue_task": (np.int64, (N,)), "episode": (np.int64, (N,)),
+            "actions": (np.float32, (N, horizon, ACTION_DIM)), "action_is_pad": (np.bool_, (N, horizon)),
+            "episode_seed": (np.int64, (n_demos,))}
+    if set(data) != set(want):
+        missing, extra = sorted(set(want) - set(data)), sorted(set(data) - set(want))
+        return "; ".join(([f"lacks {', '.join(missing)}"] if missing else []) +
+                         ([f"holds unknown {', '.join(extra)}"] if extra else []))
+    for k, (dtype, shape) in want.items():
+        if data[k].dtype != dtype or data[k].shape != shape:
+            return f"{k} is {data[k].dtype} {data[k].shape}, expected {np.dtype(dtype)} {shape}"
+        if data[k].dtype.kind == "f" and not np.isfinite(data[k]).all():
+            return f"{k} holds NaN or inf"
+    return ""
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ import hashlib
 import json
 import math
 import os
+import shlex
 import sys
 import time
 
@@ -60,8 +61,11 @@ def make_backbone(cfg: RunConfig):
         return Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=cfg.image_size, seed=cfg.seed)
     # float32 weights on every device: the optimizer's updates of a fine-tuning rate are far below bf16's
     # resolution (8 bits of mantissa) and would round away; cfg.bf16 runs the matmuls in bf16 (autocast)
-    return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_env.VOCAB), resize_to=cfg.resize_to or None,
-                                           dtype=torch.float32)
+    try:
+        return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_env.VOCAB), resize_to=cfg.resize_to or None,
+                                               dtype=torch.float32)
+    except ValueError as e:  # a model that cannot be had, or that does not fit: the same for every run
+        raise runs.RunFault(str(e)) from None
 
 
 def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
@@ -106,13 +110,15 @@ def param_groups(policy: LangForcePolicy, cfg: RunConfig) -> list[dict]:
 # -----------------------------------------------------------------------------
 # stage 1: the stand-in for VLM pretraining (grounded captioning)
 
-def pretrain_backbone(cfg: RunConfig, cache_dir: str = "runs/cache", steps: int = 1500, n_scenes: int = 3000) -> str:
+def pretrain_backbone(cfg: RunConfig, cache_dir: str | None = None, steps: int = 1500, n_scenes: int = 3000) -> str:
     """Train the stand-in VLM to caption diverse scenes; the cue is present but unrelated to the words.
 
     The captions state true facts of the scene in the instruction vocabulary (caption_dataset), so the
     backbone learns to ground the words -- what a pretrained Qwen3-VL brings to VLA post-training.
-    Returns the path of the cached checkpoint, shared by every method of a comparison.
+    Returns the path of the cached checkpoint, shared by every method of a comparison, in `cache_dir`
+    (default: pretrained/ in the data folder, evaluate.data_dir()).
     """
+    cache_dir = cache_dir or os.path.join(evaluate.data_dir(), "pretrained")
     key = config_hash(dict(d=cfg.d_model, n=cfg.n_layers, cue=cfg.cue_strength, steps=steps, scenes=n_scenes,
                            obs=cfg.obs, v=2))
     path = os.path.join(cache_dir, f"pretrain_{key}.pt")
@@ -220,6 +226,9 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
     N, t0 = len(data["task"]), time.time()
     policy.train()
     while t.step < min(cfg.steps, stop_after or cfg.steps):
+        if runs.stop_requested():  # Ctrl-C: keep every step done so far
+            runs.checkpoint(t, ckpt_path, device)
+            raise runs.Interrupted(f"{cfg.name} at step {t.step} of {cfg.steps} ({ckpt_path})")
         idx = distributed.share(torch.randint(0, N, (cfg.batch_size,), generator=t.gen).numpy(), d)
         x, ids, mask, state = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx], data["agent"][idx],
                                               cfg.device)
@@ -297,18 +306,44 @@ def run_one(job: tuple) -> dict | None:
     return metrics
 
 
+def run_guarded(job: tuple) -> dict | None:
+    """run_one, with the faults that must not end the other runs of a command turned into a result: a run
+    that diverged (FloatingPointError) gives dict(diverged=message), one stopped by Ctrl-C (or not started
+    after it) dict(interrupted=what was saved)."""
+    cfg, out_dir = job[:2]
+    if runs.stop_requested():
+        return dict(interrupted=f"{cfg.name} not started")
+    try:
+        return run_one(job)
+    except FloatingPointError as e:
+        print(f"  {cfg.name} DIVERGED, stopped, left out of the report; the other runs go on: {e} (a lower --lr "
+              f"than {cfg.lr:g} may train)", flush=True)
+        return dict(diverged=str(e))
+    except runs.Interrupted as e:
+        return dict(interrupted=str(e))
+
+
 def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
             deadline: float | None = None) -> list[dict]:
     """Every config in its run folder, in parallel one-thread processes (runs.run_parallel), after the
     pretraining they share. Under torchrun (workers 1) all ranks train each run together, one run after the
-    other; rank 0 gets the results, the others Nones."""
+    other; rank 0 gets the results, the others Nones. A run that diverged is None in the results (it was
+    reported); after Ctrl-C, runs.Interrupted says what each run saved."""
     with distributed.main_first():  # rank 0 pretrains (or finds the cache), the others read its checkpoint
         pretrained = pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
     d = distributed.current()
     if d.main:
         print(f"{len(cfgs)} runs on {workers} worker(s)" + (f" x {d.world} ranks" if d.world > 1 else ""), flush=True)
     jobs = [(c, runs.run_folder(c, out_dir), resume, pretrained) for c in cfgs]
-    return runs.run_parallel(run_one, jobs, workers, deadline)
+    results = runs.run_parallel(run_guarded, jobs, workers, deadline)
+    stopped = [r["interrupted"] for r in results if r and "interrupted" in r]
+    if stopped:
+        done = [c.name for c, r in zip(cfgs, results) if r and not {"interrupted", "diverged"} & set(r)]
+        saved = [s for s in stopped if "not started" not in s]
+        raise runs.Interrupted("; ".join((["saved " + ", ".join(saved)] if saved else [])
+                                         + [s for s in stopped if "not started" in s]
+                                         + (["finished " + ", ".join(done)] if done else [])))
+    return [None if r and "diverged" in r else r for r in results]
 
 
 # -----------------------------------------------------------------------------
@@ -347,6 +382,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parallel one-thread processes, at most the machine's cores (default: 2 or the cores if "
                         "fewer; under torchrun 1, the only choice: the ranks share each run)")
     g.add_argument("--out", default=None, help="output directory (default runs/<name>)")
+    g.add_argument("--data-dir", default=None, help="the caches of expert datasets and pretrained backbones "
+                                                   f"(default ${evaluate.DATA_DIR}, else data/ here)")
     g.add_argument("--resume", action="store_true",
                    help="continue interrupted runs from their checkpoints, and reuse finished ones; refused if a "
                         "stored run was made with other settings")
@@ -380,6 +417,18 @@ def parse_args(argv=None):
         p.error(f"--ambiguous and {' and '.join(sorted(given & {'--rho', '--regime'}))} are exclusive")
     args.regime = "ambiguous" if args.ambiguous else "graded" if "--rho" in given and "--regime" not in given \
         else args.regime
+    try:  # a device this machine lacks is refused now, not after the data are generated
+        device = torch.device(args.device)
+    except RuntimeError:
+        device = None  # not a device at all: RunConfig names it below
+    if device is not None and device.type == "cuda" and not torch.cuda.is_available():
+        p.error(f"--device {args.device}: torch {torch.__version__} here has no CUDA (torch.cuda.is_available() "
+                f"is False): use --device cpu, or install the CUDA build of torch (docs/install.md)")
+    if device is not None and device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        p.error(f"--device {args.device}: this machine has {torch.cuda.device_count()} GPU(s): give cuda:0 to "
+                f"cuda:{torch.cuda.device_count() - 1}")
+    if device is not None and device.type == "mps" and not torch.backends.mps.is_available():
+        p.error(f"--device mps: torch {torch.__version__} here has no MPS backend: use --device cpu")
     try:
         args.workers = distributed.check_command(args.workers, args.batch_size, args.device, args.fsdp)
     except ValueError as e:
@@ -409,6 +458,11 @@ def parse_args(argv=None):
         runs.check_writable(args.out)
     except OSError as e:
         p.error(f"--out {args.out} cannot hold the results: {e}")
+    args.data_dir = args.data_dir or evaluate.data_dir()
+    try:  # a dataset is generated whole before it is written: a folder that cannot hold it fails now
+        runs.check_writable(args.data_dir)
+    except OSError as e:
+        p.error(f"data folder {args.data_dir} cannot hold the datasets ({e}): give another with --data-dir")
     if args.resume and args.overwrite:
         p.error("--resume keeps stored results and --overwrite moves them aside: give one of them")
     try:
@@ -424,6 +478,8 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     distributed.setup(args.base.device)  # joins the torchrun job, if any
+    data_dir = os.environ.get(evaluate.DATA_DIR)
+    os.environ[evaluate.DATA_DIR] = args.data_dir  # read here and by the spawned workers
     try:
         if not distributed.current().main:
             return run_main(args)
@@ -432,21 +488,38 @@ def main(argv=None):
                 if not args.resume:
                     runs.check_foreign([(c.saved(), runs.run_folder(c, args.out)) for c in args.cfgs],
                                        overwrite=args.overwrite)
-                run_main(args)
-        except runs.FolderError as e:
+                return run_main(args)
+        except (runs.FolderError, runs.RunFault) as e:
             sys.exit(f"train.py: error: {e}")
+        except runs.Interrupted as e:  # the lock is released: the --resume line can run at once
+            given = [a for a in (sys.argv[1:] if argv is None else argv) if a not in ("--resume", "--overwrite")]
+            print(f"interrupted: {e}\nto continue: python train.py {shlex.join(given + ['--resume'])}",
+                  file=sys.stderr, flush=True)
+            return 130
     finally:
         distributed.teardown()
+        if data_dir is None:
+            os.environ.pop(evaluate.DATA_DIR, None)
+        else:
+            os.environ[evaluate.DATA_DIR] = data_dir
 
 
-def run_main(args) -> None:
-    """Every run of the command line, then (on rank 0) the report, the plots and the filmstrip."""
+def run_main(args) -> int | None:
+    """Every run of the command line, then (on rank 0) the report, the plots and the filmstrip; 1 if a run
+    diverged (the report holds the others)."""
     torch.set_num_threads(1)
     base, methods, out, t0 = args.base, args.methods.split(","), args.out, time.time()
     results = run_all(args.cfgs, out, args.resume, workers=args.workers)
     if not distributed.current().main:
         return
-    table = report.report(results, [runs.run_folder(c, out) for c in args.cfgs], out,
+    diverged = [c.name for c, r in zip(args.cfgs, results) if r is None]  # each reported as it stopped
+    kept = [(c, r) for c, r in zip(args.cfgs, results) if r is not None]
+    if not kept:
+        print(f"every run diverged ({', '.join(diverged)}): nothing to report", file=sys.stderr)
+        return 1
+    cfgs, results = [c for c, _ in kept], [r for _, r in kept]
+    methods = [m for m in methods if any(c.mode == m and c.seed == args.seed_list[0] for c in cfgs)]  # the filmstrip's
+    table = report.report(results, [runs.run_folder(c, out) for c in cfgs], out,
                           f"LangForce on the toy world: {args.name} data", f"Regime {base.regime} (rho {base.rho})",
                           f"{base.steps} steps, {base.eval_episodes} episodes per split", time.time() - t0)
     # the collapse on ambiguous scenes (the words are all there is), the shortcut on counterfactual ones
@@ -465,6 +538,10 @@ def run_main(args) -> None:
         report.filmstrip(rows, f'Episode of split {split}: the words say "{ep["words"]}"; {what}',
                          os.path.join(out, f"{split}_filmstrip.png"))
     print(f"\n{table}\n\nwrote {out}/metrics.json, {out}/results.md and plots ({time.time() - t0:.0f} s)")
+    if diverged:
+        print(f"{len(diverged)} of {len(diverged) + len(results)} runs diverged and are left out: "
+              f"{', '.join(diverged)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

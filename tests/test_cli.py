@@ -152,12 +152,15 @@ def test_resume_refuses_stored_runs_made_with_other_settings(capsys):
 # -----------------------------------------------------------------------------
 # divergence
 
-def test_a_diverging_run_stops_with_train_py_naming_the_step_and_every_term():
+def test_a_diverging_run_stops_with_train_py_naming_the_step_and_every_term(capsys):
     # lr 1e6: the loss at step 1 is still finite, its gradient is not; unchecked, the NaN weights of that
     # step ended the run in the head's "cond contains NaN or inf"
-    with pytest.raises(FloatingPointError, match=r"^baseline_s0: gradient norm is inf at step 1: total=[-0-9.e+]+, "
-                                                 r"fm_post=[-0-9.e+]+, fm_prior=nan, llr=nan, nll_post="):
-        train.main(TINY + ["--lr", "1e6", "--steps", "3"])
+    assert train.main(TINY + ["--lr", "1e6", "--steps", "3"]) == 1
+    out, err = capsys.readouterr()
+    assert re.search(r"  baseline_s0 DIVERGED, stopped, left out of the report; the other runs go on: baseline_s0: "
+                     r"gradient norm is inf at step 1: total=[-0-9.e+]+, fm_post=[-0-9.e+]+, fm_prior=nan, llr=nan, "
+                     r"nll_post=.* \(a lower --lr than 1e\+06 may train\)\n", out)
+    assert err.strip().splitlines()[-1] == "every run diverged (baseline_s0): nothing to report"
 
 
 def fake_run(seed, cmi_frac=0.1, fm_final=0.5, fm_first=1.0, **metrics):
