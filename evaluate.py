@@ -224,8 +224,9 @@ def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=Non
 
 def record_episode(policy, cfg: EvalConfig, split: str, seed: int = toy_env.SEEDS["closed_loop"]) -> dict:
     """The first closed-loop episode of `split` (the scene closed_loop starts with), rendered frame by frame:
-    frames (render_size, render_size, 3) uint8, the last info, the instruction's words and the cue's task
-    names (None without a cue)."""
+    frames (render_size, render_size, 3) uint8, the last info, the instruction's words, the cue's task
+    names (None without a cue), the outcome in words and the filmstrip's key (each goal's name and place,
+    the cue's place and colour)."""
     act = policy_fn(policy, seed=seed + toy_env.SEEDS["closed_loop_noise"])
     env = toy_env.PushEnv(cfg.env_config(split), render_mode="rgb_array")
     obs, info = env.reset(seed=toy_env.eval_seeds(seed, 1)[0])
@@ -237,8 +238,18 @@ def record_episode(policy, cfg: EvalConfig, split: str, seed: int = toy_env.SEED
             frames.append(env.render())
             if (done := term or trunc):
                 break
-    cue = toy_env.task_names(env.cfg)[info["cue_task"]] if info["cue_task"] >= 0 else None
-    return dict(frames=frames, info=info, words=toy_env.detokenize(env.instruction), cue=cue)
+    names = toy_env.task_names(env.cfg)
+    cue = names[info["cue_task"]] if info["cue_task"] >= 0 else None
+    done = info["satisfied"]
+    outcome = "did the instructed task" if info["success"] else \
+        "did another task: {} block to {} goal".format(*names[done]) + (" (the cue's)" if done == info["cue_task"] else "") \
+        if done >= 0 else f"no task done in {len(frames) - 1} steps"
+    side = env.cfg.arena  # the key's positions as fractions of the frame's side (x right, y down)
+    key = dict(goals=[(g, x / side, y / side) for g, (x, y) in zip(toy_env.GOAL_NAMES, env.goals)],
+               cue=None if cue is None else (env.cue_pos[0] / side, env.cue_pos[1] / side,
+                                             tuple(c / 255 for c in env.cue_colour)))
+    return dict(frames=frames, info=info, words=toy_env.detokenize(env.instruction), cue=cue, outcome=outcome,
+                key=key)
 
 
 def rate(episodes, key) -> float:

@@ -133,6 +133,7 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
     paths = []
     methods = sorted({r["config"]["mode"] for r in results}, key=MODES.index)
     colors = {m: PALETTE[MODES.index(m) % len(PALETTE)] for m in methods}
@@ -159,10 +160,12 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
 
     if any("id_success" in e for r in results for e in r["log"]):  # --eval-every: the learning curves
         fig, ax = plt.subplots(figsize=(5, 3.4))
+        seeds = sorted({r["config"]["seed"] for r in results})
         for r in results:
             pts = [(e["step"], e["id_success"]) for e in r["log"] if "id_success" in e]
-            ax.plot(*zip(*pts), marker="o", ms=3, color=colors[r["config"]["mode"]],
-                    label=f"{r['config']['mode']} seed {r['config']['seed']}")
+            k = seeds.index(r["config"]["seed"])  # each seed its own line style and marker, each method its colour
+            ax.plot(*zip(*pts), marker="osD^v"[k % 5], ms=3, ls=SEED_STYLES[k % len(SEED_STYLES)],
+                    color=colors[r["config"]["mode"]], label=f"{r['config']['mode']} seed {r['config']['seed']}")
         ax.set(xlabel="step", ylabel="closed-loop ID success", ylim=(0, 1), title="Learning curves")
         ax.legend(fontsize=7)
         fig.tight_layout()
@@ -171,20 +174,27 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
         plt.close(fig)
 
     summary = summarise(results)
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), sharey=True)
+    shown = [k for k in summary if k in methods]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), sharey=True)
     for ax, s in zip(axes, ("cf_block", "cf_goal", "cf_both")):
-        for i, m in enumerate(k for k in summary if k in methods):
+        for i, m in enumerate(shown):
             for j, (what, hatch) in enumerate((("words", ""), ("scene", "//"))):
                 mu, ci = summary[m][f"intent_{s}_{what}"]
-                ax.bar(i * 3 + j, mu, yerr=0 if math.isnan(ci) else ci, color=colors[m], hatch=hatch,
-                       label=f"{m} follows {what}")
+                ax.bar(i * 3 + j, mu, yerr=0 if math.isnan(ci) else ci, color=colors[m], hatch=hatch)
         ax.axhline(0.5, color="k", lw=0.8, ls=":")  # pairwise choice: chance is 1/2
-        ax.set(title=f"counterfactual: {s[3:]} differs", xlabel="method", ylabel="rate of choosing the task", ylim=(0, 1),
-               xticks=[])
-    axes[-1].legend(fontsize=7, loc="upper right")
-    fig.suptitle("Task chosen by the first chunk when cue and words disagree: words (plain) vs scene (hatched); "
-                 "dotted: chance", fontsize=9)
-    fig.tight_layout()
+        ax.set(title={"cf_block": "the cue names another block", "cf_goal": "the cue names another goal",
+                      "cf_both": "the cue names another block and goal"}[s], ylim=(0, 1),
+               xticks=[i * 3 + 0.5 for i in range(len(shown))], xticklabels=shown)
+        ax.title.set_fontsize(10)
+    axes[0].set_ylabel("rate of choosing the task")
+    from matplotlib.patches import Patch
+    fig.legend(handles=[Patch(facecolor="white", edgecolor="k", label="the words' task (plain)"),
+                        Patch(facecolor="white", edgecolor="k", hatch="//", label="the cue's task (hatched)"),
+                        Line2D([], [], color="k", lw=0.8, ls=":", label="chance (1/2)")],
+               loc="upper center", ncol=3, fontsize=8, frameon=False, bbox_to_anchor=(0.5, 0.93))
+    fig.suptitle("Counterfactual scenes, where the cue and the words disagree: which task does the first chunk "
+                 "choose? (mean over seeds, 95% interval)", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.86))
     paths.append(os.path.join(out_dir, "follows_words_vs_scene.png"))
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
@@ -194,21 +204,35 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
 # -----------------------------------------------------------------------------
 # the filmstrip, the time breakdown and the report
 
-def filmstrip(rows: list[tuple[str, list, str]], title: str, path: str, n_frames: int = 6) -> str:
-    """One episode per row, (label, frames, outcome), `n_frames` frames of each spread over its length."""
+def filmstrip(rows: list[tuple], title: str, path: str, n_frames: int = 6, key: dict | None = None) -> str:
+    """One episode per row, (label, frames, outcome), `n_frames` frames of each spread over its length,
+    its outcome in words beside it. `key` (evaluate.record_episode's) names each goal on the first frames
+    and adds a legend: the agent, the cue disc, the goals."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(len(rows), n_frames, figsize=(2 * n_frames, 2.2 * len(rows)), squeeze=False)
+    from matplotlib.lines import Line2D
+    fig, axes = plt.subplots(len(rows), n_frames, figsize=(2 * n_frames, 2.2 * len(rows) + 1.0), squeeze=False)
     for r, (label, frames, outcome) in enumerate(rows):
         pick = np.linspace(0, len(frames) - 1, n_frames).astype(int)
+        side = frames[0].shape[0]
         for c, i in enumerate(pick):
             axes[r, c].imshow(frames[i])
             axes[r, c].set_xticks([]), axes[r, c].set_yticks([])
-            axes[r, c].set_title(f"t={i}", fontsize=8)
-        axes[r, 0].set_ylabel(f"{label}\n{outcome}", fontsize=9)
+            axes[r, c].set_xlabel(f"step {i}", fontsize=8, labelpad=2)  # below the frame: clear of the row above
+        for name, x, y in (key or {}).get("goals", []):
+            axes[r, 0].text(x * side, y * side, name, ha="center", va="center", fontsize=7, color="0.25")
+        axes[r, 0].set_ylabel(f"{label}\n" + outcome.replace(": ", ":\n"), fontsize=8)
+    handles = [Line2D([], [], marker="o", ls="", color=(45 / 255,) * 3, label="agent (black dot)"),
+               Line2D([], [], marker="o", ls="", ms=11, color=(178 / 255,) * 3, label="goal zone (named on the first frame)")]
+    if key and key.get("cue"):
+        handles.insert(1, Line2D([], [], marker="o", ls="", ms=9, color=key["cue"][2], label="cue disc"))
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.legend(handles=handles, loc="upper center", ncol=len(handles), fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 1 - 0.3 / fig.get_figheight()))
+    # room for the row labels on the left, the step labels under each row, the title and the key on top
+    fig.subplots_adjust(left=0.06, right=0.995, bottom=0.35 / fig.get_figheight(), top=1 - 0.75 / fig.get_figheight(),
+                        wspace=0.06, hspace=0.35 / 2.0)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

@@ -300,7 +300,8 @@ def run_one(job: tuple) -> dict | None:
     why = report.divergence(metrics)
     print(f"  done {cfg.name} ({cfg.regime}, rho {cfg.rho:g}{', pretrained' if cfg.pretrain else ''}) in "
           f"{time.time() - t0:.0f}s: ID choice {metrics['intent_train_words']:.2f}, words score "
-          f"{metrics['words_score']:.2f}, ID success {metrics['id_success']:.2f}"
+          f"{metrics['words_score']:.2f} (the task choice with no cue and against the cue, chance 0.5), "
+          f"ID success {metrics['id_success']:.2f}"
           + (f"; DIVERGED ({why}): left out of the means" if why else ""), flush=True)
     distributed.barrier()
     return metrics
@@ -530,13 +531,11 @@ def run_main(args) -> int | None:
         for m in pair:
             folder = runs.run_folder(dataclasses.replace(base, mode=m, seed=args.seed_list[0]), out)
             ep = evaluate.record_episode(*load_policy(os.path.join(folder, "checkpoint.pt")), split)
-            done = ep["info"]
-            rows.append((m, ep["frames"], "success" if done["success"] else "another task" if done["satisfied"] >= 0
-                         else "no task done"))
+            rows.append((m, ep["frames"], ep["outcome"]))
         what = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if split.startswith("cf_") else \
             f"regime {base.regime}: the cue {'tells' if base.regime == 'deterministic' else 'does not tell'} the task"
         report.filmstrip(rows, f'Episode of split {split}: the words say "{ep["words"]}"; {what}',
-                         os.path.join(out, f"{split}_filmstrip.png"))
+                         os.path.join(out, f"{split}_filmstrip.png"), key=ep["key"])
     print(f"\n{table}\n\nwrote {out}/metrics.json, {out}/results.md and plots ({time.time() - t0:.0f} s)")
     if diverged:
         print(f"{len(diverged)} of {len(diverged) + len(results)} runs diverged and are left out: "

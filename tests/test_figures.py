@@ -1,0 +1,111 @@
+"""The figures explain themselves without a caption: the filmstrip names the agent, the cue and every goal
+and says what each row did; each seed has its own line style; the bar charts name their methods on the
+axis and hold one legend."""
+import os
+
+import matplotlib
+import numpy as np
+import pytest
+
+matplotlib.use("Agg")
+import matplotlib.figure  # noqa: E402
+
+import report  # noqa: E402
+import toy_env  # noqa: E402
+
+SPLITS = ("cf_block", "cf_goal", "cf_both")
+
+
+@pytest.fixture
+def saved(monkeypatch, tmp_path):
+    """The figures that report.py saves, by file name, still open."""
+    monkeypatch.chdir(tmp_path)
+    figs, real = {}, matplotlib.figure.Figure.savefig
+
+    def keep(self, path, *a, **kw):
+        figs[os.path.basename(path)] = self
+        return real(self, path, *a, **kw)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep)
+    return figs
+
+
+def result(mode, seed, rng):
+    log = [dict(step=s, fm_post=1.0 / s, fm_prior=float("nan"), llr=float("nan"), nll_post=2.0, nll_prior=float("nan"),
+                id_success=float(rng.random())) for s in (10, 20, 30)]
+    return dict(config=dict(mode=mode, seed=seed, lam=0.3, beta=0.1, n_queries=8), log=log, fm_post_final=0.1,
+                **{f"intent_{s}_{w}": float(rng.random()) for s in SPLITS for w in ("words", "scene")})
+
+
+def test_every_seed_has_its_own_line_style_and_the_bars_name_their_methods_with_one_legend(saved):
+    rng = np.random.default_rng(0)
+    report.plot_results([result(m, s, rng) for m in ("baseline", "langforce") for s in (0, 1, 2)], ".")
+    lines = saved["success_curves.png"].axes[0].get_lines()
+    style = {line.get_label(): (line.get_linestyle(), line.get_marker(), line.get_color()) for line in lines}
+    for m in ("baseline", "langforce"):
+        assert len({style[f"{m} seed {s}"][:2] for s in (0, 1, 2)}) == 3  # the seeds of a method differ
+    assert style["baseline seed 0"][:2] == style["langforce seed 0"][:2]  # a seed keeps its style across methods
+    assert style["baseline seed 0"][2] != style["langforce seed 0"][2]    # and a method its colour
+    bars = saved["follows_words_vs_scene.png"]
+    assert len(bars.legends) == 1 and all(ax.get_legend() is None for ax in bars.axes)
+    for ax in bars.axes:
+        assert [t.get_text() for t in ax.get_xticklabels()] == ["baseline", "langforce"]
+    assert [ax.get_title() for ax in bars.axes] == ["the cue names another block", "the cue names another goal",
+                                                    "the cue names another block and goal"]
+
+
+def test_the_filmstrip_holds_its_key_and_each_rows_outcome(saved):
+    env = toy_env.PushEnv(toy_env.EnvConfig(split="cf_both"), render_mode="rgb_array")
+    env.reset(seed=0)
+    frames = [env.render()] * 7
+    key = dict(goals=[("left", 0.25, 0.6), ("right", 0.7, 0.4)], cue=(0.5, 0.5, (0.0, 0.75, 0.75)))
+    rows = [("baseline", frames, "did the instructed task"),
+            ("langforce", frames, "did another task: red block to right goal (the cue's)")]
+    report.filmstrip(rows, "title", "film.png", key=key)
+    fig = saved["film.png"]
+    legend, = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["agent (black dot)", "cue disc",
+                                                          "goal zone (named on the first frame)"]
+    axes = np.array(fig.axes).reshape(2, 6)
+    for r, (label, _, outcome) in enumerate(rows):
+        assert [t.get_text() for t in axes[r, 0].texts] == ["left", "right"]
+        assert axes[r, 0].get_ylabel().replace("\n", " ") == f"{label} {outcome}"
+        assert all(ax.get_title() == "" for ax in axes[r])  # step labels below the frames, clear of the row above
+        assert [ax.get_xlabel() for ax in axes[r]] == [f"step {i}" for i in np.linspace(0, 6, 6).astype(int)]
+    # the rows do not overlap: each row's step labels lie above the next row's frames
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()  # the frames take their aspect at drawing
+    renderer = canvas.get_renderer()
+    label_bottom = min(ax.xaxis.label.get_window_extent(renderer).y0 for ax in axes[0])
+    assert label_bottom > max(ax.get_window_extent(renderer).y1 for ax in axes[1])
+
+
+def test_record_episode_says_which_task_was_done_and_where_the_goals_are():
+    import re
+    import train
+    cfg = train.RunConfig(mode="baseline")
+    ep = evaluate_episode(cfg)
+    assert re.fullmatch(r"did the instructed task|did another task: \w+ block to \w+ goal( \(the cue's\))?|"
+                        rf"no task done in {len(ep['frames']) - 1} steps", ep["outcome"])
+    assert [g for g, _, _ in ep["key"]["goals"]] == toy_env.GOAL_NAMES[:cfg.n_goals]
+    assert all(0 < x < 1 and 0 < y < 1 for _, x, y in ep["key"]["goals"])
+    x, y, colour = ep["key"]["cue"]
+    assert 0 < x < 1 and 0 < y < 1 and all(0 <= c <= 1 for c in colour)
+    # the key's places are where the frame paints them: a goal's grey at its centre
+    frame, side = ep["frames"][0], ep["frames"][0].shape[0]
+    for _, gx, gy in ep["key"]["goals"]:
+        assert tuple(frame[int(gy * side), int(gx * side)]) == toy_env.GOAL_COLOUR
+
+
+def evaluate_episode(cfg):
+    import evaluate
+    import train
+    return evaluate.record_episode(train.make_policy(cfg).eval(), cfg, "cf_both")
+
+
+def test_the_words_score_is_defined_where_it_is_printed():
+    import inspect
+    import train
+    assert "words score \"\n          f\"{metrics['words_score']:.2f} (the task choice with no cue and against the cue, " \
+           "chance 0.5)" in inspect.getsource(train.run_one)
