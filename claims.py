@@ -28,7 +28,9 @@ The grid: the ambiguous fraction rho in RHOS x pretraining {off, on} x {baseline
 vision-only on goal-driven and ambiguous data, plus the ablations (beta = 0, lambda = 0, K) at one cell.
 The budgets (steps, demos, episodes) are fixed in GRID_BUDGET and STUDY_MINUTES caps the wall time; they
 were set from the timing of one run, not from any result, and at GRID_BUDGET's steps the policies are
-below the competence gate (README, "The claims study"), so a study at these budgets decides nothing.
+below the competence gate (README, "The claims study"), so a study at these budgets decides nothing. A
+study that decides needs 4000 steps a run and the five values of rho of docs/notes.md section 6: by the
+README's timing about 4 hours on 2 cores for the rho sweep, 5.5 for the whole study.
 """
 
 import argparse
@@ -49,7 +51,8 @@ import train
 from langforce import LangForceConfig
 from train import RunConfig
 
-RHOS = (0.0, 0.1, 0.3)  # NOTE: docs/notes.md section 6 sweeps 0, 0.05, 0.1, 0.2, 0.3; three fit the hour
+RHOS = (0.0, 0.1, 0.3)  # NOTE: docs/notes.md section 6 sweeps 0, 0.05, 0.1, 0.2, 0.3; three fit STUDY_MINUTES at
+                        # GRID_BUDGET (a deciding study needs all five at 4000 steps: README, "The claims study")
 SEEDS = (0, 1, 2)
 ABLATION_CELL = dict(rho=0.1, pretrain=True)
 EQUIV = 0.15            # "about equal" band for success rates

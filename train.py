@@ -351,9 +351,10 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
 # command line: one flag per RunConfig field, its comment the help
 
 # What --quick sets, where a flag does not say otherwise; QUICK_SECONDS: its wall time, measured with
-# `time python train.py --quick --out /tmp/x --workers 1` on the busy 2-core machine (cold or warm data cache).
+# `time python train.py --quick --out /tmp/x` (2 workers; --workers 1 took 225-241 s) on the 2-core machine
+# while three other jobs shared it (README).
 QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce")
-QUICK_SECONDS = "38-47 s"  # four runs
+QUICK_SECONDS = "about 5 minutes"  # two runs, of the goal-driven regime: every success 0.00 at this budget
 
 
 def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
@@ -394,7 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
     quick = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items())
     g.add_argument("--quick", action="store_true",
                    help=f"a smoke test of the whole path (CI): sets {quick}, except the flags given explicitly; "
-                        f"takes {QUICK_SECONDS} with --workers 1 on a busy 2-core machine")
+                        f"takes {QUICK_SECONDS} on a busy 2-core machine; goal-driven data unless --ambiguous, "
+                        f"every success 0.00 at these budgets (it checks the path, not the policy)")
     return p
 
 

@@ -115,10 +115,14 @@ def test_help_states_what_quick_sets_and_how_long_it_takes(capsys):
     with pytest.raises(SystemExit) as e:
         train.parse_args(["--help"])
     assert e.value.code == 0
-    text = " ".join(capsys.readouterr().out.split())  # argparse wraps the lines
+    text = " ".join(capsys.readouterr().out.split()).replace("- ", "-")  # argparse wraps the lines, at hyphens too
     assert ("sets --steps 60, --n-demos 40, --eval-episodes 8, --seeds 0, --methods baseline,langforce, except "
             "the flags given explicitly; takes") in text
-    assert f"takes {train.QUICK_SECONDS} with --workers 1 on a busy 2-core machine" in text
+    assert (f"takes {train.QUICK_SECONDS} on a busy 2-core machine; goal-driven data unless --ambiguous, every "
+            f"success 0.00 at these budgets (it checks the path, not the policy)") in text
+    readme = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
+    assert "`python train.py --quick` 291 s as written (its default 2 workers)" in readme
+    assert "every success it prints is 0.00, as expected at that budget" in readme
 
 
 # -----------------------------------------------------------------------------

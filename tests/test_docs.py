@@ -63,3 +63,45 @@ def test_license_and_citation():
     bib = " ".join(open(os.path.join(ROOT, "docs", "paper.bib")).read().split())
     assert "title = {{LangForce}: Bayesian Decomposition" in bib and "eprint = {2601.15197}" in bib
     assert "author = {Lian, Shijie and Yu, Bin and Lin, Xiaopeng and" in bib and "year = {2026}" in bib
+
+
+def local_links(path: str) -> list[str]:
+    """The targets of the markdown links and images of `path` that name a file of the repository."""
+    targets = re.findall(r"!?\[[^\]]*\]\(([^)\s]+)\)", open(os.path.join(ROOT, path)).read())
+    return [t.split("#")[0] for t in targets if not re.match(r"[a-z]+:", t) and not t.startswith("#")]
+
+
+DOCS = ["README.md"] + sorted(os.path.relpath(os.path.join(d, f), ROOT) for d, _, fs in os.walk(os.path.join(ROOT, "docs"))
+                              for f in fs if f.endswith(".md"))
+
+
+@pytest.mark.parametrize("path", DOCS)
+def test_every_local_link_and_image_of_the_docs_exists(path):
+    missing = [t for t in local_links(path) if not os.path.exists(os.path.join(ROOT, os.path.dirname(path), t))]
+    assert not missing, f"{path} links to files that are not there: {missing}"
+
+
+def test_install_md_says_where_to_stand():
+    text = " ".join(open(os.path.join(ROOT, "docs", "install.md")).read().split())
+    assert "Stand in the repository's root for every command and snippet below" in text
+    assert "export PYTHONPATH=/path/to/the/repository" in text
+
+
+def test_the_readme_quotes_the_claims_studys_constants():
+    import claims
+    text = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
+    assert f"`GRID_BUDGET`: {claims.GRID_BUDGET['steps']} steps a run" in text
+    assert f"`RHOS` = {', '.join(f'{r:g}' for r in claims.RHOS)}," in text
+    assert f"`STUDY_MINUTES` = {claims.STUDY_MINUTES})" in text
+    assert "the hour" not in claims.__file__ and "fit the hour" not in open(claims.__file__).read()
+
+
+def test_every_declared_marker_is_used_and_none_is_deselected():
+    import configparser
+    ini = configparser.ConfigParser()
+    ini.read(os.path.join(ROOT, "pytest.ini"))
+    assert "-m" not in ini["pytest"].get("addopts", "").split()  # the README: no test is marked slow
+    markers = [line.split(":")[0].strip() for line in ini["pytest"].get("markers", "").splitlines() if line.strip()]
+    used = "".join(open(os.path.join(ROOT, "tests", f)).read() for f in os.listdir(os.path.join(ROOT, "tests"))
+                   if f.endswith(".py"))
+    assert all(f"mark.{m}" in used for m in markers)
