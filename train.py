@@ -31,6 +31,7 @@ import os
 import shlex
 import sys
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -123,7 +124,11 @@ def pretrain_backbone(cfg: RunConfig, cache_dir: str | None = None, steps: int =
                            obs=cfg.obs, v=2))
     path = os.path.join(cache_dir, f"pretrain_{key}.pt")
     if os.path.exists(path):
-        return path
+        try:
+            runs.read_checkpoint(path, "")
+            return path
+        except ValueError as e:  # a cache: made again, not mended
+            warnings.warn(f"{str(e).split(': it is truncated')[0]}; pretraining it again", stacklevel=2)
     torch.manual_seed(toy_env.SEEDS["pretrain_init"])
     images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cfg.cue_strength),
                                        n_scenes, seed=toy_env.SEEDS["captions"], obs=cfg.obs)
@@ -211,7 +216,7 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
     data = load_data(cfg, cfg.n_demos, seed=cfg.seed)
     policy = make_policy(cfg, device="cpu" if cfg.fsdp else cfg.device)  # FSDP2 moves each shard to its GPU
     if pretrained:
-        policy.backbone.load_state_dict(torch.load(pretrained, weights_only=True, map_location=cfg.device))
+        policy.backbone.load_state_dict(runs.read_checkpoint(pretrained, "delete it to pretrain again", cfg.device))
     if d.rank:  # rank 0 keeps the stream of one process; every rank draws the noise of its own share
         torch.manual_seed(distributed.rank_seed(cfg.seed, d.rank))
     # only langforce's loss reaches every parameter (its LLR reads the LM head, which Qwen3-VL does not tie)

@@ -311,3 +311,15 @@ def test_a_hub_id_that_cannot_be_reached_offline_says_so_in_one_line():
         "'https://huggingface.co' to load the files, and couldn't find them in the cached files. A hub id needs the "
         "internet once, to download it into the cache (HF_HUB_OFFLINE=1 then reads it from there); or give a local "
         "folder written by save_pretrained"]
+
+
+def test_an_unreadable_pretraining_cache_is_made_again_with_a_warning(monkeypatch):
+    cfg = train.RunConfig(pretrain=True)
+    monkeypatch.setenv("LANGFORCE_DATA_DIR", "dd")
+    path = train.pretrain_backbone(cfg, steps=1, n_scenes=4)
+    assert path.startswith(os.path.join("dd", "pretrained", "pretrain_"))  # the data folder holds it
+    whole = open(path, "rb").read()
+    open(path, "wb").write(whole[:len(whole) // 2])
+    with pytest.warns(UserWarning, match=rf"^{re.escape(path)} cannot be read \(.*; pretraining it again$"):
+        assert train.pretrain_backbone(cfg, steps=1, n_scenes=4) == path
+    assert open(path, "rb").read() == whole
