@@ -242,8 +242,9 @@ def record_episode(policy, cfg: EvalConfig, split: str, seed: int = toy_env.SEED
     cue = names[info["cue_task"]] if info["cue_task"] >= 0 else None
     done = info["satisfied"]
     outcome = "did the instructed task" if info["success"] else \
-        "did another task: {} block to {} goal".format(*names[done]) + (" (the cue's)" if done == info["cue_task"] else "") \
-        if done >= 0 else f"no task done in {len(frames) - 1} steps"
+        "did another task: {} block to {} goal".format(*names[done]) \
+        + (" (the cue's)" if done == info["cue_task"] else "") if done >= 0 else \
+        f"no task done in {len(frames) - 1} steps"
     side = env.cfg.arena  # the key's positions as fractions of the frame's side (x right, y down)
     key = dict(goals=[(g, x / side, y / side) for g, (x, y) in zip(toy_env.GOAL_NAMES, env.goals)],
                cue=None if cue is None else (env.cue_pos[0] / side, env.cue_pos[1] / side,

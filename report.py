@@ -224,7 +224,8 @@ def filmstrip(rows: list[tuple], title: str, path: str, n_frames: int = 6, key: 
             axes[r, 0].text(x * side, y * side, name, ha="center", va="center", fontsize=7, color="0.25")
         axes[r, 0].set_ylabel(f"{label}\n" + outcome.replace(": ", ":\n"), fontsize=8)
     handles = [Line2D([], [], marker="o", ls="", color=(45 / 255,) * 3, label="agent (black dot)"),
-               Line2D([], [], marker="o", ls="", ms=11, color=(178 / 255,) * 3, label="goal zone (named on the first frame)")]
+               Line2D([], [], marker="o", ls="", ms=11, color=(178 / 255,) * 3,
+                      label="goal zone (named on the first frame)")]
     if key and key.get("cue"):
         handles.insert(1, Line2D([], [], marker="o", ls="", ms=9, color=key["cue"][2], label="cue disc"))
     fig.suptitle(title, fontsize=10)

@@ -5,9 +5,10 @@ atomically (`atomic_write`: a temporary file, then a rename), so an interrupted 
 a file. `--resume` reuses what a folder holds only if it was made with the same settings (`load_stored`
 compares the whole stored config, field by field). A folder belongs to one command at a time (`Lock`:
 a lock file holding its pid, taken atomically), and without --resume a folder that holds results of other
-settings is refused, or moved aside with --overwrite (`claim`), so no result is lost without a word. Every
-JSON file is strict JSON (`strict`: NaN and inf written as null), which any parser reads. `run_parallel` runs jobs in one-thread processes
-(processes x threads <= the machine's cores: small models do not scale across threads, docs/notes.md).
+settings is refused, or moved aside with --overwrite (`check_foreign`), so no result is lost without a
+word. Every JSON file is strict JSON (`strict`: NaN and inf written as null), which any parser reads.
+`run_parallel` runs jobs in one-thread processes (processes x threads <= the machine's cores: small models
+do not scale across threads, docs/notes.md); on Ctrl-C the runs in flight checkpoint and stop.
 
 A checkpoint holds everything a run needs to continue exactly where an uninterrupted run would be
 (`Trainee`: weights, optimizer, EMA, every rank's random streams, the data order, the log). This file

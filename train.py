@@ -407,8 +407,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_args(argv=None):
     """The command line, checked before anything starts: --config's and --quick's settings where no flag was
-    given for them, every run's config built, the output folder writable and, under --resume, the stored
-    runs made with the same settings. A bad value is a usage error (one line naming it, exit status 2)."""
+    given for them, the device there, every run's config built, the output and data folders writable and,
+    under --resume, the stored runs made with the same settings (without it, none made with others, unless
+    --overwrite). A bad value is a usage error (one line naming it, exit status 2)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     p = build_parser()
     args = p.parse_args(argv)
@@ -526,7 +527,7 @@ def run_main(args) -> int | None:
         print(f"every run diverged ({', '.join(diverged)}): nothing to report", file=sys.stderr)
         return 1
     cfgs, results = [c for c, _ in kept], [r for _, r in kept]
-    methods = [m for m in methods if any(c.mode == m and c.seed == args.seed_list[0] for c in cfgs)]  # the filmstrip's
+    methods = [m for m in methods if any(c.mode == m and c.seed == args.seed_list[0] for c in cfgs)]  # filmstrip
     table = report.report(results, [runs.run_folder(c, out) for c in cfgs], out,
                           f"LangForce on the toy world: {args.name} data", f"Regime {base.regime} (rho {base.rho})",
                           f"{base.steps} steps, {base.eval_episodes} episodes per split", time.time() - t0)

@@ -2,7 +2,6 @@
 with other settings without a word; every file written is strict JSON; every fault a user can cause or
 meet is one line naming the value and what to do, with a non-zero exit status."""
 import json
-import math
 import re
 import os
 import subprocess
