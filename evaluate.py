@@ -49,6 +49,7 @@ method's interface and the world, never train.py.
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,9 +106,18 @@ def to_model_inputs(vision: np.ndarray, instr: np.ndarray, agent: np.ndarray | N
     return x, ids, ids != toy_env.PAD_ID, state
 
 
+DATA_DIR = "LANGFORCE_DATA_DIR"  # the environment variable naming the cache folder (train.py's --data-dir)
+
+
+def data_dir() -> str:
+    """The folder of the cached datasets and pretrained backbones: $LANGFORCE_DATA_DIR, else data/ in the
+    working directory. An environment variable, so that the spawned processes of a command see it too."""
+    return os.environ.get(DATA_DIR) or "data"
+
+
 def load_data(cfg: EvalConfig, n_demos: int, seed: int) -> dict:
     return toy_env.generate_dataset(cfg.env_config(), n_demos=n_demos, horizon=cfg.horizon, seed=seed,
-                                    cache_dir="data", progress=False)
+                                    cache_dir=data_dir(), progress=False)
 
 
 def caption_dataset(env_cfg, n_scenes: int, seed: int, obs: str = "objects") -> tuple[np.ndarray, np.ndarray]:
@@ -207,17 +217,18 @@ def rollout(act, cfg: "toy_env.EnvConfig", n_episodes: int, seed: int = 0, n_act
 
 def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=None,
                 seed: int = toy_env.SEEDS["closed_loop"]) -> list[dict]:
-    return rollout(policy_fn(policy, seed=seed + toy_env.SEEDS["closed_loop_noise"], guidance=guidance), cfg.env_config(split),
-                   n_episodes=cfg.eval_episodes, seed=seed, n_action_steps=cfg.n_action_steps,
+    act = policy_fn(policy, seed=seed + toy_env.SEEDS["closed_loop_noise"], guidance=guidance)
+    return rollout(act, cfg.env_config(split), n_episodes=cfg.eval_episodes, seed=seed, n_action_steps=cfg.n_action_steps,
                    instruction_override=override, obs=cfg.obs)
 
 
 def record_episode(policy, cfg: EvalConfig, split: str, seed: int = toy_env.SEEDS["closed_loop"],
                    episode: int = 0) -> dict:
     """Closed-loop episode `episode` of `split` (0: the scene closed_loop starts with), rendered frame by
-    frame: frames (render_size, render_size, 3) uint8, the last info, the instruction's words and the
-    cue's task names (None without a cue). The policy runs on this scene alone, with closed_loop's noise
-    seed: the scene is closed_loop's, the noise draws are not (those are shared over its batch)."""
+    frame: frames (render_size, render_size, 3) uint8, the last info, the instruction's words, the cue's
+    task names (None without a cue), the outcome in words and the figures' key (each goal's name and place,
+    the cue's place and colour). The policy runs on this scene alone, with closed_loop's noise seed: the
+    scene is closed_loop's, the noise draws are not (those are shared over its batch)."""
     if episode < 0:
         raise ValueError(f"episode={episode} must be >= 0")
     act = policy_fn(policy, seed=seed + toy_env.SEEDS["closed_loop_noise"])
@@ -231,8 +242,19 @@ def record_episode(policy, cfg: EvalConfig, split: str, seed: int = toy_env.SEED
             frames.append(env.render())
             if (done := term or trunc):
                 break
-    cue = toy_env.task_names(env.cfg)[info["cue_task"]] if info["cue_task"] >= 0 else None
-    return dict(frames=frames, info=info, words=toy_env.detokenize(env.instruction), cue=cue)
+    names = toy_env.task_names(env.cfg)
+    cue = names[info["cue_task"]] if info["cue_task"] >= 0 else None
+    done = info["satisfied"]
+    outcome = "did the instructed task" if info["success"] else \
+        "did another task: {} block to {} goal".format(*names[done]) \
+        + (" (the cue's)" if done == info["cue_task"] else "") if done >= 0 else \
+        f"no task done in {len(frames) - 1} steps"
+    side = env.cfg.arena  # the key's positions as fractions of the frame's side (x right, y down)
+    key = dict(goals=[(g, x / side, y / side) for g, (x, y) in zip(toy_env.GOAL_NAMES, env.goals)],
+               cue=None if cue is None else (env.cue_pos[0] / side, env.cue_pos[1] / side,
+                                             tuple(c / 255 for c in env.cue_colour)))
+    return dict(frames=frames, info=info, words=toy_env.detokenize(env.instruction), cue=cue, outcome=outcome,
+                key=key)
 
 
 def rate(episodes, key) -> float:

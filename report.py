@@ -15,7 +15,6 @@ import numpy as np
 from langforce import MODES, LangForceConfig
 from runs import atomic_write, save_json
 
-T_95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 METHOD_DEFAULTS = LangForceConfig()  # runs at the method's defaults are named by their mode alone
 PALETTE = ["tab:blue", "tab:orange", "tab:gray", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink"]
 SEED_STYLES = ["-", "--", ":", "-."]  # one line style per seed in the learning curves
@@ -24,6 +23,43 @@ SEED_STYLES = ["-", "--", ":", "-."]  # one line style per seed in the learning 
 # -----------------------------------------------------------------------------
 # statistics
 
+def betainc(a: float, b: float, x: float) -> float:
+    """The regularized incomplete beta function I_x(a, b), by its continued fraction (Lentz's method), which
+    converges fast for x < (a + 1) / (a + b + 2); above that, through I_x(a, b) = 1 - I_(1-x)(b, a)."""
+    if x <= 0.0 or x >= 1.0:
+        return max(0.0, min(1.0, x))
+    if x > (a + 1) / (a + b + 2):
+        return 1.0 - betainc(b, a, 1.0 - x)
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)) / a
+    tiny, f, c, d = 1e-300, 1.0, 1.0, 0.0
+    for i in range(1000):
+        m = i // 2
+        num = 1.0 if i == 0 else m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)) if i % 2 == 0 else \
+            -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))
+        d = 1.0 + num * d
+        d = 1.0 / (d if abs(d) > tiny else tiny)
+        c = 1.0 + num / c if abs(c) > tiny else tiny
+        f *= c * d
+        if abs(1.0 - c * d) < 1e-15:
+            break
+    return front * (f - 1.0)
+
+
+def t_quantile(q: float, df: float) -> float:
+    """The q-quantile of Student's t with `df` degrees of freedom, q in (0.5, 1), by bisection on its CDF,
+    P(T <= t) = 1 - I_(df / (df + t^2))(df / 2, 1 / 2) / 2 for t >= 0 (exact for any df, no table)."""
+    if not (0.5 < q < 1 and df > 0):
+        raise ValueError(f"t_quantile needs 0.5 < q < 1 and df > 0, got q={q}, df={df}")
+    tail = lambda t: 0.5 * betainc(df / 2, 0.5, df / (df + t * t))  # noqa: E731 -- P(T > t)
+    lo, hi = 0.0, 1.0
+    while tail(hi) > 1 - q:
+        lo, hi = hi, 2 * hi
+    for _ in range(100):  # to float precision
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if tail(mid) > 1 - q else (lo, mid)
+    return (lo + hi) / 2
+
+
 def mean_ci(values) -> tuple[float, float]:
     """Mean and half-width of the 95% t-interval (NaN half-width for a single value)."""
     v = np.asarray([x for x in values if x is not None and not math.isnan(x)], dtype=float)
@@ -31,7 +67,7 @@ def mean_ci(values) -> tuple[float, float]:
         return float("nan"), float("nan")
     if len(v) == 1:
         return float(v[0]), float("nan")
-    return float(v.mean()), float(T_95.get(len(v) - 1, 1.96) * v.std(ddof=1) / math.sqrt(len(v)))
+    return float(v.mean()), float(t_quantile(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
 
 
 def num(x: float, digits: int = 2) -> str:
@@ -57,7 +93,8 @@ FM_GROWTH = 2.0   # a final FM loss above this multiple of its first logged valu
 def divergence(metrics: dict) -> str:
     """Why a finished run's figures are impossible for a run that trained ('' if they are not)."""
     why = []
-    if metrics.get("cmi_frac", float("nan")) < CMI_FLOOR:
+    cmi = metrics.get("cmi_frac")  # NaN in memory, None in metrics.json: not measured
+    if cmi is not None and cmi < CMI_FLOOR:
         why.append(f"I(l;a|v)/log n = {metrics['cmi_frac']:.4g} < {CMI_FLOOR:g}")
     first = metrics["log"][0]["fm_post"]
     if metrics["fm_post_final"] > FM_GROWTH * first:
@@ -96,6 +133,7 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
     paths = []
     methods = sorted({r["config"]["mode"] for r in results}, key=MODES.index)
     colors = {m: PALETTE[MODES.index(m) % len(PALETTE)] for m in methods}
@@ -105,7 +143,8 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
         for m in methods:
             logs = [r["log"] for r in results if r["config"]["mode"] == m]
             steps = [e["step"] for e in logs[0]]
-            vals = np.array([[e[term] for e in lg] for lg in logs])  # (seeds, points); NaN: not this mode's term
+            vals = np.array([[e[term] for e in lg] for lg in logs], dtype=float)  # (seeds, points); NaN (or
+            # None, as metrics.json stores it): not this mode's term
             if not np.isnan(vals).all():
                 vals = vals.mean(0)
                 ax.plot(steps, vals, label=m, color=colors[m])
@@ -121,10 +160,12 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
 
     if any("id_success" in e for r in results for e in r["log"]):  # --eval-every: the learning curves
         fig, ax = plt.subplots(figsize=(5, 3.4))
+        seeds = sorted({r["config"]["seed"] for r in results})
         for r in results:
             pts = [(e["step"], e["id_success"]) for e in r["log"] if "id_success" in e]
-            ax.plot(*zip(*pts), marker="o", ms=3, color=colors[r["config"]["mode"]],
-                    label=f"{r['config']['mode']} seed {r['config']['seed']}")
+            k = seeds.index(r["config"]["seed"])  # each seed its own line style and marker, each method its colour
+            ax.plot(*zip(*pts), marker="osD^v"[k % 5], ms=3, ls=SEED_STYLES[k % len(SEED_STYLES)],
+                    color=colors[r["config"]["mode"]], label=f"{r['config']['mode']} seed {r['config']['seed']}")
         ax.set(xlabel="step", ylabel="closed-loop ID success", ylim=(0, 1), title="Learning curves")
         ax.legend(fontsize=7)
         fig.tight_layout()
@@ -133,20 +174,27 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
         plt.close(fig)
 
     summary = summarise(results)
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), sharey=True)
+    shown = [k for k in summary if k in methods]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), sharey=True)
     for ax, s in zip(axes, ("cf_block", "cf_goal", "cf_both")):
-        for i, m in enumerate(k for k in summary if k in methods):
+        for i, m in enumerate(shown):
             for j, (what, hatch) in enumerate((("words", ""), ("scene", "//"))):
                 mu, ci = summary[m][f"intent_{s}_{what}"]
-                ax.bar(i * 3 + j, mu, yerr=0 if math.isnan(ci) else ci, color=colors[m], hatch=hatch,
-                       label=f"{m} follows {what}")
+                ax.bar(i * 3 + j, mu, yerr=0 if math.isnan(ci) else ci, color=colors[m], hatch=hatch)
         ax.axhline(0.5, color="k", lw=0.8, ls=":")  # pairwise choice: chance is 1/2
-        ax.set(title=f"counterfactual: {s[3:]} differs", xlabel="method", ylabel="rate of choosing the task", ylim=(0, 1),
-               xticks=[])
-    axes[-1].legend(fontsize=7, loc="upper right")
-    fig.suptitle("Task chosen by the first chunk when cue and words disagree: words (plain) vs scene (hatched); "
-                 "dotted: chance", fontsize=9)
-    fig.tight_layout()
+        ax.set(title={"cf_block": "the cue names another block", "cf_goal": "the cue names another goal",
+                      "cf_both": "the cue names another block and goal"}[s], ylim=(0, 1),
+               xticks=[i * 3 + 0.5 for i in range(len(shown))], xticklabels=shown)
+        ax.title.set_fontsize(10)
+    axes[0].set_ylabel("rate of choosing the task")
+    from matplotlib.patches import Patch
+    fig.legend(handles=[Patch(facecolor="white", edgecolor="k", label="the words' task (plain)"),
+                        Patch(facecolor="white", edgecolor="k", hatch="//", label="the cue's task (hatched)"),
+                        Line2D([], [], color="k", lw=0.8, ls=":", label="chance (1/2)")],
+               loc="upper center", ncol=3, fontsize=8, frameon=False, bbox_to_anchor=(0.5, 0.93))
+    fig.suptitle("Counterfactual scenes, where the cue and the words disagree: which task does the first chunk "
+                 "choose? (mean over seeds, 95% interval)", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.86))
     paths.append(os.path.join(out_dir, "follows_words_vs_scene.png"))
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
@@ -156,21 +204,36 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
 # -----------------------------------------------------------------------------
 # the filmstrip, the time breakdown and the report
 
-def filmstrip(rows: list[tuple[str, list, str]], title: str, path: str, n_frames: int = 6) -> str:
-    """One episode per row, (label, frames, outcome), `n_frames` frames of each spread over its length."""
+def filmstrip(rows: list[tuple], title: str, path: str, n_frames: int = 6, key: dict | None = None) -> str:
+    """One episode per row, (label, frames, outcome), `n_frames` frames of each spread over its length,
+    its outcome in words beside it. `key` (evaluate.record_episode's) names each goal on the first frames
+    and adds a legend: the agent, the cue disc, the goals."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(len(rows), n_frames, figsize=(2 * n_frames, 2.2 * len(rows)), squeeze=False)
+    from matplotlib.lines import Line2D
+    fig, axes = plt.subplots(len(rows), n_frames, figsize=(2 * n_frames, 2.2 * len(rows) + 1.0), squeeze=False)
     for r, (label, frames, outcome) in enumerate(rows):
         pick = np.linspace(0, len(frames) - 1, n_frames).astype(int)
+        side = frames[0].shape[0]
         for c, i in enumerate(pick):
             axes[r, c].imshow(frames[i])
             axes[r, c].set_xticks([]), axes[r, c].set_yticks([])
-            axes[r, c].set_title(f"t={i}", fontsize=8)
-        axes[r, 0].set_ylabel(f"{label}\n{outcome}", fontsize=9)
+            axes[r, c].set_xlabel(f"step {i}", fontsize=8, labelpad=2)  # below the frame: clear of the row above
+        for name, x, y in (key or {}).get("goals", []):
+            axes[r, 0].text(x * side, y * side, name, ha="center", va="center", fontsize=7, color="0.25")
+        axes[r, 0].set_ylabel(f"{label}\n" + outcome.replace(": ", ":\n"), fontsize=8)
+    handles = [Line2D([], [], marker="o", ls="", color=(45 / 255,) * 3, label="agent (black dot)"),
+               Line2D([], [], marker="o", ls="", ms=11, color=(178 / 255,) * 3,
+                      label="goal zone (named on the first frame)")]
+    if key and key.get("cue"):
+        handles.insert(1, Line2D([], [], marker="o", ls="", ms=9, color=key["cue"][2], label="cue disc"))
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.legend(handles=handles, loc="upper center", ncol=len(handles), fontsize=8, frameon=False,
+               bbox_to_anchor=(0.5, 1 - 0.3 / fig.get_figheight()))
+    # room for the row labels on the left, the step labels under each row, the title and the key on top
+    fig.subplots_adjust(left=0.06, right=0.995, bottom=0.35 / fig.get_figheight(), top=1 - 0.75 / fig.get_figheight(),
+                        wspace=0.06, hspace=0.35 / 2.0)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

@@ -28,8 +28,10 @@ import hashlib
 import json
 import math
 import os
+import shlex
 import sys
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -40,8 +42,8 @@ import lerobot
 import report
 import runs
 import toy_env
-from config import NOT_FLAGS, RunConfig, field_help, head_config, method_config, section, stored_defaults, \
-    vlm_config
+from config import NOT_FLAGS, RunConfig, field_help, from_stored, head_config, method_config, section, \
+    stored_defaults, vlm_config
 from evaluate import caption_dataset, closed_loop, load_data, rate, to_model_inputs
 from langforce import MODES, LangForcePolicy
 from tiny_vlm import TinyVLM
@@ -61,8 +63,11 @@ def make_backbone(cfg: RunConfig):
         return Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=cfg.image_size, seed=cfg.seed)
     # float32 weights on every device: the optimizer's updates of a fine-tuning rate are far below bf16's
     # resolution (8 bits of mantissa) and would round away; cfg.bf16 runs the matmuls in bf16 (autocast)
-    return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_env.VOCAB), resize_to=cfg.resize_to or None,
-                                           dtype=torch.float32)
+    try:
+        return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_env.VOCAB), resize_to=cfg.resize_to or None,
+                                               dtype=torch.float32)
+    except ValueError as e:  # a model that cannot be had, or that does not fit: the same for every run
+        raise runs.RunFault(str(e)) from None
 
 
 def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
@@ -74,10 +79,17 @@ def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
 
 def load_policy(path: str) -> tuple[LangForcePolicy, RunConfig]:
     """The trained policy of a run's checkpoint.pt (its EMA weights where it kept one), in eval mode."""
-    ck = torch.load(path, weights_only=True, map_location="cpu")
-    cfg = RunConfig(**ck["config"])
+    ck = runs.read_checkpoint(path, "train that run again, or give the checkpoint.pt of another")
+    if not isinstance(ck, dict) or not {"config", "model"} <= set(ck):
+        raise ValueError(f"{path} is not a checkpoint of train.py (it holds no config and weights): train that "
+                         f"run again, or give the checkpoint.pt of another")
+    cfg = from_stored(ck["config"], path)
     policy = make_policy(cfg)
-    policy.load_state_dict(ck.get("ema", ck["model"]))
+    try:
+        policy.load_state_dict(ck.get("ema", ck["model"]))
+    except RuntimeError as e:  # the weights of another architecture
+        raise ValueError(f"{path}: its weights do not fit the policy of its config "
+                         f"({str(e).splitlines()[0]}); train that run again") from None
     return policy.eval(), cfg
 
 
@@ -100,18 +112,24 @@ def param_groups(policy: LangForcePolicy, cfg: RunConfig) -> list[dict]:
 # -----------------------------------------------------------------------------
 # stage 1: the stand-in for VLM pretraining (grounded captioning)
 
-def pretrain_backbone(cfg: RunConfig, cache_dir: str = "runs/cache", steps: int = 1500, n_scenes: int = 3000) -> str:
+def pretrain_backbone(cfg: RunConfig, cache_dir: str | None = None, steps: int = 1500, n_scenes: int = 3000) -> str:
     """Train the stand-in VLM to caption diverse scenes; the cue is present but unrelated to the words.
 
     The captions state true facts of the scene in the instruction vocabulary (caption_dataset), so the
     backbone learns to ground the words -- what a pretrained Qwen3-VL brings to VLA post-training.
-    Returns the path of the cached checkpoint, shared by every method of a comparison.
+    Returns the path of the cached checkpoint, shared by every method of a comparison, in `cache_dir`
+    (default: pretrained/ in the data folder, evaluate.data_dir()).
     """
+    cache_dir = cache_dir or os.path.join(evaluate.data_dir(), "pretrained")
     key = config_hash(dict(d=cfg.d_model, n=cfg.n_layers, cue=cfg.cue_strength, steps=steps, scenes=n_scenes,
                            obs=cfg.obs, v=2))
     path = os.path.join(cache_dir, f"pretrain_{key}.pt")
     if os.path.exists(path):
-        return path
+        try:
+            runs.read_checkpoint(path, "")
+            return path
+        except ValueError as e:  # a cache: made again, not mended
+            warnings.warn(f"{str(e).split(': it is truncated')[0]}; pretraining it again", stacklevel=2)
     torch.manual_seed(toy_env.SEEDS["pretrain_init"])
     images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cfg.cue_strength),
                                        n_scenes, seed=toy_env.SEEDS["captions"], obs=cfg.obs)
@@ -213,7 +231,7 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
     data = training_data(cfg)
     policy = make_policy(cfg, device="cpu" if cfg.fsdp else cfg.device)  # FSDP2 moves each shard to its GPU
     if pretrained:
-        policy.backbone.load_state_dict(torch.load(pretrained, weights_only=True, map_location=cfg.device))
+        policy.backbone.load_state_dict(runs.read_checkpoint(pretrained, "delete it to pretrain again", cfg.device))
     if d.rank:  # rank 0 keeps the stream of one process; every rank draws the noise of its own share
         torch.manual_seed(distributed.rank_seed(cfg.seed, d.rank))
     # only langforce's loss reaches every parameter (its LLR reads the LM head, which Qwen3-VL does not tie)
@@ -228,6 +246,9 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
     N, t0 = len(data["task"]), time.time()
     policy.train()
     while t.step < min(cfg.steps, stop_after or cfg.steps):
+        if runs.stop_requested():  # Ctrl-C: keep every step done so far
+            runs.checkpoint(t, ckpt_path, device)
+            raise runs.Interrupted(f"{cfg.name} at step {t.step} of {cfg.steps} ({ckpt_path})")
         idx = distributed.share(torch.randint(0, N, (cfg.batch_size,), generator=t.gen).numpy(), d)
         x, ids, mask, state = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx], data["agent"][idx],
                                               cfg.device)
@@ -299,33 +320,61 @@ def run_one(job: tuple) -> dict | None:
     why = report.divergence(metrics)
     print(f"  done {cfg.name} ({cfg.regime}, rho {cfg.rho:g}{', pretrained' if cfg.pretrain else ''}) in "
           f"{time.time() - t0:.0f}s: ID choice {metrics['intent_train_words']:.2f}, words score "
-          f"{metrics['words_score']:.2f}, ID success {metrics['id_success']:.2f}"
+          f"{metrics['words_score']:.2f} (the task choice with no cue and against the cue, chance 0.5), "
+          f"ID success {metrics['id_success']:.2f}"
           + (f"; DIVERGED ({why}): left out of the means" if why else ""), flush=True)
     distributed.barrier()
     return metrics
+
+
+def run_guarded(job: tuple) -> dict | None:
+    """run_one, with the faults that must not end the other runs of a command turned into a result: a run
+    that diverged (FloatingPointError) gives dict(diverged=message), one stopped by Ctrl-C (or not started
+    after it) dict(interrupted=what was saved)."""
+    cfg, out_dir = job[:2]
+    if runs.stop_requested():
+        return dict(interrupted=f"{cfg.name} not started")
+    try:
+        return run_one(job)
+    except FloatingPointError as e:
+        print(f"  {cfg.name} DIVERGED, stopped, left out of the report; the other runs go on: {e} (a lower --lr "
+              f"than {cfg.lr:g} may train)", flush=True)
+        return dict(diverged=str(e))
+    except runs.Interrupted as e:
+        return dict(interrupted=str(e))
 
 
 def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
             deadline: float | None = None) -> list[dict]:
     """Every config in its run folder, in parallel one-thread processes (runs.run_parallel), after the
     pretraining they share. Under torchrun (workers 1) all ranks train each run together, one run after the
-    other; rank 0 gets the results, the others Nones."""
+    other; rank 0 gets the results, the others Nones. A run that diverged is None in the results (it was
+    reported); after Ctrl-C, runs.Interrupted says what each run saved."""
     with distributed.main_first():  # rank 0 pretrains (or finds the cache), the others read its checkpoint
         pretrained = pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
     d = distributed.current()
     if d.main:
         print(f"{len(cfgs)} runs on {workers} worker(s)" + (f" x {d.world} ranks" if d.world > 1 else ""), flush=True)
     jobs = [(c, runs.run_folder(c, out_dir), resume, pretrained) for c in cfgs]
-    return runs.run_parallel(run_one, jobs, workers, deadline)
+    results = runs.run_parallel(run_guarded, jobs, workers, deadline)
+    stopped = [r["interrupted"] for r in results if r and "interrupted" in r]
+    if stopped:
+        done = [c.name for c, r in zip(cfgs, results) if r and not {"interrupted", "diverged"} & set(r)]
+        saved = [s for s in stopped if "not started" not in s]
+        raise runs.Interrupted("; ".join((["saved " + ", ".join(saved)] if saved else [])
+                                         + [s for s in stopped if "not started" in s]
+                                         + (["finished " + ", ".join(done)] if done else [])))
+    return [None if r and "diverged" in r else r for r in results]
 
 
 # -----------------------------------------------------------------------------
 # command line: one flag per RunConfig field, its comment the help
 
 # What --quick sets, where a flag does not say otherwise; QUICK_SECONDS: its wall time, measured with
-# `time python train.py --quick --out /tmp/x --workers 1` on the busy 2-core machine (cold or warm data cache).
+# `time python train.py --quick --out /tmp/x` (2 workers; --workers 1 took 225-241 s) on the 2-core machine
+# while three other jobs shared it (README).
 QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce")
-QUICK_SECONDS = "38-47 s"  # four runs
+QUICK_SECONDS = "about 5 minutes"  # two runs, of the goal-driven regime: every success 0.00 at this budget
 
 
 def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
@@ -369,20 +418,27 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--video", type=episode_count, default=0, metavar="N",
                    help="write GIFs of the first N closed-loop episodes of each split, for the first seed of each "
                         "method (out/videos), and the filmstrip's episode side by side")
+    g.add_argument("--data-dir", default=None, help="the caches of expert datasets and pretrained backbones "
+                                                   f"(default ${evaluate.DATA_DIR}, else data/ here)")
     g.add_argument("--resume", action="store_true",
                    help="continue interrupted runs from their checkpoints, and reuse finished ones; refused if a "
                         "stored run was made with other settings")
+    g.add_argument("--overwrite", action="store_true",
+                   help="without --resume: move run folders that hold results of other settings aside "
+                        "(<folder>.old<N>) instead of refusing the command")
     quick = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items())
     g.add_argument("--quick", action="store_true",
                    help=f"a smoke test of the whole path (CI): sets {quick}, except the flags given explicitly; "
-                        f"takes {QUICK_SECONDS} with --workers 1 on a busy 2-core machine")
+                        f"takes {QUICK_SECONDS} on a busy 2-core machine; goal-driven data unless --ambiguous, "
+                        f"every success 0.00 at these budgets (it checks the path, not the policy)")
     return p
 
 
 def parse_args(argv=None):
     """The command line, checked before anything starts: --config's and --quick's settings where no flag was
-    given for them, every run's config built, the output folder writable and, under --resume, the stored
-    runs made with the same settings. A bad value is a usage error (one line naming it, exit status 2)."""
+    given for them, the device there, every run's config built, the output and data folders writable and,
+    under --resume, the stored runs made with the same settings (without it, none made with others, unless
+    --overwrite). A bad value is a usage error (one line naming it, exit status 2)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     p = build_parser()
     args = p.parse_args(argv)
@@ -399,6 +455,18 @@ def parse_args(argv=None):
         p.error(f"--ambiguous and {' and '.join(sorted(given & {'--rho', '--regime'}))} are exclusive")
     args.regime = "ambiguous" if args.ambiguous else "graded" if "--rho" in given and "--regime" not in given \
         else args.regime
+    try:  # a device this machine lacks is refused now, not after the data are generated
+        device = torch.device(args.device)
+    except RuntimeError:
+        device = None  # not a device at all: RunConfig names it below
+    if device is not None and device.type == "cuda" and not torch.cuda.is_available():
+        p.error(f"--device {args.device}: torch {torch.__version__} here has no CUDA (torch.cuda.is_available() "
+                f"is False): use --device cpu, or install the CUDA build of torch (docs/install.md)")
+    if device is not None and device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        p.error(f"--device {args.device}: this machine has {torch.cuda.device_count()} GPU(s): give cuda:0 to "
+                f"cuda:{torch.cuda.device_count() - 1}")
+    if device is not None and device.type == "mps" and not torch.backends.mps.is_available():
+        p.error(f"--device mps: torch {torch.__version__} here has no MPS backend: use --device cpu")
     try:
         args.workers = distributed.check_command(args.workers, args.batch_size, args.device, args.fsdp)
     except ValueError as e:
@@ -428,30 +496,53 @@ def parse_args(argv=None):
         runs.check_writable(args.out)
     except OSError as e:
         p.error(f"--out {args.out} cannot hold the results: {e}")
-    if args.resume:
-        try:
-            for c in args.cfgs:
-                runs.check_resumable(c.saved(), runs.run_folder(c, args.out))
-        except ValueError as e:
-            p.error(str(e))
+    args.data_dir = args.data_dir or evaluate.data_dir()
+    try:  # a dataset is generated whole before it is written: a folder that cannot hold it fails now
+        runs.check_writable(args.data_dir)
+    except OSError as e:
+        p.error(f"data folder {args.data_dir} cannot hold the datasets ({e}): give another with --data-dir")
+    if args.resume and args.overwrite:
+        p.error("--resume keeps stored results and --overwrite moves them aside: give one of them")
+    try:
+        for c in args.cfgs if args.resume else ():
+            runs.check_resumable(c.saved(), runs.run_folder(c, args.out))
+        if not args.resume and not args.overwrite:  # nothing of other settings overwritten without a word
+            runs.check_foreign([(c.saved(), runs.run_folder(c, args.out)) for c in args.cfgs])
+    except ValueError as e:
+        p.error(str(e))
     return args
 
 
 def main(argv=None):
     args = parse_args(argv)
     distributed.setup(args.base.device)  # joins the torchrun job, if any
+    data_dir = os.environ.get(evaluate.DATA_DIR)
+    os.environ[evaluate.DATA_DIR] = args.data_dir  # read here and by the spawned workers
     try:
-        run_main(args)
+        if not distributed.current().main:
+            return run_main(args)
+        try:  # the folder is this command's until it ends; checked again under the lock (a command may
+            with runs.Lock(args.out):  # have written it since the flags were read)
+                if not args.resume:
+                    runs.check_foreign([(c.saved(), runs.run_folder(c, args.out)) for c in args.cfgs],
+                                       overwrite=args.overwrite)
+                return run_main(args)
+        except (runs.FolderError, runs.RunFault) as e:
+            sys.exit(f"train.py: error: {e}")
+        except runs.Interrupted as e:  # the lock is released: the --resume line can run at once
+            given = [a for a in (sys.argv[1:] if argv is None else argv) if a not in ("--resume", "--overwrite")]
+            print(f"interrupted: {e}\nto continue: python train.py {shlex.join(given + ['--resume'])}",
+                  file=sys.stderr, flush=True)
+            return 130
     finally:
         distributed.teardown()
+        if data_dir is None:
+            os.environ.pop(evaluate.DATA_DIR, None)
+        else:
+            os.environ[evaluate.DATA_DIR] = data_dir
 
 
 GIF_KEY = "dark disc: the agent; grey discs: the goal zones; the other disc: the cue mark on the floor"
-
-
-def outcome(info: dict) -> str:
-    """How an episode ended, from its last info."""
-    return "success" if info["success"] else "another task" if info["satisfied"] >= 0 else "no task done"
 
 
 def write_videos(base: RunConfig, methods: list[str], seed: int, out: str, n: int) -> None:
@@ -465,20 +556,28 @@ def write_videos(base: RunConfig, methods: list[str], seed: int, out: str, n: in
             for i in range(n):
                 ep = evaluate.record_episode(policy, cfg, split, episode=i)
                 cue = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if ep["cue"] else "no cue"
-                report.gif([(f"{m}, seed {seed}", ep["frames"], outcome(ep["info"]))], f'"{ep["words"]}"',
+                report.gif([(f"{m}, seed {seed}", ep["frames"], ep["outcome"])], f'"{ep["words"]}"',
                            os.path.join(out, "videos", f"{m}_s{seed}_{split}_{i}.gif"), fps,
                            key=f"split {split}, episode {i}: {cue}")
     print(f"wrote {n} episode(s) of each split of each method to {out}/videos", flush=True)
 
 
-def run_main(args) -> None:
-    """Every run of the command line, then (on rank 0) the report, the plots and the filmstrip."""
+def run_main(args) -> int | None:
+    """Every run of the command line, then (on rank 0) the report, the plots and the filmstrip; 1 if a run
+    diverged (the report holds the others)."""
     torch.set_num_threads(1)
     base, methods, out, t0 = args.base, args.methods.split(","), args.out, time.time()
     results = run_all(args.cfgs, out, args.resume, workers=args.workers)
     if not distributed.current().main:
         return
-    table = report.report(results, [runs.run_folder(c, out) for c in args.cfgs], out,
+    diverged = [c.name for c, r in zip(args.cfgs, results) if r is None]  # each reported as it stopped
+    kept = [(c, r) for c, r in zip(args.cfgs, results) if r is not None]
+    if not kept:
+        print(f"every run diverged ({', '.join(diverged)}): nothing to report", file=sys.stderr)
+        return 1
+    cfgs, results = [c for c, _ in kept], [r for _, r in kept]
+    methods = [m for m in methods if any(c.mode == m and c.seed == args.seed_list[0] for c in cfgs)]  # filmstrip
+    table = report.report(results, [runs.run_folder(c, out) for c in cfgs], out,
                           f"LangForce on the toy world: {args.name} data", f"Regime {base.regime} (rho {base.rho})",
                           f"{base.steps} steps, {base.eval_episodes} episodes per split", time.time() - t0)
     # the collapse on ambiguous scenes (the words are all there is), the shortcut on counterfactual ones
@@ -489,18 +588,21 @@ def run_main(args) -> None:
         for m in pair:
             folder = runs.run_folder(dataclasses.replace(base, mode=m, seed=args.seed_list[0]), out)
             ep = evaluate.record_episode(*load_policy(os.path.join(folder, "checkpoint.pt")), split)
-            done = ep["info"]
-            rows.append((m, ep["frames"], outcome(done)))
+            rows.append((m, ep["frames"], ep["outcome"]))
         what = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if split.startswith("cf_") else \
             f"regime {base.regime}: the cue {'tells' if base.regime == 'deterministic' else 'does not tell'} the task"
         report.filmstrip(rows, f'Episode of split {split}: the words say "{ep["words"]}"; {what}',
-                         os.path.join(out, f"{split}_filmstrip.png"))
+                         os.path.join(out, f"{split}_filmstrip.png"), key=ep["key"])
         if args.video:  # the same episode as a video, side by side
             report.gif(rows, f'the words: "{ep["words"]}"', os.path.join(out, f"{split}_side_by_side.gif"),
                        toy_env.PushEnv.metadata["render_fps"], key=f"split {split}, {what}\n{GIF_KEY}")
     if args.video:
         write_videos(base, methods, args.seed_list[0], out, args.video)
     print(f"\n{table}\n\nwrote {out}/metrics.json, {out}/results.md and plots ({time.time() - t0:.0f} s)")
+    if diverged:
+        print(f"{len(diverged)} of {len(diverged) + len(results)} runs diverged and are left out: "
+              f"{', '.join(diverged)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

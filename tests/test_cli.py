@@ -115,10 +115,14 @@ def test_help_states_what_quick_sets_and_how_long_it_takes(capsys):
     with pytest.raises(SystemExit) as e:
         train.parse_args(["--help"])
     assert e.value.code == 0
-    text = " ".join(capsys.readouterr().out.split())  # argparse wraps the lines
+    text = " ".join(capsys.readouterr().out.split()).replace("- ", "-")  # argparse wraps the lines, at hyphens too
     assert ("sets --steps 60, --n-demos 40, --eval-episodes 8, --seeds 0, --methods baseline,langforce, except "
             "the flags given explicitly; takes") in text
-    assert f"takes {train.QUICK_SECONDS} with --workers 1 on a busy 2-core machine" in text
+    assert (f"takes {train.QUICK_SECONDS} on a busy 2-core machine; goal-driven data unless --ambiguous, every "
+            f"success 0.00 at these budgets (it checks the path, not the policy)") in text
+    readme = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
+    assert "`python train.py --quick` 291 s as written (its default 2 workers)" in readme
+    assert "every success it prints is 0.00, as expected at that budget" in readme
 
 
 # -----------------------------------------------------------------------------
@@ -145,18 +149,22 @@ def test_resume_refuses_stored_runs_made_with_other_settings(capsys):
     open(f"{run}/checkpoint.pt", "wb").write(data[:len(data) // 2])
     line = usage_error(TINY + ["--out", "x", "--resume"], capsys)
     assert line.startswith(f"train.py: error: {run}/checkpoint.pt cannot be read (RuntimeError: ")
-    assert line.endswith("it is truncated or corrupt: delete it to redo that run, or run without --resume")
+    assert line.endswith("it is truncated, corrupt or not a checkpoint of train.py: delete it to redo that run, "
+                         "or run without --resume")
 
 
 # -----------------------------------------------------------------------------
 # divergence
 
-def test_a_diverging_run_stops_with_train_py_naming_the_step_and_every_term():
+def test_a_diverging_run_stops_with_train_py_naming_the_step_and_every_term(capsys):
     # lr 1e6: the loss at step 1 is still finite, its gradient is not; unchecked, the NaN weights of that
     # step ended the run in the head's "cond contains NaN or inf"
-    with pytest.raises(FloatingPointError, match=r"^baseline_s0: gradient norm is inf at step 1: total=[-0-9.e+]+, "
-                                                 r"fm_post=[-0-9.e+]+, fm_prior=nan, llr=nan, nll_post="):
-        train.main(TINY + ["--lr", "1e6", "--steps", "3"])
+    assert train.main(TINY + ["--lr", "1e6", "--steps", "3"]) == 1
+    out, err = capsys.readouterr()
+    assert re.search(r"  baseline_s0 DIVERGED, stopped, left out of the report; the other runs go on: baseline_s0: "
+                     r"gradient norm is inf at step 1: total=[-0-9.e+]+, fm_post=[-0-9.e+]+, fm_prior=nan, llr=nan, "
+                     r"nll_post=.* \(a lower --lr than 1e\+06 may train\)\n", out)
+    assert err.strip().splitlines()[-1] == "every run diverged (baseline_s0): nothing to report"
 
 
 def fake_run(seed, cmi_frac=0.1, fm_final=0.5, fm_first=1.0, **metrics):
@@ -175,7 +183,7 @@ def test_impossible_figures_mark_a_run_diverged_and_out_of_the_means():
     s = report.summarise(runs)["baseline"]
     assert s["n_seeds"][0] == 2 and s["n_diverged"][0] == 2
     assert s["id_success"][0] == pytest.approx(0.3)
-    assert s["id_success"][1] == pytest.approx(12.706 * np.std([0.2, 0.4], ddof=1) / math.sqrt(2))
+    assert s["id_success"][1] == pytest.approx(12.706 * np.std([0.2, 0.4], ddof=1) / math.sqrt(2), rel=1e-4)
     header, rule, row = report.results_table(report.summarise(runs)).splitlines()
     assert header.startswith("| method | seeds | diverged | ID choice |") and row.startswith("| baseline | 2 | 2 | ")
     cells = lambda line: re.split(r"(?<!\\)\|", line)[1:-1]  # markdown: an escaped \| stays inside its cell
