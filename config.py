@@ -254,3 +254,22 @@ def stored_defaults(path: str) -> dict:
         warnings.warn(f"--config {path} lacks {', '.join(missing)}: those take the flags' defaults", stacklevel=2)
     out = {k: v for k, v in stored.items() if k not in NOT_FLAGS}
     return out | {k: str(stored[f]) for k, f in (("methods", "mode"), ("seeds", "seed")) if f in stored}
+
+
+def command_configs(fields: dict, methods: str, seeds: str) -> tuple[RunConfig, list[RunConfig], list[int]]:
+    """The base config of a command line, one config per (method, seed), and the seeds (ValueError naming
+    what is wrong with them)."""
+    modes = methods.split(",")
+    for m in modes:
+        if m not in MODES:
+            raise ValueError(f"unknown method {m!r} in --methods; choose from {', '.join(MODES)}")
+    try:
+        seed_list = [int(s) for s in seeds.split(",")]
+    except ValueError:
+        raise ValueError(f"--seeds must be comma-separated integers, got {seeds!r}") from None
+    for flag, text, items in (("--methods", methods, modes), ("--seeds", seeds, seed_list)):
+        repeated = sorted({str(x) for x in items if items.count(x) > 1})
+        if repeated:  # a repeated run is not another sample, and two processes would write one folder
+            raise ValueError(f"{flag} {text} repeats {', '.join(repeated)}")
+    base = RunConfig(**fields)
+    return base, [dataclasses.replace(base, mode=m, seed=s) for m in modes for s in seed_list], seed_list

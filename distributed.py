@@ -71,10 +71,28 @@ def check_device(device: str) -> None:
                          f"give torchrun --nproc_per_node <= {torch.cuda.device_count()}")
 
 
+def check_available(device: str) -> None:
+    """Raise ValueError for a device this machine lacks (CUDA, a GPU index, MPS), when the flags are read
+    rather than after the data are generated; a string that is no device at all RunConfig names later."""
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        return
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: torch {torch.__version__} here has no CUDA (torch.cuda.is_available() "
+                         f"is False): use --device cpu, or install the CUDA build of torch (docs/install.md)")
+    if dev.type == "cuda" and (dev.index or 0) >= torch.cuda.device_count():
+        raise ValueError(f"--device {device}: this machine has {torch.cuda.device_count()} GPU(s): give cuda:0 to "
+                         f"cuda:{torch.cuda.device_count() - 1}")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"--device mps: torch {torch.__version__} here has no MPS backend: use --device cpu")
+
+
 def check_command(workers: int | None, batch_size: int, device: str, fsdp: bool) -> int:
     """The worker processes of a command (ValueError naming what does not fit): under torchrun 1, the ranks
     being the parallelism, with a global batch they divide and a device each can have; else `workers`, by
     default 2 or the cores if fewer."""
+    check_available(device)
     if not launched():
         if fsdp:
             raise ValueError("--fsdp shards the model over the ranks of torchrun: launch with "

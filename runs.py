@@ -90,19 +90,22 @@ def load_stored(path: str, want: dict, device: str = "cpu"):
     return stored
 
 
-def read_checkpoint(path: str, todo: str, device: str = "cpu") -> dict:
+def read_checkpoint(path: str, todo: str, device: str = "cpu", keys: tuple = ()) -> dict:
     """torch.load(path) of a checkpoint this code wrote (weights_only: plain values and tensors only), or a
     ValueError naming the file and `todo`, what the user can do about it. Any failure counts (a missing,
     empty, truncated or foreign file, pickle errors included), and torch's own message is cut to its first
     line, never passed on whole: for a file that is not plain tensors it advises loading with
-    weights_only=False, which would run whatever code the file holds."""
+    weights_only=False, which would run whatever code the file holds. `keys`: what it must hold."""
     try:
-        return torch.load(path, weights_only=True, map_location=device)
+        ck = torch.load(path, weights_only=True, map_location=device)
     except Exception as e:  # noqa: BLE001 -- every way a file can fail to be a checkpoint
         said = "it holds objects other than tensors and plain values" if "weights_only" in str(e) else \
             str(e).strip().splitlines()[0] if str(e).strip() else "no data"
         raise ValueError(f"{path} cannot be read ({type(e).__name__}: {said}); it is truncated, corrupt or not "
                          f"a checkpoint of train.py: {todo}") from None
+    if keys and not (isinstance(ck, dict) and set(keys) <= set(ck)):
+        raise ValueError(f"{path} is not a checkpoint of train.py (it holds no {' and '.join(keys)}): {todo}")
+    return ck
 
 
 def config_diff(have: dict, want: dict) -> str:
@@ -161,6 +164,24 @@ def check_foreign(jobs: list[tuple[dict, str]], overwrite: bool = False) -> None
             n += 1
         os.replace(run_dir, f"{run_dir}.old{n}")
         print(f"--overwrite: moved {run_dir} (other settings: {diff}) to {run_dir}.old{n}", flush=True)
+
+
+def check_folders(runs: list[tuple[dict, str]], out: str, data: str, resume: bool, overwrite: bool) -> None:
+    """Before anything starts (ValueError naming the folder and what to do): the output and data folders
+    writable; under --resume every stored run of (saved config, run folder) made with the same settings;
+    without it, none made with others, unless `overwrite` moves them aside."""
+    for folder, what in ((out, f"--out {out} cannot hold the results"),
+                         (data, f"data folder {data} cannot hold the datasets")):
+        try:  # a dataset is generated whole before it is written: a folder that cannot hold it fails now
+            check_writable(folder)
+        except OSError as e:
+            raise ValueError(f"{what}: {e}" + (": give another with --data-dir" if folder == data else "")) from e
+    if resume and overwrite:
+        raise ValueError("--resume keeps stored results and --overwrite moves them aside: give one of them")
+    for want, run_dir in runs if resume else ():
+        check_resumable(want, run_dir)
+    if not resume and not overwrite:  # nothing of other settings overwritten without a word
+        check_foreign(runs)
 
 
 class Lock:
@@ -354,3 +375,35 @@ def run_parallel(fn, jobs: list, workers: int, deadline: float | None = None) ->
     if len(results) < len(jobs):
         print(f"deadline reached: {len(results)} of {len(jobs)} runs finished", flush=True)
     return results
+
+
+def guarded(job: tuple) -> dict | None:
+    """fn(args) for job = (fn, args), args[0] the run's config, with the faults that must not end the other
+    runs of a command turned into a result: a run that diverged (FloatingPointError) gives
+    dict(diverged=message), one stopped by Ctrl-C (or not started after it) dict(interrupted=what was saved)."""
+    fn, args = job
+    cfg = args[0]
+    if stop_requested():
+        return dict(interrupted=f"{cfg.name} not started")
+    try:
+        return fn(args)
+    except FloatingPointError as e:
+        print(f"  {cfg.name} DIVERGED, stopped, left out of the report; the other runs go on: {e} (a lower --lr "
+              f"than {cfg.lr:g} may train)", flush=True)
+        return dict(diverged=str(e))
+    except Interrupted as e:
+        return dict(interrupted=str(e))
+
+
+def run_guarded(fn, jobs: list, workers: int, deadline: float | None = None) -> list:
+    """run_parallel of fn over jobs (each job's first item its config), each `guarded`: a run that diverged
+    is None in the results (it was reported); after Ctrl-C, Interrupted says what each run saved."""
+    results = run_parallel(guarded, [(fn, j) for j in jobs], workers, deadline)
+    stopped = [r["interrupted"] for r in results if r and "interrupted" in r]
+    if stopped:
+        done = [j[0].name for j, r in zip(jobs, results) if r and not {"interrupted", "diverged"} & set(r)]
+        saved = [s for s in stopped if "not started" not in s]
+        raise Interrupted("; ".join((["saved " + ", ".join(saved)] if saved else [])
+                                    + [s for s in stopped if "not started" in s]
+                                    + (["finished " + ", ".join(done)] if done else [])))
+    return [None if r and "diverged" in r else r for r in results]

@@ -9,29 +9,22 @@
 
 (The claims study and the cue calibration sit on top of this file: `python claims.py [--calibrate]`.)
 
-Stages: expert data in one regime (toy_env.py); an optional stand-in for VLM pretraining (grounded
-captioning of scenes whose cue is unrelated to the words); post-training in one of the four modes of
-langforce.py (`train_policy`); every measure of evaluate.py (`run_one`). Runs of different seeds and
-methods go to parallel one-thread processes (runs.py); the report gives each measure's mean and 95%
-interval over seeds, in a table and plots (report.py). Every loss term is logged separately.
-
-Every setting is a field of config.RunConfig, and the command line has one flag per field, its help the
-field's comment. Under torchrun `--batch-size` is the global batch, split into equal shares over the
-ranks; rank 0 alone writes and evaluates (README, "More than one GPU"). For a real Qwen3-VL the weights
-stay float32 (`--bf16` autocasts the compute) and the backbone has its own rate (`--backbone-lr`).
+Stages: expert data (toy_env.py, or a LeRobot folder: lerobot.py); optionally the stand-in for VLM
+pretraining (pretrain.py); post-training in one of the four modes of langforce.py (`train_policy`); every
+measure of evaluate.py (`run_one`). Runs go to parallel one-thread processes (runs.py); report.py gives
+each measure's mean and 95% interval over seeds. Every setting is a field of config.RunConfig and a flag,
+its help the field's comment. Under torchrun `--batch-size` is the global batch, split over the ranks;
+rank 0 alone writes and evaluates (README, "More than one GPU").
 """
 
 import argparse
 import copy
 import dataclasses
-import hashlib
-import json
 import math
 import os
 import shlex
 import sys
 import time
-import warnings
 
 import numpy as np
 import torch
@@ -39,18 +32,15 @@ import torch
 import distributed
 import evaluate
 import lerobot
+import pretrain
 import report
 import runs
 import toy_env
-from config import NOT_FLAGS, RunConfig, field_help, from_stored, head_config, method_config, section, \
-    stored_defaults, vlm_config
-from evaluate import caption_dataset, closed_loop, load_data, rate, to_model_inputs
+from config import (NOT_FLAGS, RunConfig, command_configs, field_help, from_stored, head_config, method_config,
+                    section, stored_defaults, vlm_config)
+from evaluate import closed_loop, load_data, rate, to_model_inputs
 from langforce import MODES, LangForcePolicy
 from tiny_vlm import TinyVLM
-
-def config_hash(obj) -> str:
-    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
-
 
 # -----------------------------------------------------------------------------
 # model
@@ -79,10 +69,7 @@ def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
 
 def load_policy(path: str) -> tuple[LangForcePolicy, RunConfig]:
     """The trained policy of a run's checkpoint.pt (its EMA weights where it kept one), in eval mode."""
-    ck = runs.read_checkpoint(path, "train that run again, or give the checkpoint.pt of another")
-    if not isinstance(ck, dict) or not {"config", "model"} <= set(ck):
-        raise ValueError(f"{path} is not a checkpoint of train.py (it holds no config and weights): train that "
-                         f"run again, or give the checkpoint.pt of another")
+    ck = runs.read_checkpoint(path, "train that run again, or give the checkpoint.pt of another", keys=("config", "model"))
     cfg = from_stored(ck["config"], path)
     policy = make_policy(cfg)
     try:
@@ -95,59 +82,14 @@ def load_policy(path: str) -> tuple[LangForcePolicy, RunConfig]:
 
 def param_groups(policy: LangForcePolicy, cfg: RunConfig) -> list[dict]:
     """AdamW's parameter groups: the backbone at cfg.backbone_lr (cfg.lr if 0), the queries and the head at
-    cfg.lr. Each group's `peak` is its peak rate, which lr_at scales by the schedule.
-
-    A pretrained VLM is fine-tuned at a much lower rate than the freshly initialised parts: starVLA's config
-    that the public LangForce code trains with (examples/SimplerEnv/train_files/starvla_cotrain_oxe.yaml)
-    sets 1e-5 for the VLM (qwen_vl_interface) and 1e-4 for the action head (action_model). Its queries are
-    rows of the VLM's vocabulary, trained at the VLM's rate; here they are a fresh parameter, with the head."""
+    cfg.lr. Each group's `peak` is its peak rate, which lr_at scales by the schedule. A pretrained VLM is
+    fine-tuned far below the fresh parts' rate (README, "More than one GPU", gives starVLA's values)."""
     backbone = list(policy.backbone.parameters())
     ours = {id(p) for p in backbone}
     rest = [p for p in policy.parameters() if id(p) not in ours]
     peak = cfg.backbone_lr or cfg.lr
     return [dict(params=backbone, lr=peak, peak=peak, name="backbone"),
             dict(params=rest, lr=cfg.lr, peak=cfg.lr, name="queries and head")]
-
-
-# -----------------------------------------------------------------------------
-# stage 1: the stand-in for VLM pretraining (grounded captioning)
-
-def pretrain_backbone(cfg: RunConfig, cache_dir: str | None = None, steps: int = 1500, n_scenes: int = 3000) -> str:
-    """Train the stand-in VLM to caption diverse scenes; the cue is present but unrelated to the words.
-
-    The captions state true facts of the scene in the instruction vocabulary (caption_dataset), so the
-    backbone learns to ground the words -- what a pretrained Qwen3-VL brings to VLA post-training.
-    Returns the path of the cached checkpoint, shared by every method of a comparison, in `cache_dir`
-    (default: pretrained/ in the data folder, evaluate.data_dir()).
-    """
-    cache_dir = cache_dir or os.path.join(evaluate.data_dir(), "pretrained")
-    key = config_hash(dict(d=cfg.d_model, n=cfg.n_layers, cue=cfg.cue_strength, steps=steps, scenes=n_scenes,
-                           obs=cfg.obs, v=2))
-    path = os.path.join(cache_dir, f"pretrain_{key}.pt")
-    if os.path.exists(path):
-        try:
-            runs.read_checkpoint(path, "")
-            return path
-        except ValueError as e:  # a cache: made again, not mended
-            warnings.warn(f"{str(e).split(': it is truncated')[0]}; pretraining it again", stacklevel=2)
-    torch.manual_seed(toy_env.SEEDS["pretrain_init"])
-    images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cfg.cue_strength),
-                                       n_scenes, seed=toy_env.SEEDS["captions"], obs=cfg.obs)
-    backbone = make_backbone(dataclasses.replace(cfg, backbone="tiny"))
-    opt = torch.optim.AdamW(backbone.parameters(), lr=1e-3)
-    gen = torch.Generator().manual_seed(toy_env.SEEDS["pretrain_batches"])
-    for step in range(steps):
-        idx = torch.randint(0, len(images), (cfg.batch_size,), generator=gen).numpy()
-        x, ids, mask, _ = to_model_inputs(images[idx], captions[idx])
-        out = backbone.forward_branch(x, ids, mask, None, "plain")
-        loss = -(out.instr_logp.sum() / mask.sum())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if step % 250 == 0 or step == steps - 1:
-            print(f"pretrain step {step:5d} caption nll {loss.item():.4f} nats/token", flush=True)
-    runs.atomic_write(path, lambda p: torch.save(backbone.state_dict(), p))
-    return path
 
 
 # -----------------------------------------------------------------------------
@@ -327,23 +269,6 @@ def run_one(job: tuple) -> dict | None:
     return metrics
 
 
-def run_guarded(job: tuple) -> dict | None:
-    """run_one, with the faults that must not end the other runs of a command turned into a result: a run
-    that diverged (FloatingPointError) gives dict(diverged=message), one stopped by Ctrl-C (or not started
-    after it) dict(interrupted=what was saved)."""
-    cfg, out_dir = job[:2]
-    if runs.stop_requested():
-        return dict(interrupted=f"{cfg.name} not started")
-    try:
-        return run_one(job)
-    except FloatingPointError as e:
-        print(f"  {cfg.name} DIVERGED, stopped, left out of the report; the other runs go on: {e} (a lower --lr "
-              f"than {cfg.lr:g} may train)", flush=True)
-        return dict(diverged=str(e))
-    except runs.Interrupted as e:
-        return dict(interrupted=str(e))
-
-
 def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
             deadline: float | None = None) -> list[dict]:
     """Every config in its run folder, in parallel one-thread processes (runs.run_parallel), after the
@@ -351,20 +276,12 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
     other; rank 0 gets the results, the others Nones. A run that diverged is None in the results (it was
     reported); after Ctrl-C, runs.Interrupted says what each run saved."""
     with distributed.main_first():  # rank 0 pretrains (or finds the cache), the others read its checkpoint
-        pretrained = pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
+        pretrained = pretrain.pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
     d = distributed.current()
     if d.main:
         print(f"{len(cfgs)} runs on {workers} worker(s)" + (f" x {d.world} ranks" if d.world > 1 else ""), flush=True)
     jobs = [(c, runs.run_folder(c, out_dir), resume, pretrained) for c in cfgs]
-    results = runs.run_parallel(run_guarded, jobs, workers, deadline)
-    stopped = [r["interrupted"] for r in results if r and "interrupted" in r]
-    if stopped:
-        done = [c.name for c, r in zip(cfgs, results) if r and not {"interrupted", "diverged"} & set(r)]
-        saved = [s for s in stopped if "not started" not in s]
-        raise runs.Interrupted("; ".join((["saved " + ", ".join(saved)] if saved else [])
-                                         + [s for s in stopped if "not started" in s]
-                                         + (["finished " + ", ".join(done)] if done else [])))
-    return [None if r and "diverged" in r else r for r in results]
+    return runs.run_guarded(run_one, jobs, workers, deadline)
 
 
 # -----------------------------------------------------------------------------
@@ -382,17 +299,6 @@ def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
     cores = os.cpu_count() or 1
     if not 1 <= workers <= cores:
         parser.error(f"--workers must be between 1 and {cores} (the cores of this machine), got {workers}")
-
-
-def episode_count(text: str) -> int:
-    """--video's N: an integer >= 0 (argparse turns the error into a usage error naming the value)."""
-    try:
-        n = int(text)
-    except ValueError:
-        n = -1
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return n
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -415,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parallel one-thread processes, at most the machine's cores (default: 2 or the cores if "
                         "fewer; under torchrun 1, the only choice: the ranks share each run)")
     g.add_argument("--out", default=None, help="output directory (default runs/<name>)")
-    g.add_argument("--video", type=episode_count, default=0, metavar="N",
+    g.add_argument("--video", type=int, default=0, metavar="N",
                    help="write GIFs of the first N closed-loop episodes of each split, for the first seed of each "
                         "method (out/videos), and the filmstrip's episode side by side")
     g.add_argument("--data-dir", default=None, help="the caches of expert datasets and pretrained backbones "
@@ -455,59 +361,25 @@ def parse_args(argv=None):
         p.error(f"--ambiguous and {' and '.join(sorted(given & {'--rho', '--regime'}))} are exclusive")
     args.regime = "ambiguous" if args.ambiguous else "graded" if "--rho" in given and "--regime" not in given \
         else args.regime
-    try:  # a device this machine lacks is refused now, not after the data are generated
-        device = torch.device(args.device)
-    except RuntimeError:
-        device = None  # not a device at all: RunConfig names it below
-    if device is not None and device.type == "cuda" and not torch.cuda.is_available():
-        p.error(f"--device {args.device}: torch {torch.__version__} here has no CUDA (torch.cuda.is_available() "
-                f"is False): use --device cpu, or install the CUDA build of torch (docs/install.md)")
-    if device is not None and device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
-        p.error(f"--device {args.device}: this machine has {torch.cuda.device_count()} GPU(s): give cuda:0 to "
-                f"cuda:{torch.cuda.device_count() - 1}")
-    if device is not None and device.type == "mps" and not torch.backends.mps.is_available():
-        p.error(f"--device mps: torch {torch.__version__} here has no MPS backend: use --device cpu")
     try:
         args.workers = distributed.check_command(args.workers, args.batch_size, args.device, args.fsdp)
     except ValueError as e:
         p.error(str(e))
     check_workers(p, args.workers)
-    methods = args.methods.split(",")
-    for m in methods:
-        if m not in MODES:
-            p.error(f"unknown method {m!r} in --methods; choose from {', '.join(MODES)}")
     try:
-        args.seed_list = [int(s) for s in args.seeds.split(",")]
-    except ValueError:
-        p.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
-    for flag, items in (("--methods", methods), ("--seeds", args.seed_list)):
-        repeated = sorted({str(x) for x in items if items.count(x) > 1})
-        if repeated:  # a repeated run is not another sample, and two processes would write one folder
-            p.error(f"{flag} {getattr(args, flag[2:])} repeats {', '.join(repeated)}")
-    try:
-        args.base = RunConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(RunConfig)
-                                 if f.name not in NOT_FLAGS})
-        args.cfgs = [dataclasses.replace(args.base, mode=m, seed=s) for m in methods for s in args.seed_list]
+        args.base, args.cfgs, args.seed_list = command_configs(
+            {f.name: getattr(args, f.name) for f in dataclasses.fields(RunConfig) if f.name not in NOT_FLAGS},
+            args.methods, args.seeds)
     except ValueError as e:
         p.error(str(e))
     args.name = args.base.regime if args.base.regime != "graded" else f"rho{args.base.rho:g}"
     args.out = args.out or os.path.join("runs", args.name + ("_quick" if args.quick else ""))
-    try:
-        runs.check_writable(args.out)
-    except OSError as e:
-        p.error(f"--out {args.out} cannot hold the results: {e}")
+    if args.video < 0:
+        p.error(f"--video must be an integer >= 0, got {args.video}")
     args.data_dir = args.data_dir or evaluate.data_dir()
-    try:  # a dataset is generated whole before it is written: a folder that cannot hold it fails now
-        runs.check_writable(args.data_dir)
-    except OSError as e:
-        p.error(f"data folder {args.data_dir} cannot hold the datasets ({e}): give another with --data-dir")
-    if args.resume and args.overwrite:
-        p.error("--resume keeps stored results and --overwrite moves them aside: give one of them")
     try:
-        for c in args.cfgs if args.resume else ():
-            runs.check_resumable(c.saved(), runs.run_folder(c, args.out))
-        if not args.resume and not args.overwrite:  # nothing of other settings overwritten without a word
-            runs.check_foreign([(c.saved(), runs.run_folder(c, args.out)) for c in args.cfgs])
+        runs.check_folders([(c.saved(), runs.run_folder(c, args.out)) for c in args.cfgs], args.out, args.data_dir,
+                           args.resume, args.overwrite)
     except ValueError as e:
         p.error(str(e))
     return args
@@ -548,17 +420,15 @@ GIF_KEY = "dark disc: the agent; grey discs: the goal zones; the other disc: the
 def write_videos(base: RunConfig, methods: list[str], seed: int, out: str, n: int) -> None:
     """--video N: the first n closed-loop episodes of every split, of each method's run of `seed`, as GIFs
     in out/videos, played at the env's render_fps."""
-    fps = toy_env.PushEnv.metadata["render_fps"]
     for m in methods:
         policy, cfg = load_policy(os.path.join(runs.run_folder(dataclasses.replace(base, mode=m, seed=seed), out),
                                                "checkpoint.pt"))
-        for split in toy_env.SPLITS:
-            for i in range(n):
-                ep = evaluate.record_episode(policy, cfg, split, episode=i)
-                cue = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if ep["cue"] else "no cue"
-                report.gif([(f"{m}, seed {seed}", ep["frames"], ep["outcome"])], f'"{ep["words"]}"',
-                           os.path.join(out, "videos", f"{m}_s{seed}_{split}_{i}.gif"), fps,
-                           key=f"split {split}, episode {i}: {cue}")
+        for split, i in ((s, i) for s in toy_env.SPLITS for i in range(n)):
+            ep = evaluate.record_episode(policy, cfg, split, episode=i)
+            cue = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if ep["cue"] else "no cue"
+            report.gif([(f"{m}, seed {seed}", ep["frames"], ep["outcome"])], f'"{ep["words"]}"',
+                       os.path.join(out, "videos", f"{m}_s{seed}_{split}_{i}.gif"),
+                       toy_env.PushEnv.metadata["render_fps"], key=f"split {split}, episode {i}: {cue}")
     print(f"wrote {n} episode(s) of each split of each method to {out}/videos", flush=True)
 
 
