@@ -101,11 +101,19 @@ class Attention(nn.Module):
         self.kv = nn.Linear(kv_dim, 2 * width)  # keys and values straight from kv's own width
         self.proj = nn.Linear(width, width)
 
-    def forward(self, x, kv, kv_mask=None):
+    def keys_values(self, kv):
+        """The keys and the values over kv (B, M, D_kv): each (B, H, M, W/H)."""
+        B, M, _ = kv.shape
+        H, W = self.n_heads, self.q.out_features
+        k, v = self.kv(kv).view(B, M, 2, H, W // H).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def forward(self, x, kv, kv_mask=None, keys_values=None):
+        """`keys_values`: (k, v) of self.keys_values, computed beforehand (then kv is not read)."""
         B, N, W = x.shape
-        M, H = kv.shape[1], self.n_heads
+        H = self.n_heads
         q = self.q(x).view(B, N, H, W // H).transpose(1, 2)                 # (B, H, N, W/H)
-        k, v = self.kv(kv).view(B, M, 2, H, W // H).permute(2, 0, 3, 1, 4)  # each (B, H, M, W/H)
+        k, v = self.keys_values(kv) if keys_values is None else keys_values  # each (B, H, M, W/H)
         mask = None if kv_mask is None else kv_mask[:, None, None, :]        # (B, 1, 1, M)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)         # (B, H, N, W/H)
         return self.proj(y.transpose(1, 2).reshape(B, N, W))
@@ -125,10 +133,10 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(W, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, W))
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(W, 6 * W))  # shift, scale, gate for each sublayer
 
-    def forward(self, x, c, cond, cond_mask):
+    def forward(self, x, c, cond, cond_mask, keys_values=None):
         shift1, scale1, gate1, shift2, scale2, gate2 = self.ada(c)[:, None].chunk(6, dim=-1)  # (B, 1, W) each
         h = modulate(self.norm1(x), shift1, scale1)
-        h = self.attn(h, cond, cond_mask) if self.cross else self.attn(h, h)
+        h = self.attn(h, cond, cond_mask, keys_values) if self.cross else self.attn(h, h)
         x = x + gate1 * h
         return x + gate2 * self.mlp(modulate(self.norm2(x), shift2, scale2))
 
@@ -140,7 +148,9 @@ class FlowMatchingHead(nn.Module):
     """v_psi(x_t, t, C): the DiT, with the flow-matching loss (Eq. 8), the Euler sampler and log_prob.
 
     `loss`, `sample` and `log_prob` reach the network only through `self.velocity`, so a subclass can
-    swap in any field (the tests plug in exact closed-form fields).
+    swap in any field (the tests plug in exact closed-form fields). The head's own field takes a faster
+    path to the same numbers in `loss` and `sample`: the keys and values over C are projected once per
+    sample (not once per repeat or Euler step), and the input checks run once per call, not per step.
     """
 
     def __init__(self, cfg: DiTConfig):
@@ -189,13 +199,35 @@ class FlowMatchingHead(nn.Module):
         B, T, A = x_t.shape
         if t.shape != (B,):
             raise ValueError(f"t must be ({B},), got {tuple(t.shape)}")
+        return self._velocity(x_t, t, self._condition(cond, cond_mask), state)
+
+    # -- the network itself, without the checks, on a condition projected once (_condition) --
+    @property
+    def _own_field(self) -> bool:
+        """True unless a subclass swapped in its own `velocity`: loss and sample may then take the fast
+        path (_condition once, _velocity without the checks); otherwise they call `velocity`."""
+        return type(self).velocity is FlowMatchingHead.velocity
+
+    def _condition(self, cond, cond_mask=None, repeats=1):
+        """The condition as the blocks read it: per cross-attention block its keys and values over C, each
+        (B * repeats, H, K, W/H), and the mask (B * repeats, K). Each sample's keys and values are projected
+        once, then repeated, which gives the same numbers as projecting every repeated row (the loss's
+        `repeats` draws and the sampler's Euler steps share one condition)."""
+        rep = (lambda z: z) if repeats == 1 else (lambda z: z.repeat_interleave(repeats, dim=0))  # noqa: E731
+        kvs = [tuple(rep(z) for z in block.attn.keys_values(cond)) if block.cross else None for block in self.blocks]
+        return kvs, None if cond_mask is None else rep(cond_mask)
+
+    def _velocity(self, x_t, t, condition, state=None):
+        """velocity() on a condition from _condition, without the input checks (the callers ran them)."""
+        kvs, cond_mask = condition
+        T = x_t.shape[1]
         h = self.action_in(x_t) + self.pos                                   # (B, T, W)
         if self.state_in is not None:
             h = torch.cat([self.state_in(state)[:, None], h], dim=1)         # (B, 1 + T, W)
         # NOTE: time enters by adaLN only; GR00T also feeds it to its action encoder.
         c = self.time_mlp(timestep_embedding(t, self.cfg.width, self.cfg.time_scale))  # (B, W)
-        for block in self.blocks:
-            h = block(h, c, cond, cond_mask)
+        for block, kv in zip(self.blocks, kvs):
+            h = block(h, c, None, cond_mask, kv)
         shift, scale = self.final_ada(c)[:, None].chunk(2, dim=-1)
         return self.decoder(modulate(self.final_norm(h[:, -T:]), shift, scale))  # (B, T, A)
 
@@ -205,11 +237,15 @@ class FlowMatchingHead(nn.Module):
         B, T, A = actions.shape
         R = self.cfg.repeats
         rep = lambda z: None if z is None else z.repeat_interleave(R, dim=0)  # noqa: E731
-        a, cond, cond_mask, state = rep(actions), rep(cond), rep(cond_mask), rep(state)  # (B * R, ...)
+        a, state = rep(actions), rep(state)  # (B * R, ...)
         eps = torch.randn(a.shape, generator=generator, device=a.device, dtype=a.dtype)
         t = sample_time(B * R, generator, a.device, a.dtype)
         x_t = (1 - t)[:, None, None] * eps + t[:, None, None] * a
-        return F.mse_loss(self.velocity(x_t, t, cond, cond_mask, state), a - eps)
+        if self._own_field:  # C's keys and values once per sample, not once per draw
+            v = self._velocity(x_t, t, self._condition(cond, cond_mask, repeats=R), state)
+        else:
+            v = self.velocity(x_t, t, rep(cond), rep(cond_mask), state)
+        return F.mse_loss(v, a - eps)
 
     @torch.no_grad()
     def sample(self, cond, cond_mask=None, state=None, steps=4, generator=None, cond_neg=None, cond_neg_mask=None,
@@ -229,12 +265,19 @@ class FlowMatchingHead(nn.Module):
                 raise ValueError(f"cond_neg batch {cond_neg.shape[0]} != cond batch {B}")
         x = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, generator=generator, device=cond.device,
                         dtype=cond.dtype)  # x_0 = eps
+        if self._own_field:  # every Euler step reads the same condition: project it once
+            pos = self._condition(cond, cond_mask)
+            neg = None if cond_neg is None else self._condition(cond_neg, cond_neg_mask)
+            field = lambda x, t, c: self._velocity(x, t, c, state)  # noqa: E731
+        else:
+            pos, neg = (cond, cond_mask), (cond_neg, cond_neg_mask)
+            field = lambda x, t, c: self.velocity(x, t, *c, state)  # noqa: E731
         dt = 1.0 / steps
         for i in range(steps):
             t = torch.full((B,), i * dt, device=x.device, dtype=x.dtype)
-            v = self.velocity(x, t, cond, cond_mask, state)
+            v = field(x, t, pos)
             if cond_neg is not None:
-                v_neg = self.velocity(x, t, cond_neg, cond_neg_mask, state)
+                v_neg = field(x, t, neg)
                 v = v_neg + w * (v - v_neg)
             x = x + dt * v
         return x
