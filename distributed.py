@@ -92,8 +92,8 @@ def check_command(workers: int | None, batch_size: int, device: str, fsdp: bool)
     """The worker processes of a command (ValueError naming what does not fit): under torchrun 1, the ranks
     being the parallelism, with a global batch they divide and a device each can have; else `workers`, by
     default 2 or the cores if fewer."""
-    check_available(device)
     if not launched():
+        check_available(device)
         if fsdp:
             raise ValueError("--fsdp shards the model over the ranks of torchrun: launch with "
                              "torchrun --nproc_per_node N train.py --fsdp ...")

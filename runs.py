@@ -175,7 +175,7 @@ def check_folders(runs: list[tuple[dict, str]], out: str, data: str, resume: boo
         try:  # a dataset is generated whole before it is written: a folder that cannot hold it fails now
             check_writable(folder)
         except OSError as e:
-            raise ValueError(f"{what}: {e}" + (": give another with --data-dir" if folder == data else "")) from e
+            raise ValueError(f"{what} ({e}): give another with --data-dir" if folder == data else f"{what}: {e}") from e
     if resume and overwrite:
         raise ValueError("--resume keeps stored results and --overwrite moves them aside: give one of them")
     for want, run_dir in runs if resume else ():

@@ -18,7 +18,7 @@ def test_workers_are_capped_at_the_machines_cores(capsys, monkeypatch):
 
 def test_rules_on_paired_differences():
     a, b = [0.7, 0.8, 0.75], [0.5, 0.5, 0.5]   # differences 0.2, 0.3, 0.25: sd 0.05
-    half = 4.303 * 0.05 / math.sqrt(3)         # t(0.975, 2 dof) sd / sqrt(n) = 0.124
+    half = 4.302653 * 0.05 / math.sqrt(3)      # t(0.975, 2 dof) sd / sqrt(n) = 0.124 (t tabulated to 7 digits)
     mean, lo, hi = claims.paired(a, b)
     assert (mean, lo, hi) == pytest.approx((0.25, 0.25 - half, 0.25 + half))
     assert claims.greater(a, b)[0] == "reproduced"          # lo > 0

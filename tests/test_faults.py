@@ -10,6 +10,7 @@ import sys
 import pytest
 import torch
 
+import pretrain
 import runs
 import train
 
@@ -315,10 +316,10 @@ def test_a_hub_id_that_cannot_be_reached_offline_says_so_in_one_line():
 def test_an_unreadable_pretraining_cache_is_made_again_with_a_warning(monkeypatch):
     cfg = train.RunConfig(pretrain=True)
     monkeypatch.setenv("LANGFORCE_DATA_DIR", "dd")
-    path = train.pretrain_backbone(cfg, steps=1, n_scenes=4)
+    path = pretrain.pretrain_backbone(cfg, steps=1, n_scenes=4)
     assert path.startswith(os.path.join("dd", "pretrained", "pretrain_"))  # the data folder holds it
     whole = open(path, "rb").read()
     open(path, "wb").write(whole[:len(whole) // 2])
     with pytest.warns(UserWarning, match=rf"^{re.escape(path)} cannot be read \(.*; pretraining it again$"):
-        assert train.pretrain_backbone(cfg, steps=1, n_scenes=4) == path
+        assert pretrain.pretrain_backbone(cfg, steps=1, n_scenes=4) == path
     assert open(path, "rb").read() == whole

@@ -13,8 +13,8 @@ import os
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-LAYER = dict(claims=9, export=9, train=8, report=7, runs=6, config=5, distributed=4, evaluate=3, tiny_vlm=2, qwen3vl=2,
-             langforce=1, lerobot=1, queries=0, dit=0, toy_env=0)
+LAYER = dict(claims=9, export=9, train=8, pretrain=7.5, report=7, runs=6, config=5, distributed=4, evaluate=3,
+             tiny_vlm=2, qwen3vl=2, langforce=1, lerobot=1, queries=0, dit=0, toy_env=0)
 
 
 def imports_of(module: str) -> set[str]:
