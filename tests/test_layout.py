@@ -1,9 +1,10 @@
 """The import graph of the project's files runs one way, read from their source with ast (nothing is imported).
 
-Layers, top to bottom: claims, export (a trained policy as LeRobot's files and interface) -> train -> report (tables, plots) -> runs (results folders, checkpoints, many
-runs) -> config (every setting of a run) -> distributed (the ranks of torchrun) -> evaluate (the measures
-and the rollout) -> the two backbones -> langforce (the method and its interface), lerobot (the LeRobot v3 dataset format) -> queries, dit;
-toy_env (the world) beside them.
+Layers, top to bottom: claims, export (a trained policy as LeRobot's files and interface) -> train ->
+pretrain (the captioning stage) -> report (tables, plots) -> runs (results folders, checkpoints, many runs)
+-> config (every setting of a run) -> distributed (the ranks of torchrun) -> evaluate (the measures and the
+rollout) -> the two backbones -> langforce (the method and its interface), lerobot (the LeRobot v3 dataset
+format) -> queries, dit; toy_env (the world) beside them.
 Every import of one of our modules, anywhere in a file (function bodies and __main__ demos included), must
 point to a lower layer.
 """
