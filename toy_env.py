@@ -117,7 +117,7 @@ SEEDS = dict(
     closed_loop=0,         # eval_seeds: closed-loop success, the task choice, the filmstrip and video
     cmi_scenes=9,          # eval_seeds: the ambiguous scenes of evaluate.conditional_mi
     gym_loop_check=500,    # eval_seeds: benchmarks/check_gym_loop.py, scenes no measure uses
-    captions=777,          # eval_seeds: the pretraining captions (train.pretrain_backbone)
+    captions=777,          # eval_seeds: the pretraining captions (pretrain.pretrain_backbone)
     heldout_captions=778,  # eval_seeds: evaluate.caption_nll
     # noise, not scenes (torch generators)
     closed_loop_noise=1,   # the policy's sampling in closed loop (added to the scene base)
