@@ -52,7 +52,7 @@ class RunConfig(EvalConfig):
     batch_size: int = 64        # B (under torchrun: the global batch)
     lr: float = 1e-3            # peak AdamW learning rate (linear warm-up, cosine decay to 10%)
     n_demos: int = 1000         # expert demonstrations in the training set
-    ema: float = 0.0            # largest decay of the weights' EMA that is evaluated (0: none; Diffusion Policy: 0.9999)
+    ema: float = 0.0            # largest decay of the evaluated weights' EMA (0: none; Diffusion Policy: 0.9999)
     eval_every: int = 1000      # closed-loop ID success every this many steps, into the log (0: only at the end)
     dataset: str = ""           # a LeRobot v3 folder to train on (lerobot.py), not the expert data (n_demos: unused)
     # the method: langforce.LangForceConfig

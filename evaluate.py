@@ -218,7 +218,8 @@ def rollout(act, cfg: "toy_env.EnvConfig", n_episodes: int, seed: int = 0, n_act
 def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=None,
                 seed: int = toy_env.SEEDS["closed_loop"]) -> list[dict]:
     act = policy_fn(policy, seed=seed + toy_env.SEEDS["closed_loop_noise"], guidance=guidance)
-    return rollout(act, cfg.env_config(split), n_episodes=cfg.eval_episodes, seed=seed, n_action_steps=cfg.n_action_steps,
+    return rollout(act, cfg.env_config(split), n_episodes=cfg.eval_episodes, seed=seed,
+                   n_action_steps=cfg.n_action_steps,
                    instruction_override=override, obs=cfg.obs)
 
 
@@ -315,7 +316,8 @@ def instruction_nll(policy, cfg: EvalConfig) -> dict:
 
 
 @torch.no_grad()
-def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = toy_env.SEEDS["cmi_noise"], ode_steps: int = 8) -> dict:
+def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = toy_env.SEEDS["cmi_noise"],
+                   ode_steps: int = 8) -> dict:
     """I(l; a | v) of the policy on ambiguous scenes with a uniform instruction, by Bayes inversion:
     mean over states and l of log pi(a | v, l) - log mean_l' pi(a | v, l'), with a ~ pi(. | v, l)."""
     env_cfg = dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0)

@@ -20,22 +20,24 @@ bit-exactly), read by `EnvConfig.action`:
             what the training code uses: a chunk of positions does not drift as a chunk of steps does.
 World y points down, like image rows.
 
-Observations: the rendered RGB image ("pixels"), and `object_features` ("objects"), one row per object (agent, blocks, goals,
-the cue mark): kind, position, the block's angle as (cos 4 theta, sin 4 theta) (a square looks the same
-every quarter turn), and the RGB colour as drawn (the cue blended over the floor by cue_strength, as in
-the image). The rows are what a perfect detector would report: the cue is exactly as visible as in the
-image (its colour, nothing more), and the words still have to be bound to the objects by the model.
+Observations: the rendered RGB image ("pixels"), and `object_features` ("objects"), one row per object
+(agent, blocks, goals, the cue mark): kind, position, the block's angle as (cos 4 theta, sin 4 theta) (a
+square looks the same every quarter turn), and the RGB colour as drawn (the cue blended over the floor by
+cue_strength, as in the image). The rows are what a perfect detector would report: the cue is exactly as
+visible as in the image (its colour, nothing more), and the words still have to be bound to the objects by
+the model.
 
 Tasks: t = block * n_goals + goal, instructed by one of three templates of different lengths over the
 fixed VOCAB ("red block to left goal", "push the red block to the left goal", ...), as token ids padded
 with PAD_ID. Success: the task's block centre is in the task's goal zone and no other block centre is.
 
-The cue and H(l|v): every layout has a floor mark (a disc), the cue value c drawn uniformly over the
-tasks. `cue_kind` says how the mark shows c: "colour" (the default), a disc of the c-th of n_tasks cue
-colours at a random place clear of everything; "goal_block", a disc in the middle of c's goal zone in
-the colour of c's block, so the mark names the task by its parts, as the words do (a block's colour and
-a goal). Either way the layout is the same for a seed (the same draws place every object). Layout and cue come from one random stream and the task from another, so a
-seed gives the same layout in every regime and split. With n = n_tasks:
+The cue and H(l|v): every layout has a floor mark (a disc), the cue value c drawn uniformly over the tasks.
+`cue_kind` says how the mark shows c: "colour" (the default), a disc of the c-th of n_tasks cue colours at a
+random place clear of everything; "goal_block", a disc in the middle of c's goal zone in the colour of c's
+block, so the mark names the task by its parts, as the words do (a block's colour and a goal). Either way
+the layout is the same for a seed (the same draws place every object). Layout and cue come from one random
+stream and the task from another, so a seed gives the same layout in every regime and split. With n =
+n_tasks:
   deterministic: task = c                         H(task|v) = 0
   ambiguous:     task ~ U(all tasks), ignores c   H(task|v) = log n
   graded:        ambiguous with probability rho, else task = c; ambiguous scenes are not marked, so

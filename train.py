@@ -69,7 +69,8 @@ def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
 
 def load_policy(path: str) -> tuple[LangForcePolicy, RunConfig]:
     """The trained policy of a run's checkpoint.pt (its EMA weights where it kept one), in eval mode."""
-    ck = runs.read_checkpoint(path, "train that run again, or give the checkpoint.pt of another", keys=("config", "model"))
+    ck = runs.read_checkpoint(path, "train that run again, or give the checkpoint.pt of another",
+                              keys=("config", "model"))
     cfg = from_stored(ck["config"], path)
     policy = make_policy(cfg)
     try:
@@ -313,7 +314,8 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         g = groups.get(section(f.name)) or groups.setdefault(section(f.name), p.add_argument_group(section(f.name)))
         kind = dict(action=argparse.BooleanOptionalAction) if f.type is bool else dict(type=f.type)
-        g.add_argument("--" + f.name.replace("_", "-"), default=getattr(default, f.name), help=docs[f.name].replace("%", "%%"), **kind)
+        g.add_argument("--" + f.name.replace("_", "-"), default=getattr(default, f.name),
+                       help=docs[f.name].replace("%", "%%"), **kind)
     g = p.add_argument_group("the command")
     g.add_argument("--config", default=None, help="a stored config (a run's metrics.json, or the config alone as "
                                                  "JSON): its settings are the defaults; flags given still win")
