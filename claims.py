@@ -45,8 +45,8 @@ import numpy as np
 import torch
 
 import evaluate
-import report
-import runs
+from machinery import report
+from machinery import folders
 import train
 from langforce import LangForceConfig
 from train import RunConfig
@@ -292,8 +292,8 @@ def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], 
             for s in CALIBRATION_STRENGTHS]
     jobs.append((dataclasses.replace(base, mode="baseline", cue_strength=0.0), f"{out}/words_only", every))
     t0 = time.time()
-    with mp.get_context("spawn").Pool(workers) as pool:
-        res = pool.map(_calibration_job, jobs)
+    with mp.get_context("spawn").Pool(workers) as processes:
+        res = processes.map(_calibration_job, jobs)
     words_steps = res[-1][0]
     rows = {f"{s:g}": dict(steps=r[0], curve=r[1]) for s, r in zip(CALIBRATION_STRENGTHS, res[:-1])}
     cap = base.steps * 2
@@ -302,7 +302,7 @@ def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], 
     result = dict(threshold=CALIBRATION_THRESHOLD, vision_only_by_strength=rows,
                   words_only=dict(steps=words_steps, curve=res[-1][1]), chosen_cue_strength=chosen,
                   wall_s=time.time() - t0)
-    runs.save_json(result, f"{out}/calibration.json")
+    folders.save_json(result, f"{out}/calibration.json")
     print(json.dumps(result, indent=1))
     return result
 
@@ -328,10 +328,10 @@ def study(out: str = "runs/claims", workers: int = 2) -> list[dict]:
         rs = [r for m in ("baseline", "vision_only", "langforce") for r in select(results, mode=m, **want)]
         os.makedirs(f"{out}/{name}", exist_ok=True)
         report.plot_results(rs, f"{out}/{name}")
-    runs.save_json(dict(claims=claims, cue_strength=cue, budget=GRID_BUDGET, wall_s=wall,
+    folders.save_json(dict(claims=claims, cue_strength=cue, budget=GRID_BUDGET, wall_s=wall,
                          runs=[{k: v for k, v in r.items() if k != "log"} for r in results]), f"{out}/claims.json")
     text = claims_markdown(claims, wall, len(results))
-    runs.atomic_write(f"{out}/claims.md", lambda p: open(p, "w").write(text))
+    folders.atomic_write(f"{out}/claims.md", lambda p: open(p, "w").write(text))
     print(text)
     return claims
 

@@ -14,25 +14,56 @@ and every later field only where it differs from its default, so runs stored bef
 resume, and a run at the defaults writes the same bytes as it did then.
 """
 import dataclasses
-import inspect
-import json
 import math
 import os
-import re
 import warnings
 from dataclasses import dataclass
 
 import torch
 
+import toy_data
 import toy_env
 from dit import DiTConfig
-from evaluate import EvalConfig
 from langforce import MODES, LangForceConfig
 from tiny_vlm import VLMConfig
 
 QWEN3VL_PATCH_MERGE = 32  # an image side Qwen3-VL takes is a multiple of patch 16 x merge 2
 BACKBONES = ("tiny", "qwen3vl-tiny", "qwen3vl")
-NOT_FLAGS = ("mode", "seed", "split")  # --methods and --seeds give the first two; each measure sets its split
+
+
+# -----------------------------------------------------------------------------
+# the evaluation
+
+
+@dataclass(frozen=True)
+class EvalConfig(toy_env.EnvConfig):
+    """What the measures need: the world (every field of toy_env.EnvConfig, the training split's), what the
+    policy sees of it, the chunk length T and how many of its actions run in closed loop, and the evaluation
+    budget. RunConfig extends it with the model and the training budget. Validated on construction."""
+    # NOTE: the run's chunks are absolute target positions; toy_env.EnvConfig's own default is "delta" steps
+    action: str = "target"      # toy_env action semantics of the chunks: "target" positions or "delta" steps
+    obs: str = "objects"        # what the policy sees of v, one of toy_env.OBS_KINDS: "objects" or "pixels"
+    horizon: int = 8            # T, action chunk length
+    n_action_steps: int = 4     # actions executed per chunk in closed loop
+    eval_episodes: int = 100    # episodes (scenes) per evaluation split
+    guidance: bool = True       # langforce: also evaluate guided sampling, w in {0, 1, 2, 3}
+    cmi_states: int = 8         # ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)
+    device: str = "cpu"         # torch device ('cuda' for a real Qwen3-VL)
+
+    def __post_init__(self):
+        super().__post_init__()  # the world's fields
+        if self.obs not in toy_env.OBS_KINDS:
+            raise ValueError(f"obs must be one of {toy_env.OBS_KINDS}, got {self.obs!r}")
+        for name in ("horizon", "n_action_steps", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_action_steps > self.horizon:
+            raise ValueError(f"n_action_steps {self.n_action_steps} exceeds the horizon {self.horizon}")
+
+    def env_config(self, split: str = "train") -> "toy_env.EnvConfig":
+        """The world of this config, on `split`."""
+        world = {f.name: getattr(self, f.name) for f in dataclasses.fields(toy_env.EnvConfig)}
+        return toy_env.EnvConfig(**(world | dict(split=split)))
 
 
 # -----------------------------------------------------------------------------
@@ -102,8 +133,8 @@ class RunConfig(EvalConfig):
         for name in ("steps", "batch_size", "n_demos"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 0 <= self.seed < toy_env.SEEDS["heldout_demos"]:  # that base holds the held-out demonstrations
-            raise ValueError(f"seed must be in [0, {toy_env.SEEDS['heldout_demos']}), got {self.seed}")
+        if not 0 <= self.seed < toy_data.SEEDS["heldout_demos"]:  # that base holds the held-out demonstrations
+            raise ValueError(f"seed must be in [0, {toy_data.SEEDS['heldout_demos']}), got {self.seed}")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be finite and > 0, got {self.lr}")
         if not (math.isfinite(self.backbone_lr) and self.backbone_lr >= 0):
@@ -193,34 +224,6 @@ def head_config(cfg: RunConfig, cond_dim: int) -> DiTConfig:
                       cond_dim=cond_dim, state_dim=toy_env.AGENT_DIM)
 
 
-# -----------------------------------------------------------------------------
-# the fields as the command line reads them
-
-def field_help(cls) -> dict[str, str]:
-    """{field: the comment beside its declaration} over cls and its bases; a field without one takes the
-    comment of the field it mirrors (MIRRORED)."""
-    docs = {}
-    for klass in reversed(cls.__mro__):
-        if dataclasses.is_dataclass(klass):
-            docs |= dict(re.findall(r"^ +(\w+): [^=\n]+=[^#\n]*# *(.+)$", inspect.getsource(klass), re.M))
-    for owner, prefix in (MIRRORED if cls is RunConfig else ()):
-        for name, text in field_help(owner).items():
-            docs.setdefault(prefix + name, f"{owner.__name__}.{name}: {text}")
-    return docs
-
-
-def section(name: str) -> str:
-    """The config a RunConfig field belongs to (its group in --help)."""
-    if name in {f.name for f in dataclasses.fields(toy_env.EnvConfig)} - {"action"}:
-        return "the world (toy_env.EnvConfig)"
-    if name in {f.name for f in dataclasses.fields(EvalConfig)}:
-        return "the evaluation (evaluate.EvalConfig)"
-    for owner, prefix in MIRRORED:
-        if name.startswith(prefix) and name[len(prefix):] in {f.name for f in dataclasses.fields(owner)}:
-            return f"{owner.__module__}.{owner.__name__}"
-    return "the run"
-
-
 def from_stored(stored: dict, source: str) -> RunConfig:
     """The RunConfig of a stored run (its `saved()` dict, from a checkpoint or metrics.json at `source`).
     A key this RunConfig does not know (written by another version) is dropped, and a field of the first
@@ -237,39 +240,3 @@ def from_stored(stored: dict, source: str) -> RunConfig:
         return RunConfig(**{k: v for k, v in stored.items() if k in known})
     except (TypeError, ValueError) as e:
         raise ValueError(f"{source}: its stored config is refused by this version: {e}") from e
-
-
-def stored_defaults(path: str) -> dict:
-    """The flags' defaults from a stored config (ValueError naming what is wrong with it)."""
-    try:
-        stored = json.load(open(path))
-    except (OSError, ValueError) as e:
-        raise ValueError(f"--config {path} cannot be read as JSON: {e}") from e
-    stored = stored.get("config", stored)
-    unknown = sorted(set(stored) - {f.name for f in dataclasses.fields(RunConfig)})
-    if unknown:
-        raise ValueError(f"--config {path} holds settings this RunConfig does not know: {', '.join(unknown)}")
-    missing = sorted(FIRST_FORMAT - set(stored))
-    if missing:
-        warnings.warn(f"--config {path} lacks {', '.join(missing)}: those take the flags' defaults", stacklevel=2)
-    out = {k: v for k, v in stored.items() if k not in NOT_FLAGS}
-    return out | {k: str(stored[f]) for k, f in (("methods", "mode"), ("seeds", "seed")) if f in stored}
-
-
-def command_configs(fields: dict, methods: str, seeds: str) -> tuple[RunConfig, list[RunConfig], list[int]]:
-    """The base config of a command line, one config per (method, seed), and the seeds (ValueError naming
-    what is wrong with them)."""
-    modes = methods.split(",")
-    for m in modes:
-        if m not in MODES:
-            raise ValueError(f"unknown method {m!r} in --methods; choose from {', '.join(MODES)}")
-    try:
-        seed_list = [int(s) for s in seeds.split(",")]
-    except ValueError:
-        raise ValueError(f"--seeds must be comma-separated integers, got {seeds!r}") from None
-    for flag, text, items in (("--methods", methods, modes), ("--seeds", seeds, seed_list)):
-        repeated = sorted({str(x) for x in items if items.count(x) > 1})
-        if repeated:  # a repeated run is not another sample, and two processes would write one folder
-            raise ValueError(f"{flag} {text} repeats {', '.join(repeated)}")
-    base = RunConfig(**fields)
-    return base, [dataclasses.replace(base, mode=m, seed=s) for m in modes for s in seed_list], seed_list

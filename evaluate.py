@@ -2,7 +2,7 @@
 
 A policy pi(a | v, l) acts on the scene v and the words l. The paper's question is which of the two it
 acts on, and how much the words can tell it (I(l; a | v) <= H(l | v), Eq. 3). With n = n_tasks (4 by
-default: 2 blocks x 2 goals), the measures, each on fixed scenes (toy_env.eval_seeds) with fixed
+default: 2 blocks x 2 goals), the measures, each on fixed scenes (toy_data.eval_seeds) with fixed
 sampling noise, so that the same seed gives the same number:
 
 1. Closed-loop success (`closed_loop`, `rate`): run the policy, executing n_action_steps of each chunk;
@@ -49,95 +49,19 @@ method's interface and the world, never train.py.
 
 import dataclasses
 import math
-import os
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+import toy_data
 import toy_env
+from config import EvalConfig
 from langforce import LangForcePolicy
+from toy_data import SEEDS, caption_dataset, load_data, to_model_inputs
 
 
 # -----------------------------------------------------------------------------
-# config
-
-@dataclass(frozen=True)
-class EvalConfig(toy_env.EnvConfig):
-    """What the measures need: the world (every field of toy_env.EnvConfig, the training split's), what the
-    policy sees of it, the chunk length T and how many of its actions run in closed loop, and the evaluation
-    budget. train.RunConfig extends it with the model and the training budget. Validated on construction."""
-    # NOTE: the run's chunks are absolute target positions; toy_env.EnvConfig's own default is "delta" steps
-    action: str = "target"      # toy_env action semantics of the chunks: "target" positions or "delta" steps
-    obs: str = "objects"        # what the policy sees of v, one of toy_env.OBS_KINDS: "objects" or "pixels"
-    horizon: int = 8            # T, action chunk length
-    n_action_steps: int = 4     # actions executed per chunk in closed loop
-    eval_episodes: int = 100    # episodes (scenes) per evaluation split
-    guidance: bool = True       # langforce: also evaluate guided sampling, w in {0, 1, 2, 3}
-    cmi_states: int = 8         # ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)
-    device: str = "cpu"         # torch device ('cuda' for a real Qwen3-VL)
-
-    def __post_init__(self):
-        super().__post_init__()  # the world's fields
-        if self.obs not in toy_env.OBS_KINDS:
-            raise ValueError(f"obs must be one of {toy_env.OBS_KINDS}, got {self.obs!r}")
-        for name in ("horizon", "n_action_steps", "eval_episodes"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.n_action_steps > self.horizon:
-            raise ValueError(f"n_action_steps {self.n_action_steps} exceeds the horizon {self.horizon}")
-
-    def env_config(self, split: str = "train") -> "toy_env.EnvConfig":
-        """The world of this config, on `split`."""
-        world = {f.name: getattr(self, f.name) for f in dataclasses.fields(toy_env.EnvConfig)}
-        return toy_env.EnvConfig(**(world | dict(split=split)))
-
-
-# -----------------------------------------------------------------------------
-# helpers: the world's arrays as the policy's tensors, datasets, the policy as the world's callable
-
-def to_model_inputs(vision: np.ndarray, instr: np.ndarray, agent: np.ndarray | None = None, device="cpu"):
-    """v as images uint8 (B, H, W, 3) or object rows float32 (B, N_v, F); int (B, L); float (B, 2) -> the
-    policy's tensors."""
-    x = torch.as_tensor(vision, device=device)
-    x = x.permute(0, 3, 1, 2).float().div(255.0) if x.dtype == torch.uint8 else x.float()  # (B, 3, H, W) / (B, N_v, F)
-    ids = torch.as_tensor(instr, dtype=torch.long, device=device)
-    state = None if agent is None else torch.as_tensor(agent, dtype=torch.float32, device=device)
-    return x, ids, ids != toy_env.PAD_ID, state
-
-
-DATA_DIR = "LANGFORCE_DATA_DIR"  # the environment variable naming the cache folder (train.py's --data-dir)
-
-
-def data_dir() -> str:
-    """The folder of the cached datasets and pretrained backbones: $LANGFORCE_DATA_DIR, else data/ in the
-    working directory. An environment variable, so that the spawned processes of a command see it too."""
-    return os.environ.get(DATA_DIR) or "data"
-
-
-def load_data(cfg: EvalConfig, n_demos: int, seed: int) -> dict:
-    return toy_env.generate_dataset(cfg.env_config(), n_demos=n_demos, horizon=cfg.horizon, seed=seed,
-                                    cache_dir=data_dir(), progress=False)
-
-
-def caption_dataset(env_cfg, n_scenes: int, seed: int, obs: str = "objects") -> tuple[np.ndarray, np.ndarray]:
-    """Scenes (their `obs` observation) and true captions, e.g. "the blue block right the red block
-    left": each block, in random order, with the goal zone it lies nearest to. The cue is drawn but no
-    word describes it."""
-    env, rng = toy_env.PushEnv(env_cfg), np.random.default_rng(seed)
-    names = [b for b, _ in toy_env.task_names(env_cfg)[::env_cfg.n_goals]]
-    images, captions = [], []
-    for s in toy_env.eval_seeds(seed, n_scenes):
-        o, _ = env.reset(seed=s)
-        st = env.get_state()
-        words = []
-        for b in rng.permutation(env_cfg.n_blocks):
-            g = int(np.argmin(np.linalg.norm(st.goals - st.blocks[b, :2], axis=1)))
-            words += ["the", names[b], "block", toy_env.GOAL_NAMES[g]]
-        images.append(o[obs])
-        captions.append(toy_env.encode_instruction(" ".join(words)))
-    return np.stack(images), np.stack(captions)
-
+# the policy as the world's callable
 
 def policy_fn(policy: LangForcePolicy, seed: int, guidance: float | None = None):
     """The batched callable that `rollout` drives; its sampling noise is fixed by `seed`."""
@@ -156,7 +80,7 @@ def expert_chunk(env, seed: int, task: int, T: int) -> np.ndarray:
     env.reset(seed=seed, options={"task": task})
     chunk = np.zeros((T, 2), np.float32)
     for k in range(T):
-        chunk[k] = toy_env.expert_action(env)
+        chunk[k] = toy_data.expert_action(env)
         if any(env.step(chunk[k])[2:4]):
             if env.cfg.action == "target":
                 chunk[k + 1:] = chunk[k]
@@ -169,7 +93,7 @@ def expert_chunk(env, seed: int, task: int, T: int) -> np.ndarray:
 
 def rollout(act, cfg: "toy_env.EnvConfig", n_episodes: int, seed: int = 0, n_action_steps: int = 1,
             instruction_override=None, obs: str = "objects") -> list[dict]:
-    """Closed loop on the fixed scenes toy_env.eval_seeds(seed, n_episodes), all envs in lockstep.
+    """Closed loop on the fixed scenes toy_data.eval_seeds(seed, n_episodes), all envs in lockstep.
     act(v (m, ...), agent float32 (m, 2), instruction int64 (m, L)) -> (m, T, 2) (policy_fn) is called on
     the m envs still running (in episode order), v being the `obs` entry of the observation ("pixels",
     uint8 (m, S, S, 3), or "objects"); the current n_action_steps of each chunk run.
@@ -179,7 +103,7 @@ def rollout(act, cfg: "toy_env.EnvConfig", n_episodes: int, seed: int = 0, n_act
     the read instruction names, -1 if none), completed (current task satisfied, or -1), success, steps."""
     if obs not in toy_env.OBS_KINDS:
         raise ValueError(f"obs={obs!r}: not one of {toy_env.OBS_KINDS}")
-    seeds = toy_env.eval_seeds(seed, n_episodes)
+    seeds = toy_data.eval_seeds(seed, n_episodes)
     envs = [toy_env.PushEnv(cfg) for _ in seeds]
     current = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
     instr, M = np.stack([o["instruction"] for o in current]), len(seeds)                 # (M, L)
@@ -216,14 +140,14 @@ def rollout(act, cfg: "toy_env.EnvConfig", n_episodes: int, seed: int = 0, n_act
 
 
 def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=None,
-                seed: int = toy_env.SEEDS["closed_loop"]) -> list[dict]:
-    act = policy_fn(policy, seed=seed + toy_env.SEEDS["closed_loop_noise"], guidance=guidance)
+                seed: int = SEEDS["closed_loop"]) -> list[dict]:
+    act = policy_fn(policy, seed=seed + SEEDS["closed_loop_noise"], guidance=guidance)
     return rollout(act, cfg.env_config(split), n_episodes=cfg.eval_episodes, seed=seed,
                    n_action_steps=cfg.n_action_steps,
                    instruction_override=override, obs=cfg.obs)
 
 
-def record_episode(policy, cfg: EvalConfig, split: str, seed: int = toy_env.SEEDS["closed_loop"],
+def record_episode(policy, cfg: EvalConfig, split: str, seed: int = SEEDS["closed_loop"],
                    episode: int = 0) -> dict:
     """Closed-loop episode `episode` of `split` (0: the scene closed_loop starts with), rendered frame by
     frame: frames (render_size, render_size, 3) uint8, the last info, the instruction's words, the cue's
@@ -232,9 +156,9 @@ def record_episode(policy, cfg: EvalConfig, split: str, seed: int = toy_env.SEED
     scene is closed_loop's, the noise draws are not (those are shared over its batch)."""
     if episode < 0:
         raise ValueError(f"episode={episode} must be >= 0")
-    act = policy_fn(policy, seed=seed + toy_env.SEEDS["closed_loop_noise"])
+    act = policy_fn(policy, seed=seed + SEEDS["closed_loop_noise"])
     env = toy_env.PushEnv(cfg.env_config(split), render_mode="rgb_array")
-    obs, info = env.reset(seed=toy_env.eval_seeds(seed, episode + 1)[episode])
+    obs, info = env.reset(seed=toy_data.eval_seeds(seed, episode + 1)[episode])
     frames, done = [env.render()], False
     while not done:
         chunk = act(obs[cfg.obs][None], obs["agent"][None], obs["instruction"][None])[0]
@@ -262,7 +186,7 @@ def rate(episodes, key) -> float:
     return float(np.mean([key(e) for e in episodes]))
 
 
-def intent(act, cfg: EvalConfig, split: str, seed: int = toy_env.SEEDS["closed_loop"], min_gap: float = 0.25) -> dict:
+def intent(act, cfg: EvalConfig, split: str, seed: int = SEEDS["closed_loop"], min_gap: float = 0.25) -> dict:
     """Open loop, the first chunk of each scene: which task does it set out to do? Cheap, and informative
     where closed-loop success is at the floor.
 
@@ -276,7 +200,7 @@ def intent(act, cfg: EvalConfig, split: str, seed: int = toy_env.SEEDS["closed_l
     env = toy_env.PushEnv(env_cfg)
     # min_gap is in units of one control step: target positions ([-1, 1] over the arena) are scaled to it
     scale = 1.0 if env_cfg.action == "delta" else env_cfg.arena / 2 / env_cfg.max_step_size
-    seeds = toy_env.eval_seeds(seed, cfg.eval_episodes)
+    seeds = toy_data.eval_seeds(seed, cfg.eval_episodes)
     first = [env.reset(seed=s) for s in seeds]
     obs = [o for o, _ in first]
     chunks = act(np.stack([o[cfg.obs] for o in obs]), np.stack([o["agent"] for o in obs]),
@@ -301,7 +225,7 @@ def intent(act, cfg: EvalConfig, split: str, seed: int = toy_env.SEEDS["closed_l
 @torch.no_grad()
 def instruction_nll(policy, cfg: EvalConfig) -> dict:
     """NLL of the instruction given v and given v, Q^prior (nats per token and per instruction)."""
-    data = load_data(cfg, n_demos=40, seed=toy_env.SEEDS["heldout_demos"])  # no training seed reaches it
+    data = load_data(cfg, n_demos=40, seed=SEEDS["heldout_demos"])  # no training seed reaches it
     idx = np.arange(min(512, len(data["task"])))
     x, ids, mask, _ = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx], device=cfg.device)
     out = {}
@@ -316,13 +240,13 @@ def instruction_nll(policy, cfg: EvalConfig) -> dict:
 
 
 @torch.no_grad()
-def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = toy_env.SEEDS["cmi_noise"],
+def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = SEEDS["cmi_noise"],
                    ode_steps: int = 8) -> dict:
     """I(l; a | v) of the policy on ambiguous scenes with a uniform instruction, by Bayes inversion:
     mean over states and l of log pi(a | v, l) - log mean_l' pi(a | v, l'), with a ~ pi(. | v, l)."""
     env_cfg = dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0)
     env = toy_env.PushEnv(env_cfg)
-    first = [env.reset(seed=s)[0] for s in toy_env.eval_seeds(toy_env.SEEDS["cmi_scenes"], n_states)]
+    first = [env.reset(seed=s)[0] for s in toy_data.eval_seeds(SEEDS["cmi_scenes"], n_states)]
     images, agent = np.stack([o[cfg.obs] for o in first]), np.stack([o["agent"] for o in first])
     instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(t, 1)) for t in toy_env.task_names(env_cfg)])
     n_l = len(instr)
@@ -347,7 +271,7 @@ def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = toy_env.S
 def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0, obs: str = "objects") -> float:
     """Held-out caption NLL (nats/token): how much of its 'pretrained' language a backbone kept (C8)."""
     images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cue_strength),
-                                       n_scenes, seed=toy_env.SEEDS["heldout_captions"], obs=obs)
+                                       n_scenes, seed=SEEDS["heldout_captions"], obs=obs)
     with torch.no_grad():
         x, ids, mask, _ = to_model_inputs(images, captions, device=next(backbone.parameters()).device)
         out = backbone.forward_branch(x, ids, mask, None, "plain")
@@ -370,7 +294,7 @@ def all_measures(policy, cfg: EvalConfig) -> dict:
     for o in ("blank", "shuffled"):
         m[f"{o}_success"] = rate(closed_loop(policy, cfg, "train", override=o), lambda e: e["success"])
     for s in toy_env.SPLITS:
-        m.update(intent(policy_fn(policy, seed=toy_env.SEEDS["intent_noise"]), cfg, s))
+        m.update(intent(policy_fn(policy, seed=SEEDS["intent_noise"]), cfg, s))
     # how much the policy acts on the words: task choice with no cue, and against the cue
     m["words_score"] = float(np.mean([m["intent_ood_nocue_words"], m["intent_cf_both_words"]]))
     m.update(instruction_nll(policy, cfg))
@@ -391,7 +315,7 @@ if __name__ == "__main__":
     # the cue's task, and for a task drawn at random (chance: 1/2).
     cfg = EvalConfig(eval_episodes=16)
     env = toy_env.PushEnv(cfg.env_config("cf_both"))
-    seeds = toy_env.eval_seeds(0, cfg.eval_episodes)
+    seeds = toy_data.eval_seeds(0, cfg.eval_episodes)
     infos = [env.reset(seed=s)[1] for s in seeds]
     oracles = {follow: np.stack([expert_chunk(env, s, info[key], cfg.horizon) for s, info in zip(seeds, infos)])
                for follow, key in (("the words", "task"), ("the scene", "cue_task"))}

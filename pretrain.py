@@ -2,7 +2,7 @@
 
 A pretrained Qwen3-VL comes to VLA post-training with words grounded in images. The stand-in VLM starts
 from nothing, so this stage gives it the same kind of start: it learns to caption diverse scenes with true
-facts in the instruction vocabulary (evaluate.caption_dataset: each block and the goal zone it lies
+facts in the instruction vocabulary (toy_data.caption_dataset: each block and the goal zone it lies
 nearest to), from the plain branch [v, l] alone, with the cue drawn but never described, so nothing here
 ties the cue to the words. The trained backbone is cached by its settings and shared by every method of a
 comparison; evaluate.caption_nll measures how much of this language a post-trained backbone kept.
@@ -14,11 +14,11 @@ import warnings
 
 import torch
 
-import runs
 import toy_env
 from config import RunConfig, vlm_config
-from evaluate import caption_dataset, data_dir, to_model_inputs
+from machinery.folders import atomic_write, read_checkpoint
 from tiny_vlm import TinyVLM
+from toy_data import SEEDS, caption_dataset, data_dir, to_model_inputs
 
 
 def config_hash(obj) -> str:
@@ -39,16 +39,16 @@ def pretrain_backbone(cfg: RunConfig, cache_dir: str | None = None, steps: int =
     path = os.path.join(cache_dir, f"pretrain_{key}.pt")
     if os.path.exists(path):
         try:
-            runs.read_checkpoint(path, "")
+            read_checkpoint(path, "")
             return path
         except ValueError as e:  # a cache: made again, not mended
             warnings.warn(f"{str(e).split(': it is truncated')[0]}; pretraining it again", stacklevel=2)
-    torch.manual_seed(toy_env.SEEDS["pretrain_init"])
+    torch.manual_seed(SEEDS["pretrain_init"])
     images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cfg.cue_strength),
-                                       n_scenes, seed=toy_env.SEEDS["captions"], obs=cfg.obs)
+                                       n_scenes, seed=SEEDS["captions"], obs=cfg.obs)
     backbone = TinyVLM(vlm_config(cfg))
     opt = torch.optim.AdamW(backbone.parameters(), lr=1e-3)
-    gen = torch.Generator().manual_seed(toy_env.SEEDS["pretrain_batches"])
+    gen = torch.Generator().manual_seed(SEEDS["pretrain_batches"])
     for step in range(steps):
         idx = torch.randint(0, len(images), (cfg.batch_size,), generator=gen).numpy()
         x, ids, mask, _ = to_model_inputs(images[idx], captions[idx])
@@ -59,5 +59,5 @@ def pretrain_backbone(cfg: RunConfig, cache_dir: str | None = None, steps: int =
         opt.step()
         if step % 250 == 0 or step == steps - 1:
             print(f"pretrain step {step:5d} caption nll {loss.item():.4f} nats/token", flush=True)
-    runs.atomic_write(path, lambda p: torch.save(backbone.state_dict(), p))
+    atomic_write(path, lambda p: torch.save(backbone.state_dict(), p))
     return path

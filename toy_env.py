@@ -1,81 +1,37 @@
-"""
-A 2D pushing world whose scene-to-instruction map is deterministic, ambiguous or graded.
+"""A 2D pushing world (pymunk, quasi-static like Push-T) in which H(l | v) is a knob.
 
-The paper's diagnosis (Eq.1-3): pi(a|v,l) = p(l|a,v) p(a|v) / p(l|v), and the words can carry at most
-I(l; a | v) <= H(l | v) nats about the action (Eq.3). When the scene v fixes the task, H(l|v) = 0 and a
-policy may ignore the words (the vision shortcut, Eq.2). This world makes H(l|v) a knob.
-
-World: pymunk, quasi-static as in Push-T (gravity 0, space damping 0: bodies lose their velocity every
-substep and move only while pushed; friction on the shapes). A walled square arena, a round agent,
-`n_blocks` square blocks of distinct colours, `n_goals` round goal zones named by where they lie (left,
-right, top, bottom). The agent is a dynamic body pulled to a kinematic target by a force-bounded pivot
-joint, so it cannot cross a wall nor squeeze a block through one. Control 10 Hz, physics 100 Hz. An
-action is 2 numbers, clipped to [-1, 1] and cast to float32 inside the env (so a float32 dataset replays
-bit-exactly), read by `EnvConfig.action`:
-  "delta"   the agent's target moves by action * max_step_size (per axis) from the agent;
-  "target"  the action is an absolute target position, arena coordinates scaled to [-1, 1] like the
-            "agent" observation; the target moves towards it by at most max_step_size per axis. The two
-            give the same physics for the same intended target (the expert's episodes are identical);
-            "target" is what Diffusion Policy predicts on Push-T (absolute positions, normalised), and
-            what the training code uses: a chunk of positions does not drift as a chunk of steps does.
-World y points down, like image rows.
-
-Observations: the rendered RGB image ("pixels"), and `object_features` ("objects"), one row per object
-(agent, blocks, goals, the cue mark): kind, position, the block's angle as (cos 4 theta, sin 4 theta) (a
-square looks the same every quarter turn), and the RGB colour as drawn (the cue blended over the floor by
-cue_strength, as in the image). The rows are what a perfect detector would report: the cue is exactly as
-visible as in the image (its colour, nothing more), and the words still have to be bound to the objects by
-the model.
-
-Tasks: t = block * n_goals + goal, instructed by one of three templates of different lengths over the
-fixed VOCAB ("red block to left goal", "push the red block to the left goal", ...), as token ids padded
-with PAD_ID. Success: the task's block centre is in the task's goal zone and no other block centre is.
-
-The cue and H(l|v): every layout has a floor mark (a disc), the cue value c drawn uniformly over the tasks.
-`cue_kind` says how the mark shows c: "colour" (the default), a disc of the c-th of n_tasks cue colours at a
-random place clear of everything; "goal_block", a disc in the middle of c's goal zone in the colour of c's
-block, so the mark names the task by its parts, as the words do (a block's colour and a goal). Either way
-the layout is the same for a seed (the same draws place every object). Layout and cue come from one random
-stream and the task from another, so a seed gives the same layout in every regime and split. With n =
-n_tasks:
+The paper's diagnosis (Eq. 1-3): pi(a|v,l) = p(l|a,v) p(a|v) / p(l|v), and the words carry at most
+I(l; a | v) <= H(l | v) about the action. Every scene has blocks, goal zones named by where they lie, an
+agent, and a floor mark, the cue c, drawn uniformly over the n tasks (task = block * n_goals + goal). The
+regime sets how the instructed task depends on the scene:
   deterministic: task = c                         H(task|v) = 0
   ambiguous:     task ~ U(all tasks), ignores c   H(task|v) = log n
-  graded:        ambiguous with probability rho, else task = c; ambiguous scenes are not marked, so
-                 p(task|v) is 1 - rho + rho/n on c and rho/n elsewhere (task_entropy).
-Every layout admits every task (blocks start outside all goals with clear straight paths), so "drawn
-from the tasks the scene admits" is uniform over all: layouts and the task marginal (uniform) are the
-same in every regime. Splits: train; cf_block / cf_goal / cf_both (the instruction's task differs from
-c in the block only / the goal only / both); ood_nocue (no mark) and ood_novel (a grey mark, a colour
-no training scene has), where the task is uniform and the image does not depend on it.
+  graded:        ambiguous with probability rho, else task = c (unmarked), so p(task|v) is
+                 1 - rho + rho/n on c and rho/n elsewhere (task_entropy).
+Layouts and the task marginal are the same in every regime and split (one random stream for the layout
+and the cue, another for the task). `cue_kind` says how the mark shows c: "colour" (a disc of c's cue
+colour at a random free place) or "goal_block" (a disc in c's goal zone in c's block's colour). Splits:
+train; cf_block / cf_goal / cf_both (the words' task differs from c in the block, the goal or both);
+ood_nocue (no mark) and ood_novel (a grey mark no training scene has).
 
-How the cue was chosen: learnable, and about as easy as the words (docs/notes.md section 6, where the
-probe that set its default is measured). The words name the task by two tokens (a colour and a place
-word, at positions that depend on the paraphrase), a lookup a small encoder learns fast. A mark's colour
-is its visual analogue: a few pixels whose RGB value indexes the task. It lies at a random place (a fixed
-pixel would be easier than the words), clear of goals, blocks and agent at reset. `cue_strength` is its
-blend weight over the floor (1 = full contrast; it scales the signal's gradient, hence how fast it is
-learned); `python claims.py --calibrate` calibrates it on the policies' own models.
+Conventions: world y points down, like image rows. An action is 2 numbers, clipped to [-1, 1] and cast
+to float32 inside the env (a float32 dataset replays bit-exactly): "delta" moves the agent's target by
+action * max_step_size, "target" is an absolute target in the observation's [-1, 1] coordinates (what
+the policies predict, as Diffusion Policy does on Push-T). Observations: "pixels" (RGB) and "objects"
+(`object_features`: one row per object, what a perfect detector reports, the cue exactly as visible as
+in the image). Success: the task's block centre is in the task's goal zone and no other block's is.
 
-NOTE: episodes end on success; by default (terminate_on_any) an episode ends when ANY task is
-satisfied, so the first task done is the outcome: "followed the words" (satisfied == task) vs
-"followed the scene" (satisfied == cue_task) is unambiguous.
+NOTE: an episode ends when ANY task is satisfied (terminate_on_any), so the first task done is the
+outcome, and "followed the words" vs "followed the scene" is unambiguous. The world's physics and how
+the cue was calibrated against the words: docs/notes.md, "The toy world".
 """
 import functools
-import hashlib
-import json
 import math
-import os
-import sys
-import warnings
-import zipfile
-import zlib
-from dataclasses import asdict, dataclass, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 
 import gymnasium
 import numpy as np
 import pymunk
-from tqdm import tqdm
 
 # -----------------------------------------------------------------------------
 # vocabulary, colours, constants
@@ -109,26 +65,6 @@ AGENT_DIM = 2    # the "agent" observation: its position (x, y) in [-1, 1]
 OBS_KINDS = ("objects", "pixels")  # the observation entries a policy may read as v
 OBS_TYPES = (None, "pixels", "pixels_agent_pos", "environment_state_agent_pos")  # PushEnv(obs_type=...)
 SPLITS = ("train", "cf_block", "cf_goal", "cf_both", "ood_nocue", "ood_novel")
-EVAL_SEED_OFFSET = 10**9  # demo seeds are < 10**9, evaluation seeds >= 10**9: disjoint by construction
-_SEEDS_PER_BASE = 10**6   # episode i of base seed s has seed s * 10**6 + i (+ the offset for evaluation)
-# Every fixed seed of the project. Scene bases (of demo_seeds or eval_seeds) own _SEEDS_PER_BASE episodes
-# each, so distinct bases give disjoint scenes; training demos use the run's seed, in [0, heldout_demos).
-# tests/test_evaluate.py checks that all the scene sets are pairwise disjoint.
-SEEDS = dict(
-    heldout_demos=999,     # demo_seeds: evaluate.instruction_nll's held-out demonstrations
-    closed_loop=0,         # eval_seeds: closed-loop success, the task choice, the filmstrip and video
-    cmi_scenes=9,          # eval_seeds: the ambiguous scenes of evaluate.conditional_mi
-    gym_loop_check=500,    # eval_seeds: benchmarks/check_gym_loop.py, scenes no measure uses
-    captions=777,          # eval_seeds: the pretraining captions (pretrain.pretrain_backbone)
-    heldout_captions=778,  # eval_seeds: evaluate.caption_nll
-    # noise, not scenes (torch generators)
-    closed_loop_noise=1,   # the policy's sampling in closed loop (added to the scene base)
-    intent_noise=2,        # the policy's sampling of the first chunks (evaluate.intent)
-    cmi_noise=0,           # the chunks scored by evaluate.conditional_mi
-    pretrain_init=12345,   # the initialisation of the pretrained stand-in VLM
-    pretrain_batches=0,    # its batch order
-)
-DATA_VERSION = 4          # bump when the data-generating code changes, to invalidate cached datasets
 
 
 def tokenize(text):
@@ -282,7 +218,7 @@ class State:
     cue_colour: tuple       # RGB, or None when the cue is absent
 
 
-def _seg_dist(p, a, b):
+def segment_distance(p, a, b):
     """Distance from point p to the segment a-b (plain floats: it runs in rejection loops)."""
     dx, dy = b[0] - a[0], b[1] - a[1]
     s = min(max(((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / max(dx * dx + dy * dy, 1e-9), 0.0), 1.0)
@@ -320,9 +256,9 @@ def _try_layout(cfg, rng):
         if blocks[-1] is None:
             return None
     pairs = [(i, j) for i in range(cfg.n_blocks) for j in range(cfg.n_goals)]
-    if not (all(_seg_dist(goals[k], blocks[i], goals[j]) > R + diag + 4
+    if not (all(segment_distance(goals[k], blocks[i], goals[j]) > R + diag + 4
                 for i, j in pairs for k in range(cfg.n_goals) if k != j) and
-            all(_seg_dist(blocks[k], blocks[i], goals[j]) > 2 * diag + 2 * r
+            all(segment_distance(blocks[k], blocks[i], goals[j]) > 2 * diag + 2 * r
                 for i, j in pairs for k in range(cfg.n_blocks) if k != i)):
         return None
     agent = _draw(rng, (r + 4, r + 4), (A - r - 4, A - r - 4), lambda p: _far(p, blocks, diag + r + 8))
@@ -619,183 +555,12 @@ if "LangForcePush-v0" not in gymnasium.registry:
     # evaluation reads; the env truncates at cfg.max_steps itself, so the two agree at the default
     gymnasium.register(id="LangForcePush-v0", entry_point=PushEnv, max_episode_steps=EnvConfig.max_steps)
 
-# -----------------------------------------------------------------------------
-# scripted expert
-
-
-def _around(p, target, c, radius, turn=0.6):
-    """Waypoint that goes round the disc (c, radius), the shorter way, if the path p -> target cuts it."""
-    if _seg_dist(c, p, target) >= radius:
-        return target
-    rel = p - c
-    side = 1.0 if rel[0] * (target - c)[1] - rel[1] * (target - c)[0] > 0 else -1.0
-    ca, sa = math.cos(side * turn), math.sin(side * turn)
-    rot = np.array([ca * rel[0] - sa * rel[1], sa * rel[0] + ca * rel[1]])
-    return c + rot / max(np.linalg.norm(rot), 1e-9) * (radius + 4.0)
-
-
-def expert_action(env, rng=None, noise=0.0, task=None):
-    """Scripted pusher for the instructed task (or `task`): go behind the block on the block-to-goal
-    line (around it and the other blocks), push along the line, and when the contact drifts off the
-    line step back and re-approach. Adds N(0, noise^2) to the step (then needs rng). float32 (2,), in the
-    env's action semantics: the step, or the target it reaches (cfg.action "target")."""
-    cfg = env.cfg
-    bi, gi = divmod(env.task if task is None else task, cfg.n_goals)
-    h, r = cfg.block_size / 2, cfg.agent_radius
-    orbit = h * math.sqrt(2) + r + 6.0  # clear of the block's corners
-    p, b, g = np.array(env.agent.position), np.array(env.blocks[bi].position), np.asarray(env.goals[gi])
-    u = (g - b) / max(np.linalg.norm(g - b), 1e-9)
-    n = np.array([-u[1], u[0]])
-    rel = p - b
-    along, lat, dist = rel @ u, rel @ n, np.linalg.norm(rel)
-    if along < -h and abs(lat) < 0.4 * h and dist < orbit + 4.0:
-        target = p + cfg.max_step_size * u - 0.5 * lat * n      # push, steering back onto the line
-    elif dist < orbit - 2.0:
-        target = b + rel / max(dist, 1e-9) * (orbit + 4.0)      # close but off the line: step back
-    else:
-        target = _around(p, b - orbit * u, b, orbit - 1.0)      # go behind the block
-        for k, other in enumerate(env.blocks):
-            if k != bi:
-                target = _around(p, target, np.array(other.position), orbit)
-    a = (target - p) / cfg.max_step_size
-    a = a / max(1.0, np.abs(a).max())
-    if noise > 0:
-        a = np.clip(a + noise * rng.standard_normal(2), -1.0, 1.0)
-    if cfg.action == "target":  # the point the step reaches, in the observation's [-1, 1] coordinates
-        lo, hi = cfg.agent_radius, cfg.arena - cfg.agent_radius
-        a = np.clip(p + a * cfg.max_step_size, lo, hi) * (2.0 / cfg.arena) - 1.0
-    return a.astype(np.float32)
-
-# -----------------------------------------------------------------------------
-# seeds and datasets
-
-
-def demo_seeds(seed, n):
-    n_bases = EVAL_SEED_OFFSET // _SEEDS_PER_BASE
-    if not (0 <= seed < n_bases and 0 <= n <= _SEEDS_PER_BASE):
-        raise ValueError(f"seed={seed} must be in [0, {n_bases}) and n={n} in [0, {_SEEDS_PER_BASE}]")
-    return [seed * _SEEDS_PER_BASE + i for i in range(n)]
-
-
-def eval_seeds(seed, n):
-    return [EVAL_SEED_OFFSET + s for s in demo_seeds(seed, n)]
-
-
-def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0, progress=None):
-    """n_demos successful expert episodes on demo_seeds(seed, ...), one row per visited state (terminal
-    state excluded): pixels uint8 (N, S, S, 3), objects float32 (N, n_objects, OBJECT_DIM), agent float32
-    (N, 2), instruction int64 (N, L), task, cue_task, episode int64 (N,), actions float32 (N, T, 2) = the
-    actions executed from that state on (the expert's, noise included, so they replay exactly), padded
-    past the episode's end with "stand still" (a zero step, or the last target again), action_is_pad
-    bool (N, T); and episode_seed int64 (n_demos,). An episode the expert
-    fails is skipped for the next seed. Cached in cache_dir as .npz keyed by a hash of all arguments (an
-    unreadable cache file, e.g. truncated, is generated again with a warning naming it); progress=None shows a
-    tqdm bar only on a tty."""
-    if n_demos < 1 or horizon < 1:
-        raise ValueError(f"n_demos={n_demos} and horizon={horizon} must be >= 1")
-    key = json.dumps({"cfg": asdict(cfg), "n": n_demos, "T": horizon, "seed": seed, "noise": noise,
-                      "v": DATA_VERSION}, sort_keys=True)
-    path = Path(cache_dir) / f"push_{hashlib.sha1(key.encode()).hexdigest()[:16]}.npz"
-    if path.exists():
-        try:
-            with np.load(path) as f:
-                data = {k: f[k] for k in f.files}
-            wrong = _dataset_problem(data, cfg, n_demos, horizon)
-            if not wrong:
-                return data
-            warnings.warn(f"dataset cache {path} is not a dataset of these settings ({wrong}); generating it again",
-                          stacklevel=2)
-        except (zipfile.BadZipFile, EOFError, ValueError, zlib.error, OSError) as e:  # a cache: made again, not mended
-            warnings.warn(f"dataset cache {path} is unreadable ({type(e).__name__}: {e}); generating it again",
-                          stacklevel=2)
-    env, episodes, ep_seeds = PushEnv(cfg), [], []
-    with tqdm(total=n_demos, disable=None if progress is None else not progress, desc="demos") as bar:
-        for s in demo_seeds(seed, _SEEDS_PER_BASE):
-            if len(ep_seeds) == n_demos:
-                break
-            obs, info = env.reset(seed=s)
-            rng, frames, acts, done = np.random.default_rng([seed, s]), [], [], False
-            while not done:
-                frames.append(obs)
-                acts.append(expert_action(env, rng, noise))
-                obs, _, term, trunc, info = env.step(acts[-1])
-                done = term or trunc
-            if not info["success"]:
-                continue
-            L = len(acts)
-            idx = np.arange(L)[:, None] + np.arange(horizon)                               # (L, T)
-            still = np.zeros(2, np.float32) if cfg.action == "delta" else acts[-1]
-            padded = np.concatenate([np.stack(acts), np.tile(still, (horizon, 1))])         # (L + T, 2)
-            episodes.append({"pixels": np.stack([f["pixels"] for f in frames]),
-                             "objects": np.stack([f["objects"] for f in frames]),
-                             "agent": np.stack([f["agent"] for f in frames]),
-                             "instruction": np.repeat(obs["instruction"][None], L, 0),
-                             "task": np.full(L, info["task"], np.int64),
-                             "cue_task": np.full(L, info["cue_task"], np.int64),
-                             "episode": np.full(L, len(ep_seeds), np.int64),
-                             "actions": padded[idx], "action_is_pad": idx >= L})
-            ep_seeds.append(s)
-            bar.update(1)
-    data = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
-    data["episode_seed"] = np.array(ep_seeds, np.int64)
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")  # write then rename: parallel runs may race
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(tmp, **data)
-        os.replace(tmp, path)
-    except OSError as e:  # a full or read-only folder: the data are here, only the cache is lost
-        tmp.unlink(missing_ok=True)
-        warnings.warn(f"dataset cache {path} cannot be written ({type(e).__name__}: {e}); the data are used "
-                      f"uncached and generated again next time: free space there, or choose another folder "
-                      f"(train.py --data-dir)", stacklevel=2)
-    return data
-
-
-def _dataset_problem(data, cfg, n_demos, horizon):
-    """What makes `data` other than generate_dataset's output for these arguments ('' if nothing): a missing
-    or extra key, a dtype, a shape, or a value that is not finite."""
-    S, N = cfg.image_size, len(data.get("task", ()))
-    want = {"pixels": (np.uint8, (N, S, S, 3)), "objects": (np.float32, (N, cfg.n_objects, OBJECT_DIM)),
-            "agent": (np.float32, (N, AGENT_DIM)), "instruction": (np.int64, (N, MAX_INSTR_LEN)),
-            "task": (np.int64, (N,)), "cue_task": (np.int64, (N,)), "episode": (np.int64, (N,)),
-            "actions": (np.float32, (N, horizon, ACTION_DIM)), "action_is_pad": (np.bool_, (N, horizon)),
-            "episode_seed": (np.int64, (n_demos,))}
-    if set(data) != set(want):
-        missing, extra = sorted(set(want) - set(data)), sorted(set(data) - set(want))
-        return "; ".join(([f"lacks {', '.join(missing)}"] if missing else []) +
-                         ([f"holds unknown {', '.join(extra)}"] if extra else []))
-    for k, (dtype, shape) in want.items():
-        if data[k].dtype != dtype or data[k].shape != shape:
-            return f"{k} is {data[k].dtype} {data[k].shape}, expected {np.dtype(dtype)} {shape}"
-        if data[k].dtype.kind == "f" and not np.isfinite(data[k]).all():
-            return f"{k} holds NaN or inf"
-    return ""
-
 
 if __name__ == "__main__":
-    # a filmstrip of the expert solving one task in each regime
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    regimes = [EnvConfig(regime=r, rho=0.3 if r == "graded" else 0.0) for r in REGIMES]
-    n_frames = 8
-    fig = plt.figure(figsize=(1.6 * n_frames, 2.1 * len(regimes)))
-    for sub, cfg, seed in zip(fig.subfigures(len(regimes), 1), regimes, eval_seeds(0, len(regimes))):
-        env = PushEnv(cfg, render_mode="rgb_array")
-        obs, info = env.reset(seed=seed)
-        frames, done = [env.render()], False
-        while not done:
-            obs, _, term, trunc, info = env.step(expert_action(env))
-            frames.append(env.render())
-            done = term or trunc
-        text = detokenize(obs["instruction"])
-        sub.suptitle(f"{cfg.regime}{f' rho={cfg.rho}' if cfg.regime == 'graded' else ''}: '{text}' "
-                     f"(task {info['task']}, cue says {info['cue_task']}), success={info['success']}", fontsize=9)
-        for ax, t in zip(sub.subplots(1, n_frames), np.linspace(0, len(frames) - 1, n_frames).round().astype(int)):
-            ax.imshow(frames[t])
-            ax.set_axis_off()
-            ax.set_title(f"t={t}", fontsize=8)
-        print(f"{cfg.regime:13s} '{text}' steps={env.steps} success={info['success']}")
-    out = sys.argv[1] if len(sys.argv) > 1 else "toy_env_filmstrip.png"
-    fig.savefig(out, dpi=80)
-    print(f"wrote {out}")
+    # each regime's H(l | v), and one scene of each as the policy sees it
+    for cfg in [EnvConfig(regime=r, rho=0.3 if r == "graded" else 0.0) for r in REGIMES]:
+        env = PushEnv(cfg)
+        obs, info = env.reset(seed=0)
+        print(f"{cfg.regime:13s} H(task | v) = {task_entropy(cfg):.3f} nats; scene 0: "
+              f"'{detokenize(obs['instruction'])}' (the cue says task {info['cue_task']}); "
+              f"objects {obs['objects'].shape}, pixels {obs['pixels'].shape}")

@@ -29,18 +29,19 @@ import time
 import numpy as np
 import torch
 
-import distributed
 import evaluate
-import lerobot
 import pretrain
-import report
-import runs
+import toy_data
 import toy_env
-from config import (NOT_FLAGS, RunConfig, command_configs, field_help, from_stored, head_config, method_config,
-                    section, stored_defaults, vlm_config)
-from evaluate import closed_loop, load_data, rate, to_model_inputs
+from config import RunConfig, from_stored, head_config, method_config, vlm_config
+from ecosystem import lerobot_format
+from evaluate import closed_loop, rate
 from langforce import MODES, LangForcePolicy
+from machinery import distributed, folders, pool, report, videos
+from machinery.checkpoints import TrainingState, resume_from, save_checkpoint
+from machinery.flags import NOT_FLAGS, add_config_flags, command_configs, stored_defaults
 from tiny_vlm import TinyVLM
+from toy_data import load_data, to_model_inputs
 
 # -----------------------------------------------------------------------------
 # model
@@ -48,7 +49,7 @@ from tiny_vlm import TinyVLM
 def make_backbone(cfg: RunConfig):
     if cfg.backbone == "tiny":
         return TinyVLM(vlm_config(cfg))
-    from qwen3vl import Qwen3VLBackbone  # optional dependency: transformers
+    from ecosystem.qwen3vl import Qwen3VLBackbone  # optional dependency: transformers
     if cfg.backbone == "qwen3vl-tiny":
         return Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=cfg.image_size, seed=cfg.seed)
     # float32 weights on every device: the optimizer's updates of a fine-tuning rate are far below bf16's
@@ -57,7 +58,7 @@ def make_backbone(cfg: RunConfig):
         return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_env.VOCAB), resize_to=cfg.resize_to or None,
                                                dtype=torch.float32)
     except ValueError as e:  # a model that cannot be had, or that does not fit: the same for every run
-        raise runs.RunFault(str(e)) from None
+        raise pool.RunFault(str(e)) from None
 
 
 def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
@@ -69,7 +70,7 @@ def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
 
 def load_policy(path: str) -> tuple[LangForcePolicy, RunConfig]:
     """The trained policy of a run's checkpoint.pt (its EMA weights where it kept one), in eval mode."""
-    ck = runs.read_checkpoint(path, "train that run again, or give the checkpoint.pt of another",
+    ck = folders.read_checkpoint(path, "train that run again, or give the checkpoint.pt of another",
                               keys=("config", "model"))
     cfg = from_stored(ck["config"], path)
     policy = make_policy(cfg)
@@ -98,11 +99,11 @@ def param_groups(policy: LangForcePolicy, cfg: RunConfig) -> list[dict]:
 
 def training_data(cfg: RunConfig) -> dict:
     """The demonstrations a run trains on: the toy expert's (evaluate.load_data), or those of the LeRobot v3
-    folder cfg.dataset, read into the same arrays (lerobot.read_dataset: chunked to the horizon, frames
+    folder cfg.dataset, read into the same arrays (lerobot_format.read_dataset: chunked to the horizon, frames
     resized to the world's image_size). ValueError if the folder's actions or objects are not the world's."""
     if not cfg.dataset:
         return load_data(cfg, cfg.n_demos, seed=cfg.seed)
-    data = lerobot.read_dataset(cfg.dataset, cfg.horizon, image_size=cfg.image_size, action=cfg.action)
+    data = lerobot_format.read_dataset(cfg.dataset, cfg.horizon, image_size=cfg.image_size, action=cfg.action)
     rows = data["objects"].shape[1:] if "objects" in data else "none"
     if cfg.obs == "objects" and rows != (cfg.n_objects, toy_env.OBJECT_DIM):
         raise ValueError(f"dataset {cfg.dataset}: the policy reads {cfg.n_objects} object rows of "
@@ -119,28 +120,28 @@ def lr_at(step: int, cfg: RunConfig, peak: float) -> float:
     return peak * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
 
 
-def evaluated(t: runs.Trainee, device: torch.device) -> LangForcePolicy | None:
+def policy_to_evaluate(state: TrainingState, device: torch.device) -> LangForcePolicy | None:
     """The weights to evaluate, on rank 0 (None on the others): under FSDP2, gathered into a plain policy."""
     d = distributed.current()
-    if not t.cfg.fsdp:
-        return (t.ema or t.policy) if d.main else None
-    weights, _ = distributed.full_state(t.model)
+    if not state.cfg.fsdp:
+        return (state.ema or state.policy) if d.main else None
+    weights, _ = distributed.full_state(state.model)
     if not d.main:
         return None
     rng = distributed.rng_state(device)  # make_policy seeds torch: this rank's stream must go on untouched
-    plain = make_policy(t.cfg)
+    plain = make_policy(state.cfg)
     distributed.set_rng_state(rng, device)
     plain.load_state_dict(weights)
     return plain
 
 
-def curve_point(t: runs.Trainee, device: torch.device) -> float | None:
+def curve_point(state: TrainingState, device: torch.device) -> float | None:
     """Closed-loop success on the fixed ID scenes, measured on rank 0 and the same in every rank's log."""
-    judged, success = evaluated(t, device), [None]
-    if judged is not None:
-        judged.eval()
-        success[0] = rate(closed_loop(judged, t.cfg, "train"), lambda e: e["success"])
-        t.policy.train()
+    policy, success = policy_to_evaluate(state, device), [None]
+    if policy is not None:
+        policy.eval()
+        success[0] = rate(closed_loop(policy, state.cfg, "train"), lambda e: e["success"])
+        state.policy.train()
     if distributed.current().world > 1:
         torch.distributed.broadcast_object_list(success)
     return success[0]
@@ -154,9 +155,9 @@ def update_ema(ema: LangForcePolicy, policy: LangForcePolicy, step: int, max_dec
             e.lerp_(p, 1.0 - decay)
 
 
-def check_finite(what: str, value: torch.Tensor, t: runs.Trainee, terms: dict) -> None:
+def check_finite(what: str, value: torch.Tensor, state: TrainingState, terms: dict) -> None:
     if not torch.isfinite(value):
-        raise FloatingPointError(f"{t.cfg.name}: {what} is {value.item()} at step {t.step}: "
+        raise FloatingPointError(f"{state.cfg.name}: {what} is {value.item()} at step {state.step}: "
                                  + ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items()))
 
 
@@ -174,64 +175,65 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
     data = training_data(cfg)
     policy = make_policy(cfg, device="cpu" if cfg.fsdp else cfg.device)  # FSDP2 moves each shard to its GPU
     if pretrained:
-        policy.backbone.load_state_dict(runs.read_checkpoint(pretrained, "delete it to pretrain again", cfg.device))
+        weights = folders.read_checkpoint(pretrained, "delete it to pretrain again", cfg.device)
+        policy.backbone.load_state_dict(weights)
     if d.rank:  # rank 0 keeps the stream of one process; every rank draws the noise of its own share
         torch.manual_seed(distributed.rank_seed(cfg.seed, d.rank))
     # only langforce's loss reaches every parameter (its LLR reads the LM head, which Qwen3-VL does not tie)
     model = distributed.wrap(policy, d, fsdp=cfg.fsdp, find_unused=cfg.mode != "langforce", bf16=cfg.bf16)
-    t = runs.Trainee(cfg, policy, model,
-                opt=torch.optim.AdamW(param_groups(policy, cfg), weight_decay=0.01),  # after wrap: FSDP2's shards
-                ema=copy.deepcopy(policy).requires_grad_(False) if cfg.ema else None,
-                gen=torch.Generator().manual_seed(cfg.seed))  # the same on every rank: each draws the global batch
+    state = TrainingState(
+        cfg, policy, model,
+        opt=torch.optim.AdamW(param_groups(policy, cfg), weight_decay=0.01),  # after wrap: FSDP2's shards
+        ema=copy.deepcopy(policy).requires_grad_(False) if cfg.ema else None,
+        gen=torch.Generator().manual_seed(cfg.seed))  # the same on every rank: each draws the global batch
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     if resume and os.path.exists(ckpt_path):
-        runs.resume_from(t, ckpt_path, device)
+        resume_from(state, ckpt_path, device)
     N, t0 = len(data["task"]), time.time()
     policy.train()
-    while t.step < min(cfg.steps, stop_after or cfg.steps):
-        if runs.stop_requested():  # Ctrl-C: keep every step done so far
-            runs.checkpoint(t, ckpt_path, device)
-            raise runs.Interrupted(f"{cfg.name} at step {t.step} of {cfg.steps} ({ckpt_path})")
-        idx = distributed.share(torch.randint(0, N, (cfg.batch_size,), generator=t.gen).numpy(), d)
-        x, ids, mask, state = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx], data["agent"][idx],
+    while state.step < min(cfg.steps, stop_after or cfg.steps):
+        if pool.stop_requested():  # Ctrl-C: keep every step done so far
+            save_checkpoint(state, ckpt_path, device)
+            raise pool.Interrupted(f"{cfg.name} at step {state.step} of {cfg.steps} ({ckpt_path})")
+        idx = distributed.share(torch.randint(0, N, (cfg.batch_size,), generator=state.gen).numpy(), d)
+        x, ids, mask, agent = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx], data["agent"][idx],
                                               cfg.device)
         actions = torch.as_tensor(data["actions"][idx], device=cfg.device)
-        for g in t.opt.param_groups:
-            g["lr"] = lr_at(t.step, cfg, g["peak"])
+        for g in state.opt.param_groups:
+            g["lr"] = lr_at(state.step, cfg, g["peak"])
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            own = model(x, ids, mask, actions, state=state)
+            losses = model(x, ids, mask, actions, state=agent)
         # the logged terms: means over the whole global batch, the same on every rank (so is the check below)
-        terms = dict(zip(own, distributed.mean_over_ranks(torch.stack([v.detach().float().to(device)
-                                                                       for v in own.values()])).unbind()))
-        check_finite("loss", terms["total"], t, terms)
-        t.opt.zero_grad(set_to_none=True)
-        own["total"].backward()  # DDP and FSDP2 average the gradients over the ranks here
+        means = distributed.mean_over_ranks(torch.stack([v.detach().float().to(device) for v in losses.values()]))
+        terms = dict(zip(losses, means.unbind()))
+        check_finite("loss", terms["total"], state, terms)
+        state.opt.zero_grad(set_to_none=True)
+        losses["total"].backward()  # DDP and FSDP2 average the gradients over the ranks here
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
         if hasattr(grad_norm, "full_tensor"):  # FSDP2: a replicated DTensor, the norm over all shards
             grad_norm = grad_norm.full_tensor()
-        check_finite("gradient norm", grad_norm, t, terms)  # before the step: NaN weights fail far from here
-        t.opt.step()
-        t.step += 1
-        if t.ema is not None:
-            update_ema(t.ema, policy, t.step, cfg.ema)
+        check_finite("gradient norm", grad_norm, state, terms)  # before the step: NaN weights fail far from here
+        state.opt.step()
+        state.step += 1
+        if state.ema is not None:
+            update_ema(state.ema, policy, state.step, cfg.ema)
         for k, v in terms.items():
-            t.sums[k] = t.sums.get(k, 0.0) + v.item()
-        on_curve = cfg.eval_every and t.step % cfg.eval_every == 0
-        if t.step % log_every == 0 or t.step == cfg.steps or on_curve:
-            n = t.step - (t.log[-1]["step"] if t.log else 0)
-            t.log.append(dict(step=t.step, **{k: v / n for k, v in t.sums.items()}))
-            t.sums = {}
+            state.sums[k] = state.sums.get(k, 0.0) + v.item()
+        on_curve = cfg.eval_every and state.step % cfg.eval_every == 0
+        if state.step % log_every == 0 or state.step == cfg.steps or on_curve:
+            n = state.step - (state.log[-1]["step"] if state.log else 0)
+            state.log.append(dict(step=state.step, **{k: v / n for k, v in state.sums.items()}))
+            state.sums = {}
             if on_curve:  # the learning curve
-                t.log[-1]["id_success"] = curve_point(t, device)
-            if t.step % (log_every * 20) == 0 and d.main:
-                print(f"  {cfg.name} step {t.step}/{cfg.steps} " + " ".join(
-                    f"{k} {v:.3f}" for k, v in t.log[-1].items() if k != "step") + f" ({time.time() - t0:.0f}s)",
-                    flush=True)
-        if t.step % ckpt_every == 0 or t.step == cfg.steps or t.step == stop_after:
-            runs.checkpoint(t, ckpt_path, device)
+                state.log[-1]["id_success"] = curve_point(state, device)
+            if state.step % (log_every * 20) == 0 and d.main:
+                terms_now = " ".join(f"{k} {v:.3f}" for k, v in state.log[-1].items() if k != "step")
+                print(f"  {cfg.name} step {state.step}/{cfg.steps} {terms_now} ({time.time() - t0:.0f}s)", flush=True)
+        if state.step % ckpt_every == 0 or state.step == cfg.steps or state.step == stop_after:
+            save_checkpoint(state, ckpt_path, device)
     policy.eval()
-    judged = evaluated(t, device)
-    return None if judged is None else judged.eval()
+    trained = policy_to_evaluate(state, device)
+    return None if trained is None else trained.eval()
 
 
 # -----------------------------------------------------------------------------
@@ -243,9 +245,9 @@ def run_one(job: tuple) -> dict | None:
     torch.set_num_threads(1)
     metrics_path = os.path.join(out_dir, "metrics.json")
     if resume and os.path.exists(metrics_path):
-        return runs.load_stored(metrics_path, cfg.saved())
+        return folders.load_stored(metrics_path, cfg.saved())
     t0 = time.time()
-    with distributed.main_first():  # rank 0 fills the data cache, the others read it
+    with distributed.rank0_first():  # rank 0 fills the data cache, the others read it
         training_data(cfg)  # generated (or read from the cache) here, to time it apart
     t_data = time.time()
     policy = train_policy(cfg, out_dir, resume=resume, pretrained=pretrained if cfg.pretrain else None)
@@ -256,10 +258,10 @@ def run_one(job: tuple) -> dict | None:
     log = torch.load(os.path.join(out_dir, "checkpoint.pt"), weights_only=True)["log"]
     metrics = dict(config=cfg.saved(), log=log, **evaluate.all_measures(policy, cfg),
                    fm_post_final=float(np.mean([e["fm_post"] for e in log[-4:]])))
-    runs.save_json(metrics, metrics_path)
+    folders.save_json(metrics, metrics_path)
     # wall times apart from the metrics, which stay bit-identical for the same seed
-    runs.save_json(dict(data=t_data - t0, train=t_train - t_data, evaluate=time.time() - t_train),
-                   os.path.join(out_dir, "seconds.json"))
+    folders.save_json(dict(data=t_data - t0, train=t_train - t_data, evaluate=time.time() - t_train),
+                      os.path.join(out_dir, "seconds.json"))
     why = report.divergence(metrics)
     print(f"  done {cfg.name} ({cfg.regime}, rho {cfg.rho:g}{', pretrained' if cfg.pretrain else ''}) in "
           f"{time.time() - t0:.0f}s: ID choice {metrics['intent_train_words']:.2f}, words score "
@@ -272,17 +274,18 @@ def run_one(job: tuple) -> dict | None:
 
 def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
             deadline: float | None = None) -> list[dict]:
-    """Every config in its run folder, in parallel one-thread processes (runs.run_parallel), after the
+    """Every config in its run folder, in parallel one-thread processes (pool.run_parallel), after the
     pretraining they share. Under torchrun (workers 1) all ranks train each run together, one run after the
     other; rank 0 gets the results, the others Nones. A run that diverged is None in the results (it was
-    reported); after Ctrl-C, runs.Interrupted says what each run saved."""
-    with distributed.main_first():  # rank 0 pretrains (or finds the cache), the others read its checkpoint
+    reported); after Ctrl-C, pool.Interrupted says what each run saved."""
+    with distributed.rank0_first():  # rank 0 pretrains (or finds the cache), the others read its checkpoint
         pretrained = pretrain.pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
     d = distributed.current()
     if d.main:
-        print(f"{len(cfgs)} runs on {workers} worker(s)" + (f" x {d.world} ranks" if d.world > 1 else ""), flush=True)
-    jobs = [(c, runs.run_folder(c, out_dir), resume, pretrained) for c in cfgs]
-    return runs.run_guarded(run_one, jobs, workers, deadline)
+        ranks = f" x {d.world} ranks" if d.world > 1 else ""
+        print(f"{len(cfgs)} runs on {workers} worker(s){ranks}", flush=True)
+    jobs = [(c, folders.run_folder(c, out_dir), resume, pretrained) for c in cfgs]
+    return pool.run_guarded(run_one, jobs, workers, deadline)
 
 
 # -----------------------------------------------------------------------------
@@ -308,14 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ambiguous", action="store_true", help="train on ambiguous data (--regime ambiguous)")
     p.add_argument("--methods", default="baseline,vision_only,langforce", help=f"comma-separated modes of {MODES}")
     p.add_argument("--seeds", default="0,1", help="comma-separated seeds")
-    groups, docs, default = {}, field_help(RunConfig), RunConfig()
-    for f in dataclasses.fields(RunConfig):
-        if f.name in NOT_FLAGS:
-            continue
-        g = groups.get(section(f.name)) or groups.setdefault(section(f.name), p.add_argument_group(section(f.name)))
-        kind = dict(action=argparse.BooleanOptionalAction) if f.type is bool else dict(type=f.type)
-        g.add_argument("--" + f.name.replace("_", "-"), default=getattr(default, f.name),
-                       help=docs[f.name].replace("%", "%%"), **kind)
+    add_config_flags(p)
     g = p.add_argument_group("the command")
     g.add_argument("--config", default=None, help="a stored config (a run's metrics.json, or the config alone as "
                                                  "JSON): its settings are the defaults; flags given still win")
@@ -327,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write GIFs of the first N closed-loop episodes of each split, for the first seed of each "
                         "method (out/videos), and the filmstrip's episode side by side")
     g.add_argument("--data-dir", default=None, help="the caches of expert datasets and pretrained backbones "
-                                                   f"(default ${evaluate.DATA_DIR}, else data/ here)")
+                                                   f"(default ${toy_data.DATA_DIR}, else data/ here)")
     g.add_argument("--resume", action="store_true",
                    help="continue interrupted runs from their checkpoints, and reuse finished ones; refused if a "
                         "stored run was made with other settings")
@@ -375,12 +371,12 @@ def parse_args(argv=None):
     except ValueError as e:
         p.error(str(e))
     args.name = args.base.regime if args.base.regime != "graded" else f"rho{args.base.rho:g}"
-    args.out = args.out or os.path.join("runs", args.name + ("_quick" if args.quick else ""))
+    args.out = args.out or folders.command_folder(args.base, RunConfig(), args.name, QUICK if args.quick else {})
     if args.video < 0:
         p.error(f"--video must be an integer >= 0, got {args.video}")
-    args.data_dir = args.data_dir or evaluate.data_dir()
+    args.data_dir = args.data_dir or toy_data.data_dir()
     try:
-        runs.check_folders([(c.saved(), runs.run_folder(c, args.out)) for c in args.cfgs], args.out, args.data_dir,
+        folders.check_folders([(c.saved(), folders.run_folder(c, args.out)) for c in args.cfgs], args.out, args.data_dir,
                            args.resume, args.overwrite)
     except ValueError as e:
         p.error(str(e))
@@ -390,20 +386,20 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     distributed.setup(args.base.device)  # joins the torchrun job, if any
-    data_dir = os.environ.get(evaluate.DATA_DIR)
-    os.environ[evaluate.DATA_DIR] = args.data_dir  # read here and by the spawned workers
+    data_dir = os.environ.get(toy_data.DATA_DIR)
+    os.environ[toy_data.DATA_DIR] = args.data_dir  # read here and by the spawned workers
     try:
         if not distributed.current().main:
             return run_main(args)
         try:  # the folder is this command's until it ends; checked again under the lock (a command may
-            with runs.Lock(args.out):  # have written it since the flags were read)
+            with folders.Lock(args.out):  # have written it since the flags were read)
                 if not args.resume:
-                    runs.check_foreign([(c.saved(), runs.run_folder(c, args.out)) for c in args.cfgs],
-                                       overwrite=args.overwrite)
+                    jobs = [(c.saved(), folders.run_folder(c, args.out)) for c in args.cfgs]
+                    folders.refuse_other_results(jobs, overwrite=args.overwrite)
                 return run_main(args)
-        except (runs.FolderError, runs.RunFault) as e:
+        except (folders.FolderError, pool.RunFault) as e:
             sys.exit(f"train.py: error: {e}")
-        except runs.Interrupted as e:  # the lock is released: the --resume line can run at once
+        except pool.Interrupted as e:  # the lock is released: the --resume line can run at once
             given = [a for a in (sys.argv[1:] if argv is None else argv) if a not in ("--resume", "--overwrite")]
             print(f"interrupted: {e}\nto continue: python train.py {shlex.join(given + ['--resume'])}",
                   file=sys.stderr, flush=True)
@@ -411,27 +407,9 @@ def main(argv=None):
     finally:
         distributed.teardown()
         if data_dir is None:
-            os.environ.pop(evaluate.DATA_DIR, None)
+            os.environ.pop(toy_data.DATA_DIR, None)
         else:
-            os.environ[evaluate.DATA_DIR] = data_dir
-
-
-GIF_KEY = "dark disc: the agent; grey discs: the goal zones; the other disc: the cue mark on the floor"
-
-
-def write_videos(base: RunConfig, methods: list[str], seed: int, out: str, n: int) -> None:
-    """--video N: the first n closed-loop episodes of every split, of each method's run of `seed`, as GIFs
-    in out/videos, played at the env's render_fps."""
-    for m in methods:
-        policy, cfg = load_policy(os.path.join(runs.run_folder(dataclasses.replace(base, mode=m, seed=seed), out),
-                                               "checkpoint.pt"))
-        for split, i in ((s, i) for s in toy_env.SPLITS for i in range(n)):
-            ep = evaluate.record_episode(policy, cfg, split, episode=i)
-            cue = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if ep["cue"] else "no cue"
-            report.gif([(f"{m}, seed {seed}", ep["frames"], ep["outcome"])], f'"{ep["words"]}"',
-                       os.path.join(out, "videos", f"{m}_s{seed}_{split}_{i}.gif"),
-                       toy_env.PushEnv.metadata["render_fps"], key=f"split {split}, episode {i}: {cue}")
-    print(f"wrote {n} episode(s) of each split of each method to {out}/videos", flush=True)
+            os.environ[toy_data.DATA_DIR] = data_dir
 
 
 def run_main(args) -> int | None:
@@ -449,27 +427,10 @@ def run_main(args) -> int | None:
         return 1
     cfgs, results = [c for c, _ in kept], [r for _, r in kept]
     methods = [m for m in methods if any(c.mode == m and c.seed == args.seed_list[0] for c in cfgs)]  # filmstrip
-    table = report.report(results, [runs.run_folder(c, out) for c in cfgs], out,
+    table = report.report(results, [folders.run_folder(c, out) for c in cfgs], out,
                           f"LangForce on the toy world: {args.name} data", f"Regime {base.regime} (rho {base.rho})",
                           f"{base.steps} steps, {base.eval_episodes} episodes per split", time.time() - t0)
-    # the collapse on ambiguous scenes (the words are all there is), the shortcut on counterfactual ones
-    pair, split = (("baseline", "vision_only"), "train") if base.regime == "ambiguous" else \
-        (("baseline", "langforce"), "cf_both")
-    if set(pair) <= set(methods):
-        rows = []
-        for m in pair:
-            folder = runs.run_folder(dataclasses.replace(base, mode=m, seed=args.seed_list[0]), out)
-            ep = evaluate.record_episode(*load_policy(os.path.join(folder, "checkpoint.pt")), split)
-            rows.append((m, ep["frames"], ep["outcome"]))
-        what = f"the cue says {ep['cue'][0]} block to {ep['cue'][1]} goal" if split.startswith("cf_") else \
-            f"regime {base.regime}: the cue {'tells' if base.regime == 'deterministic' else 'does not tell'} the task"
-        report.filmstrip(rows, f'Episode of split {split}: the words say "{ep["words"]}"; {what}',
-                         os.path.join(out, f"{split}_filmstrip.png"), key=ep["key"])
-        if args.video:  # the same episode as a video, side by side
-            report.gif(rows, f'the words: "{ep["words"]}"', os.path.join(out, f"{split}_side_by_side.gif"),
-                       toy_env.PushEnv.metadata["render_fps"], key=f"split {split}, {what}\n{GIF_KEY}")
-    if args.video:
-        write_videos(base, methods, args.seed_list[0], out, args.video)
+    videos.show_episodes(base, methods, args.seed_list[0], out, args.video, load_policy)
     print(f"\n{table}\n\nwrote {out}/metrics.json, {out}/results.md and plots ({time.time() - t0:.0f} s)")
     if diverged:
         print(f"{len(diverged)} of {len(diverged) + len(results)} runs diverged and are left out: "

@@ -18,6 +18,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import toy_data  # noqa: E402
 import toy_env  # noqa: E402
 
 DEMOS_PER_S_TARGET = 100 / 6.0
@@ -55,7 +56,7 @@ def main():
     n_demos = 500
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
-        data = toy_env.generate_dataset(toy_env.EnvConfig(), n_demos, horizon=8, seed=0, cache_dir=tmp,
+        data = toy_data.generate_dataset(toy_env.EnvConfig(), n_demos, horizon=8, seed=0, cache_dir=tmp,
                                         progress=True)  # a bar on stderr while the demos are generated
         dt = time.perf_counter() - t
     print(f"expert demos/s (generate_dataset, {n_demos} demos, {len(data['task'])} samples):    "

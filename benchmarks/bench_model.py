@@ -177,7 +177,7 @@ def qwen_shared_against_two_passes(steps: int) -> None:
     """The LangForce step on the tiny random Qwen3-VL: transformers' key-value cache over the vision block
     against two full passes (and the baseline), time and FLOPs."""
     try:
-        from qwen3vl import Qwen3VLBackbone
+        from ecosystem.qwen3vl import Qwen3VLBackbone
     except ImportError:
         print("\n[qwen3vl-tiny] skipped: transformers is not installed")
         return

@@ -5,7 +5,7 @@
 evaluate.rollout steps many envs in lockstep and feeds the policy batches; a user's loop makes one env with
 gymnasium.make("LangForcePush-v0", ...) and calls the policy's `act` on one observation at a time. Both
 must give the same success rate, or the batched figures would drift from what the env does. The loop runs
-on scenes the evaluation never uses (toy_env.SEEDS['gym_loop_check']), the batched
+on scenes the evaluation never uses (toy_data.SEEDS['gym_loop_check']), the batched
 evaluation on the same scenes and on its usual ones, each with a 95% Wilson interval: the three should
 overlap. Sampling noise differs between the two paths (one generator draws for a batch, the other for one
 observation), so they agree in distribution, not episode by episode.
@@ -20,11 +20,13 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import toy_data  # noqa: E402
 import toy_env  # noqa: E402
-from evaluate import policy_fn, rollout, to_model_inputs  # noqa: E402
+from evaluate import policy_fn, rollout  # noqa: E402
+from toy_data import to_model_inputs  # noqa: E402
 from train import RunConfig, load_policy  # noqa: E402
 
-UNUSED_BASE = toy_env.SEEDS["gym_loop_check"]  # a base seed of toy_env.eval_seeds that no measure uses
+UNUSED_BASE = toy_data.SEEDS["gym_loop_check"]  # a base seed of toy_data.eval_seeds that no measure uses
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -66,7 +68,7 @@ def main(argv=None):
         policy, cfg = load_policy(path)
     except ValueError as e:
         p.error(str(e))
-    seeds = toy_env.eval_seeds(UNUSED_BASE, args.episodes)
+    seeds = toy_data.eval_seeds(UNUSED_BASE, args.episodes)
     rows = [("gymnasium loop, unused scenes", gym_loop(policy, cfg, seeds))]
     for name, base in (("batched evaluate, same scenes", UNUSED_BASE), ("batched evaluate, its own scenes", 0)):
         ep = rollout(policy_fn(policy, seed=1), cfg.env_config("train"), args.episodes, seed=base,

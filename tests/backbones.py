@@ -70,7 +70,7 @@ class QwenCase(Case):
     words: tuple
 
     def policy(self, mode: str = "langforce", seed: int = 0, **kw) -> LangForcePolicy:
-        from qwen3vl import Qwen3VLBackbone  # optional dependency: transformers
+        from ecosystem.qwen3vl import Qwen3VLBackbone  # optional dependency: transformers
         backbone = Qwen3VLBackbone.tiny_random(list(self.words), image_size=self.image_size, seed=seed,
                                                max_instr_len=8)
         torch.manual_seed(seed)

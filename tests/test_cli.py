@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-import report
+from machinery import report
 import train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

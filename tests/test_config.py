@@ -9,6 +9,7 @@ import os
 import pytest
 
 import config
+from machinery.flags import NOT_FLAGS
 import toy_env
 import train
 from config import RunConfig
@@ -57,7 +58,7 @@ def test_every_field_is_a_flag_with_help_and_its_default():
     flags = {a.dest: a for a in p._actions}
     default = RunConfig()
     for f in dataclasses.fields(RunConfig):
-        if f.name in config.NOT_FLAGS:
+        if f.name in NOT_FLAGS:
             continue
         assert f.name in flags, f"--{f.name.replace('_', '-')} is missing"
         assert flags[f.name].help and flags[f.name].default == getattr(default, f.name)
@@ -71,7 +72,7 @@ def test_each_flag_parses_its_own_default():
     """The flag of every field takes its default written out, and gives back the same config."""
     base = train.parse_args(["--methods", "baseline", "--seeds", "0"]).cfgs[0]
     for f in dataclasses.fields(RunConfig):
-        if f.name in config.NOT_FLAGS:
+        if f.name in NOT_FLAGS:
             continue
         value = getattr(base, f.name)
         argv = [f"--{'' if value else 'no-'}{f.name.replace('_', '-')}"] if f.type is bool else \

@@ -23,10 +23,11 @@ import torch
 import torch.multiprocessing as mp
 
 import config
-import distributed
-import runs
+from machinery import distributed
+from machinery import folders
 import train
-from evaluate import all_measures, load_data, to_model_inputs
+from evaluate import all_measures
+from toy_data import load_data, to_model_inputs
 
 WORLD = 2
 CFG = train.RunConfig(mode="langforce", regime="ambiguous", steps=4, batch_size=8, n_demos=6, eval_episodes=2,
@@ -127,7 +128,7 @@ def test_a_resumed_two_rank_run_ends_where_an_uninterrupted_one_ends(two_ranks, 
 
 def test_rank_0_alone_evaluates_and_gets_what_one_process_gets_from_the_same_weights(two_ranks, monkeypatch):
     monkeypatch.chdir(two_ranks)
-    metrics = runs.load_stored("runs/whole/metrics.json", CFG.saved())
+    metrics = folders.load_stored("runs/whole/metrics.json", CFG.saved())
     policy = train.make_policy(CFG)
     policy.load_state_dict(stored("runs/whole")["model"])
     alone = all_measures(policy.eval(), CFG)

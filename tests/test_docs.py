@@ -5,6 +5,7 @@ import re
 
 import pytest
 
+import config
 import dit
 import evaluate
 import langforce
@@ -15,7 +16,7 @@ import train
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER_TITLE = "LangForce: Bayesian Decomposition of Vision Language Action Models via Latent Action Queries"
 PUBLIC = [langforce.LangForcePolicy, langforce.LangForceConfig, langforce.Backbone, langforce.BranchOutput,
-          tiny_vlm.TinyVLM, tiny_vlm.VLMConfig, dit.DiTConfig, dit.FlowMatchingHead, evaluate.EvalConfig,
+          tiny_vlm.TinyVLM, tiny_vlm.VLMConfig, dit.DiTConfig, dit.FlowMatchingHead, config.EvalConfig,
           train.RunConfig, queries.LatentActionQueries]
 
 
@@ -28,7 +29,7 @@ def test_a_public_class_has_a_docstring_of_its_own(cls):
 
 
 def test_the_qwen3vl_classes_have_docstrings_of_their_own():
-    qwen3vl = pytest.importorskip("qwen3vl")
+    qwen3vl = pytest.importorskip("ecosystem.qwen3vl")
     for cls in (qwen3vl.Qwen3VLBackbone, qwen3vl.AdapterConfig):
         test_a_public_class_has_a_docstring_of_its_own(cls)
 
@@ -96,12 +97,23 @@ def test_the_readme_quotes_the_claims_studys_constants():
     assert "the hour" not in claims.__file__ and "fit the hour" not in open(claims.__file__).read()
 
 
-def test_every_declared_marker_is_used_and_none_is_deselected():
+def test_ci_runs_every_tier_of_the_tests():
+    """The README's `python -m pytest` runs the fast tier (addopts deselects the markers of pytest.ini);
+    .ci/run runs that command as the README writes it, and then each deselected marker's tier by itself,
+    so no test is left out of CI. Every declared marker is used by some test."""
     import configparser
     ini = configparser.ConfigParser()
     ini.read(os.path.join(ROOT, "pytest.ini"))
-    assert "-m" not in ini["pytest"].get("addopts", "").split()  # the README: no test is marked slow
+    addopts = ini["pytest"].get("addopts", "")
     markers = [line.split(":")[0].strip() for line in ini["pytest"].get("markers", "").splitlines() if line.strip()]
+    deselected = re.findall(r"-m\s+['\"]?not (\w+)", addopts)
+    assert set(deselected) <= set(markers) and markers, "every deselected tier is a declared marker"
     used = "".join(open(os.path.join(ROOT, "tests", f)).read() for f in os.listdir(os.path.join(ROOT, "tests"))
                    if f.endswith(".py"))
     assert all(f"mark.{m}" in used for m in markers)
+    ci = open(os.path.join(ROOT, ".ci", "run")).read()
+    readme = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
+    command = "pip install -q -r requirements-dev.txt -r requirements-qwen.txt && python -m pytest"
+    assert command in readme and command + "\n" in ci
+    for m in deselected:
+        assert re.search(rf"^python -m pytest -m {m}\b", ci, re.M), f".ci/run does not run the {m} tier"

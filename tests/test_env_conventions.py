@@ -10,7 +10,8 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import RecordEpisodeStatistics
 
 import toy_env
-from toy_env import OBJECT_DIM, EnvConfig, PushEnv, encode_instruction, expert_action, tokenize
+from toy_data import expert_action
+from toy_env import OBJECT_DIM, EnvConfig, PushEnv, encode_instruction, tokenize
 
 
 def test_registered_with_the_worlds_step_limit():

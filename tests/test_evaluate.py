@@ -2,15 +2,18 @@
 import numpy as np
 import pytest
 
+import toy_data
 import toy_env
-from evaluate import EvalConfig, caption_dataset, expert_chunk, intent, rollout
-from toy_env import PAD_ID, EnvConfig, PushEnv, eval_seeds, expert_action, parse_instruction
+from config import EvalConfig
+from evaluate import expert_chunk, intent, rollout
+from toy_data import caption_dataset, eval_seeds, expert_action
+from toy_env import PAD_ID, EnvConfig, PushEnv, parse_instruction
 
 
 def test_captions_are_true_of_the_scene():
     images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous"), 5, seed=3)
     env = toy_env.PushEnv(toy_env.EnvConfig(regime="ambiguous"))
-    for s, cap in zip(toy_env.eval_seeds(3, 5), captions):
+    for s, cap in zip(toy_data.eval_seeds(3, 5), captions):
         env.reset(seed=s)
         st, words = env.get_state(), toy_env.detokenize(cap).split()
         for i in range(0, len(words), 4):  # "the <colour> block <goal>"
@@ -23,7 +26,7 @@ def test_captions_are_true_of_the_scene():
 def test_intent_scores_an_oracle_that_follows_the_words_or_the_scene(follow):
     cfg = EvalConfig(regime="deterministic", eval_episodes=8)
     env = toy_env.PushEnv(cfg.env_config("cf_both"))
-    seeds = toy_env.eval_seeds(0, cfg.eval_episodes)
+    seeds = toy_data.eval_seeds(0, cfg.eval_episodes)
     infos = [env.reset(seed=s)[1] for s in seeds]
     chunks = np.stack([expert_chunk(env, s, info["task" if follow == "words" else "cue_task"], cfg.horizon)
                        for s, info in zip(seeds, infos)])
@@ -120,28 +123,28 @@ def test_the_fixed_scene_seeds_are_pairwise_disjoint_and_the_measures_use_them(m
     monkeypatch.chdir(tmp_path)  # the datasets' cache
     import evaluate
     import train  # the measures of a real (untrained) policy, as run_one calls them
-    asked, real_eval_seeds, real_load = [], toy_env.eval_seeds, evaluate.load_data
-    monkeypatch.setattr(toy_env, "eval_seeds", lambda seed, n: asked.append(("eval_seeds", seed)) or
+    asked, real_eval_seeds, real_load = [], toy_data.eval_seeds, evaluate.load_data
+    monkeypatch.setattr(toy_data, "eval_seeds", lambda seed, n: asked.append(("eval_seeds", seed)) or
                         real_eval_seeds(seed, n))
     monkeypatch.setattr(evaluate, "load_data", lambda cfg, n_demos, seed: asked.append(("demo_seeds", seed)) or
                         real_load(cfg, 2, seed))
     cfg = train.RunConfig(mode="langforce", regime="ambiguous", eval_episodes=2, cmi_states=2, guidance=False)
     evaluate.all_measures(train.make_policy(cfg).eval(), cfg)
-    scene = {k: v for k, v in toy_env.SEEDS.items() if not k.endswith("noise") and not k.startswith("pretrain")}
+    scene = {k: v for k, v in toy_data.SEEDS.items() if not k.endswith("noise") and not k.startswith("pretrain")}
     used = {(space, base) for space, base in asked}
     assert used <= {("demo_seeds", scene["heldout_demos"])} | {("eval_seeds", b) for b in scene.values()}
     assert {b for s, b in used if s == "eval_seeds"} >= {scene["closed_loop"], scene["cmi_scenes"],
                                                           scene["heldout_captions"]}
     # the sets themselves: every base owns its own block of episode seeds, evaluation above all demos
     n = toy_env._SEEDS_PER_BASE
-    sets = {"train (largest run seed)": set(toy_env.demo_seeds(scene["heldout_demos"] - 1, 50)),
-            "train (run seed 0)": set(toy_env.demo_seeds(0, 50))}
-    sets |= {k: set((toy_env.demo_seeds if k == "heldout_demos" else toy_env.eval_seeds)(b, 50))
+    sets = {"train (largest run seed)": set(toy_data.demo_seeds(scene["heldout_demos"] - 1, 50)),
+            "train (run seed 0)": set(toy_data.demo_seeds(0, 50))}
+    sets |= {k: set((toy_data.demo_seeds if k == "heldout_demos" else toy_data.eval_seeds)(b, 50))
              for k, b in scene.items()}
     names = sorted(sets)
     for i, a in enumerate(names):
         for b in names[i + 1:]:
             assert not sets[a] & sets[b], (a, b)
-    assert max(toy_env.demo_seeds(scene["heldout_demos"], n)) < min(toy_env.eval_seeds(0, 1))
+    assert max(toy_data.demo_seeds(scene["heldout_demos"], n)) < min(toy_data.eval_seeds(0, 1))
     assert len(set(scene.values())) == len(scene)  # distinct bases: disjoint blocks of n episodes
 

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 import evaluate
-import export
+from ecosystem import export
+import toy_data
 import toy_env
 import train
 from config import RunConfig
@@ -64,11 +65,11 @@ def test_a_plain_gymnasium_loop_takes_the_batched_evaluations_actions(obs):
                 executed.append(chunk[0, :cfg.n_action_steps])
                 return chunk
             return wrapped
-        ref = evaluate.rollout(recording(evaluate.policy_fn(policy, seed=base + toy_env.SEEDS["closed_loop_noise"])),
+        ref = evaluate.rollout(recording(evaluate.policy_fn(policy, seed=base + toy_data.SEEDS["closed_loop_noise"])),
                                cfg.env_config("train"), n_episodes=1, seed=base, n_action_steps=cfg.n_action_steps,
                                obs=obs)[0]
-        o, info = env.reset(seed=toy_env.eval_seeds(base, 1)[0])
-        lerobot_policy.reset(seed=base + toy_env.SEEDS["closed_loop_noise"])
+        o, info = env.reset(seed=toy_data.eval_seeds(base, 1)[0])
+        lerobot_policy.reset(seed=base + toy_data.SEEDS["closed_loop_noise"])
         actions, done = [], False
         while not done:
             a = lerobot_policy.select_action(export.lerobot_batch(o, env.unwrapped.task_description))

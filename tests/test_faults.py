@@ -11,8 +11,9 @@ import pytest
 import torch
 
 import pretrain
-import runs
+import toy_data
 import train
+from machinery import folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--steps", "2", "--n-demos", "2", "--eval-episodes", "2", "--methods", "baseline", "--seeds", "0",
@@ -51,7 +52,7 @@ def usage_error(argv, capsys) -> str:
 # strict JSON
 
 def test_json_files_are_strict_with_null_for_a_missing_figure():
-    runs.save_json(dict(a=float("nan"), b=[float("inf"), 1.5, (2, -float("inf"))], c=True, d=3), "f.json")
+    folders.save_json(dict(a=float("nan"), b=[float("inf"), 1.5, (2, -float("inf"))], c=True, d=3), "f.json")
     assert strict_load("f.json") == dict(a=None, b=[None, 1.5, [2, None]], c=True, d=3)
 
 
@@ -59,11 +60,11 @@ def test_json_files_are_strict_with_null_for_a_missing_figure():
 # one command per folder
 
 def test_a_folder_belongs_to_one_command_at_a_time():
-    with runs.Lock("x"):
+    with folders.Lock("x"):
         assert open("x/.lock").read().split()[0] == str(os.getpid())
-        with pytest.raises(runs.FolderError, match=rf"^x is in use by process {os.getpid()} \(.*\): wait for it "
+        with pytest.raises(folders.FolderError, match=rf"^x is in use by process {os.getpid()} \(.*\): wait for it "
                                                    r"to end, or give another --out$"):
-            runs.Lock("x").__enter__()
+            folders.Lock("x").__enter__()
         code, line = command(*TINY, "--out", "x")
         assert code == 1 and line.startswith(f"train.py: error: x is in use by process {os.getpid()} (")
     assert not os.path.exists("x/.lock")  # released on exit
@@ -210,7 +211,7 @@ def test_a_cached_dataset_is_checked_for_every_key_dtype_shape_and_finite_value(
     import numpy as np
     import toy_env
     cfg = toy_env.EnvConfig()
-    data = toy_env.generate_dataset(cfg, 2, horizon=8, cache_dir="c", progress=False)
+    data = toy_data.generate_dataset(cfg, 2, horizon=8, cache_dir="c", progress=False)
     path, = [os.path.join("c", f) for f in os.listdir("c")]
     for change, why in [(lambda d: d.pop("actions"), "lacks actions"),
                         (lambda d: d.update(extra=np.zeros(1)), "holds unknown extra"),
@@ -223,7 +224,7 @@ def test_a_cached_dataset_is_checked_for_every_key_dtype_shape_and_finite_value(
         change(bad)
         np.savez_compressed(path, **bad)
         with pytest.warns(UserWarning, match=rf"^dataset cache {path} is not a dataset of these settings \({re.escape(why)}"):
-            again = toy_env.generate_dataset(cfg, 2, horizon=8, cache_dir="c", progress=False)
+            again = toy_data.generate_dataset(cfg, 2, horizon=8, cache_dir="c", progress=False)
         assert again.keys() == data.keys() and all((again[k] == data[k]).all() for k in data)
 
 
@@ -238,7 +239,7 @@ def test_a_full_data_folder_costs_the_cache_not_the_data(monkeypatch):
     with pytest.warns(UserWarning, match=r"^dataset cache c/push_\w+.npz cannot be written \(OSError: \[Errno 28\] No "
                                          r"space left on device\); the data are used uncached and generated again next "
                                          r"time: free space there, or choose another folder \(train.py --data-dir\)$"):
-        data = toy_env.generate_dataset(toy_env.EnvConfig(), 2, horizon=8, cache_dir="c", progress=False)
+        data = toy_data.generate_dataset(toy_env.EnvConfig(), 2, horizon=8, cache_dir="c", progress=False)
     assert len(data["episode_seed"]) == 2 and os.listdir("c") == []
 
 

@@ -10,7 +10,7 @@ import pytest
 matplotlib.use("Agg")
 import matplotlib.figure  # noqa: E402
 
-import report  # noqa: E402
+from machinery import report  # noqa: E402
 import toy_env  # noqa: E402
 
 SPLITS = ("cf_block", "cf_goal", "cf_both")

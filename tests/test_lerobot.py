@@ -11,7 +11,8 @@ import pytest
 import torch
 from PIL import Image
 
-import lerobot
+from ecosystem import lerobot_format
+import toy_data
 import toy_env
 import train
 from toy_env import EnvConfig
@@ -33,13 +34,13 @@ LEROBOT_EPISODE_COLUMNS = {"episode_index", "tasks", "length", "data/chunk_index
 @pytest.fixture(params=["target", "delta"])
 def exported(request, tmp_path):
     cfg = EnvConfig(regime="ambiguous", action=request.param)
-    data = toy_env.generate_dataset(cfg, n_demos=5, horizon=8, seed=3, cache_dir=tmp_path / "cache", progress=False)
-    return cfg, data, lerobot.write_dataset(data, cfg, tmp_path / "ds")
+    data = toy_data.generate_dataset(cfg, n_demos=5, horizon=8, seed=3, cache_dir=tmp_path / "cache", progress=False)
+    return cfg, data, lerobot_format.write_dataset(data, cfg, tmp_path / "ds")
 
 
 def test_round_trip_gives_the_cache_exactly(exported):
     cfg, data, root = exported
-    back = lerobot.read_dataset(root, horizon=8, action=cfg.action)
+    back = lerobot_format.read_dataset(root, horizon=8, action=cfg.action)
     assert set(back) == set(data)
     for k in data:
         assert back[k].dtype == data[k].dtype and back[k].shape == data[k].shape, k
@@ -48,8 +49,8 @@ def test_round_trip_gives_the_cache_exactly(exported):
 
 def test_a_shorter_horizon_chunks_the_same_frames(exported, tmp_path):
     cfg, _, root = exported
-    want = toy_env.generate_dataset(cfg, n_demos=5, horizon=3, seed=3, cache_dir=tmp_path / "cache", progress=False)
-    back = lerobot.read_dataset(root, horizon=3)
+    want = toy_data.generate_dataset(cfg, n_demos=5, horizon=3, seed=3, cache_dir=tmp_path / "cache", progress=False)
+    back = lerobot_format.read_dataset(root, horizon=3)
     for k in ("actions", "action_is_pad"):
         assert np.array_equal(back[k], want[k]), k
 
@@ -102,7 +103,7 @@ def test_the_schema_is_lerobots_v3(exported):
 
 def test_images_are_resized_and_foreign_folders_read(exported):
     cfg, data, root = exported
-    back = lerobot.read_dataset(root, horizon=8, image_size=16)
+    back = lerobot_format.read_dataset(root, horizon=8, image_size=16)
     assert back["pixels"].shape == (len(data["task"]), 16, 16, 3)
     # a bilinear reduction keeps each image's mean colour to within a grey level or two
     np.testing.assert_allclose(back["pixels"].mean((1, 2)), data["pixels"].mean((1, 2)), atol=3)
@@ -110,19 +111,19 @@ def test_images_are_resized_and_foreign_folders_read(exported):
     ep_path = root / LEROBOT_EPISODES_PATH.format(chunk_index=0, file_index=0)
     table = pq.read_table(ep_path)
     pq.write_table(table.select([c for c in table.column_names if not c.startswith("langforce/")]), ep_path)
-    back = lerobot.read_dataset(root, horizon=8)
+    back = lerobot_format.read_dataset(root, horizon=8)
     assert (back["task"] == -1).all() and np.array_equal(back["actions"], data["actions"])
 
 
 def test_bad_folders_are_refused_naming_the_fault(exported, tmp_path):
     cfg, data, root = exported
     with pytest.raises(ValueError, match="meta/info.json"):
-        lerobot.read_dataset(tmp_path / "nowhere", horizon=8)
+        lerobot_format.read_dataset(tmp_path / "nowhere", horizon=8)
     other = "delta" if cfg.action == "target" else "target"
     with pytest.raises(ValueError, match=f"the run's are '{other}'"):
-        lerobot.read_dataset(root, horizon=8, action=other)
+        lerobot_format.read_dataset(root, horizon=8, action=other)
     with pytest.raises(FileExistsError, match="exists"):
-        lerobot.write_dataset(data, cfg, root)
+        lerobot_format.write_dataset(data, cfg, root)
 
 
 def test_train_py_trains_from_the_folder_as_from_the_cache(tmp_path, monkeypatch):
@@ -130,7 +131,7 @@ def test_train_py_trains_from_the_folder_as_from_the_cache(tmp_path, monkeypatch
     torch.set_num_threads(1)
     cfg = train.RunConfig(mode="baseline", regime="ambiguous", steps=3, batch_size=8, n_demos=4, eval_episodes=1,
                           cmi_states=0)
-    lerobot.write_dataset(train.load_data(cfg, cfg.n_demos, cfg.seed), cfg.env_config(), "ds")
+    lerobot_format.write_dataset(train.load_data(cfg, cfg.n_demos, cfg.seed), cfg.env_config(), "ds")
     a = train.train_policy(cfg, "runs/a")
     b = train.train_policy(dataclasses.replace(cfg, dataset="ds"), "runs/b")
     for (k, p), q in zip(a.state_dict().items(), b.state_dict().values()):
@@ -138,6 +139,6 @@ def test_train_py_trains_from_the_folder_as_from_the_cache(tmp_path, monkeypatch
     with pytest.raises(ValueError, match="no meta/info.json"):
         dataclasses.replace(cfg, dataset="runs")
     one_goal = EnvConfig(n_goals=1, action="target")  # 5 object rows, where the run's world has 6
-    lerobot.write_dataset(toy_env.generate_dataset(one_goal, 2, 8, cache_dir="data", progress=False), one_goal, "ds1")
+    lerobot_format.write_dataset(toy_data.generate_dataset(one_goal, 2, 8, cache_dir="data", progress=False), one_goal, "ds1")
     with pytest.raises(ValueError, match=r"reads 6 object rows of 11, the folder holds \(5, 11\)"):
         train.training_data(dataclasses.replace(cfg, dataset="ds1"))

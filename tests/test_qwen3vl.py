@@ -13,7 +13,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")  # nothing here may touch the netwo
 pytest.importorskip("transformers", reason="qwen3vl.py needs transformers: pip install -r requirements-qwen.txt")
 
 from backbones import K, QWEN  # noqa: E402
-from qwen3vl import (TINY_SPECIAL, TINY_WORD_OFFSET, AdapterConfig, Qwen3VLBackbone, patchify,  # noqa: E402
+from ecosystem.qwen3vl import (TINY_SPECIAL, TINY_WORD_OFFSET, AdapterConfig, Qwen3VLBackbone, patchify,  # noqa: E402
                      token_ids_from_tokenizer)
 
 WORDS, SIZE, N_V = list(QWEN.words), QWEN.image_size, QWEN.n_vision

@@ -12,11 +12,13 @@ from gymnasium.utils.env_checker import check_env
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import toy_data
 import toy_env
+from toy_data import demo_seeds, eval_seeds, expert_action, generate_dataset
 from toy_env import (BLOCK_COLOURS, CUE_COLOURS, FLOOR, GOAL_COLOUR, MAX_INSTR_LEN, NOVEL_CUE_COLOUR, PAD_ID,
-                     TEMPLATES, VOCAB, EnvConfig, PushEnv, State, demo_seeds, detokenize, encode_instruction,
-                     eval_seeds, expert_action, generate_dataset, instruction_entropy, instruction_text,
-                     parse_instruction, render, task_entropy, task_names, tokenize)
+                     TEMPLATES, VOCAB, EnvConfig, PushEnv, State, detokenize, encode_instruction,
+                     instruction_entropy, instruction_text, parse_instruction, render, task_entropy, task_names,
+                     tokenize)
 
 CFG = EnvConfig()
 
@@ -404,7 +406,7 @@ def test_dataset_chunks_replay_and_cache(tmp_path, monkeypatch):
     assert data["agent"].dtype == np.float32 and data["actions"].shape == (N, T, 2)
     assert data["actions"].dtype == np.float32 and data["instruction"].shape == (N, MAX_INSTR_LEN)
     assert set(data["episode"].tolist()) == {0, 1, 2, 3} and len(data["episode_seed"]) == 4
-    assert max(data["episode_seed"]) < toy_env.EVAL_SEED_OFFSET <= min(eval_seeds(0, 1))
+    assert max(data["episode_seed"]) < toy_data.EVAL_SEED_OFFSET <= min(eval_seeds(0, 1))
     for e, seed in enumerate(data["episode_seed"]):
         rows = np.flatnonzero(data["episode"] == e)
         acts, imgs = data["actions"][rows], data["pixels"][rows]
@@ -419,7 +421,7 @@ def test_dataset_chunks_replay_and_cache(tmp_path, monkeypatch):
             if t + 1 < len(rows):
                 assert np.array_equal(obs["pixels"], imgs[t + 1]) and not term
         assert info["success"]
-    monkeypatch.setattr(toy_env, "PushEnv", None)                    # a rerun must read the cache
+    monkeypatch.setattr(toy_data, "PushEnv", None)                    # a rerun must read the cache
     again = generate_dataset(cfg, 4, T, seed=3, cache_dir=tmp_path, noise=0.1, progress=False)
     assert all(np.array_equal(again[k], data[k]) for k in data)
     assert len(list(tmp_path.glob("*.npz"))) == 1

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-import report
+from machinery import report
 import train
 
 TINY = train.RunConfig(mode="langforce", regime="ambiguous", steps=12, batch_size=8, n_demos=6,

@@ -8,8 +8,9 @@ import torch
 from PIL import Image, ImageSequence
 
 import evaluate
-import report
-import runs
+from machinery import report
+from machinery import folders
+import toy_data
 import toy_env
 import train
 
@@ -32,10 +33,10 @@ def test_record_episode_i_starts_on_closed_loops_scene_i_and_runs_as_the_rollout
     for i in (0, 2):
         ep = evaluate.record_episode(policy, CFG, "train", episode=i)
         env = toy_env.PushEnv(CFG.env_config("train"), render_mode="rgb_array")
-        env.reset(seed=toy_env.eval_seeds(0, 3)[i])
+        env.reset(seed=toy_data.eval_seeds(0, 3)[i])
         assert np.array_equal(ep["frames"][0], env.render()) and ep["words"] == env.task_description
     # episode 0, alone with closed_loop's noise seed: as long as the batched rollout of that scene alone
-    ref = evaluate.rollout(evaluate.policy_fn(policy, seed=toy_env.SEEDS["closed_loop_noise"]), CFG.env_config("train"),
+    ref = evaluate.rollout(evaluate.policy_fn(policy, seed=toy_data.SEEDS["closed_loop_noise"]), CFG.env_config("train"),
                            n_episodes=1, n_action_steps=CFG.n_action_steps, obs=CFG.obs)[0]
     ep = evaluate.record_episode(policy, CFG, "train")
     assert len(ep["frames"]) - 1 == ref["steps"] and ep["info"]["success"] == ref["success"]
@@ -70,7 +71,7 @@ def test_video_writes_n_episodes_of_every_split_for_each_method():
     out = "runs/v"
     for m in ("baseline", "vision_only"):
         cfg = dataclasses.replace(CFG, mode=m)
-        train.train_policy(cfg, runs.run_folder(cfg, out))
+        train.train_policy(cfg, folders.run_folder(cfg, out))
     train.write_videos(CFG, ["baseline", "vision_only"], 0, out, 1)
     import glob
     got = sorted(glob.glob(f"{out}/videos/*.gif"))

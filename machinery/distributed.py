@@ -19,7 +19,7 @@ Conventions
   the stream one process has always used, so a run without torchrun is unchanged, and rank r > 0 reseeds
   from `rank_seed(seed, r)`. Each rank's generator state goes into the checkpoint (`gather_rng`), so a resumed
   run continues every rank's stream.
-- Rank 0 alone writes files and evaluates; the others wait at a barrier (`main_first` for shared caches).
+- Rank 0 alone writes files and evaluates; the others wait at a barrier (`rank0_first` for shared caches).
 - Without torchrun everything here is the identity: `current()` is rank 0 of 1 and `wrap` adds no hook.
 
 NOTE (deviations):
@@ -140,7 +140,7 @@ def barrier() -> None:
 
 
 @contextlib.contextmanager
-def main_first():
+def rank0_first():
     """Rank 0 runs the block first (e.g. fills a cache), the other ranks after it (and then read the cache)."""
     d = current()
     if not d.main:

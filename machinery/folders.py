@@ -1,36 +1,22 @@
-"""runs.py: the results folders of a command, and many runs in parallel processes.
+"""The results folders of a command: atomic files, strict JSON, readable checkpoints, one command a folder.
 
 A command (train.py, claims.py) trains many runs, one folder each (`run_folder`), and writes every file
 atomically (`atomic_write`: a temporary file, then a rename), so an interrupted command never leaves half
 a file. `--resume` reuses what a folder holds only if it was made with the same settings (`load_stored`
-compares the whole stored config, field by field). A folder belongs to one command at a time (`Lock`:
-a lock file holding its pid, taken atomically), and without --resume a folder that holds results of other
-settings is refused, or moved aside with --overwrite (`check_foreign`), so no result is lost without a
-word. Every JSON file is strict JSON (`strict`: NaN and inf written as null), which any parser reads.
-`run_parallel` runs jobs in one-thread processes (processes x threads <= the machine's cores: small models
-do not scale across threads, docs/notes.md); on Ctrl-C the runs in flight checkpoint and stop.
-
-A checkpoint holds everything a run needs to continue exactly where an uninterrupted run would be
-(`Trainee`: weights, optimizer, EMA, every rank's random streams, the data order, the log). This file
-knows runs by their folders, files and configs as stored; what a run does is the caller's function
-(train.run_one), so nothing here imports the training code.
+compares the whole stored config, field by field). A folder belongs to one command at a time (`Lock`),
+and without --resume a folder that holds results of other settings is refused, or moved aside with
+--overwrite (`refuse_other_results`), so no result is lost without a word. Every JSON file is strict JSON
+(`strict`: NaN and inf written as null), which any parser reads.
 """
-import contextlib
+import dataclasses
+import hashlib
 import json
 import math
-import multiprocessing as mp
 import os
-import signal
 import sys
 import tempfile
-import threading
-import time
-from dataclasses import dataclass, field
 
 import torch
-
-import distributed
-
 
 # -----------------------------------------------------------------------------
 # files
@@ -122,11 +108,6 @@ def check_resumable(want: dict, run_dir: str) -> None:
             load_stored(os.path.join(run_dir, name), want)
 
 
-class RunFault(Exception):
-    """A fault that every run of the command would meet (the model cannot be loaded): the command ends
-    with its one line."""
-
-
 class FolderError(ValueError):
     """A results folder this command may not write: taken by another command, or holding other results."""
 
@@ -147,7 +128,7 @@ def other_settings(want: dict, run_dir: str) -> str:
     return ""
 
 
-def check_foreign(jobs: list[tuple[dict, str]], overwrite: bool = False) -> None:
+def refuse_other_results(jobs: list[tuple[dict, str]], overwrite: bool = False) -> None:
     """Without --resume, before a command writes: refuse (FolderError) a run folder of `jobs` ((saved config,
     folder) pairs) that holds the results of other settings, naming the fields that differ, since the
     command would overwrite them; with `overwrite`, move each such folder aside to <folder>.old<N> (and say
@@ -181,7 +162,7 @@ def check_folders(runs: list[tuple[dict, str]], out: str, data: str, resume: boo
     for want, run_dir in runs if resume else ():
         check_resumable(want, run_dir)
     if not resume and not overwrite:  # nothing of other settings overwritten without a word
-        check_foreign(runs)
+        refuse_other_results(runs)
 
 
 class Lock:
@@ -230,180 +211,18 @@ class Lock:
         return False
 
 
+def command_folder(base, default, name: str, quick: dict) -> str:
+    """A command's default results folder: runs/<name>, then every setting of its runs (but the method and
+    the seed) that differs from `default`, so that commands of other settings never share a folder; with
+    --quick (`quick`: the settings it sets) "_quick" stands for those it sets. A long tail becomes a hash of it."""
+    changed = [f"{k}-{v}" for k, v in sorted(dataclasses.asdict(base).items())
+               if k not in ("mode", "seed", "regime", "rho") and v != quick.get(k, getattr(default, k))]
+    tail = "_".join(changed).replace(os.sep, "-")
+    if len(tail) > 60:
+        tail = hashlib.sha1(tail.encode()).hexdigest()[:10]
+    return os.path.join("runs", "_".join([name] + ([tail] if tail else []) + (["quick"] if quick else [])))
+
+
 def run_folder(cfg, out_dir: str) -> str:
     """One run's folder: it names the regime, rho, pretraining and cfg.name; --resume compares the rest."""
     return os.path.join(out_dir, ("pre_" if cfg.pretrain else "") + f"{cfg.regime}_rho{cfg.rho:g}", cfg.name)
-
-
-# -----------------------------------------------------------------------------
-# a run's checkpoint
-
-@dataclass
-class Trainee:
-    """Everything a checkpoint holds: the policy (and its wrapped form, whose collectives every rank joins),
-    the optimizer, the EMA weights, the data order, the step, the log and the sums since its last line."""
-    cfg: object                 # train.RunConfig
-    policy: torch.nn.Module     # langforce.LangForcePolicy
-    model: torch.nn.Module
-    opt: torch.optim.Optimizer
-    ema: torch.nn.Module | None
-    gen: torch.Generator
-    step: int = 0
-    log: list = field(default_factory=list)
-    sums: dict = field(default_factory=dict)  # each loss term summed since the last log line
-
-
-def resume_from(t: Trainee, path: str, device: torch.device) -> None:
-    """Continue from a checkpoint: weights, optimizer, EMA, this rank's random streams, data order, log."""
-    d, ck = distributed.current(), load_stored(path, t.cfg.saved(), t.cfg.device)
-    rngs = ck["rng"] if isinstance(ck["rng"], list) else [dict(cpu=ck["rng"])]  # one process's, before torchrun
-    if len(rngs) != d.world:
-        raise ValueError(f"--resume: {path} was written by {len(rngs)} rank(s), and this run has {d.world}: "
-                         f"each rank continues its own random stream, so resume with torchrun --nproc_per_node "
-                         f"{len(rngs)}" + (" (or without torchrun)" if len(rngs) == 1 else ""))
-    if t.cfg.fsdp:
-        distributed.load_full_state(t.model, t.opt, ck["model"], ck["opt"])
-    else:
-        t.policy.load_state_dict(ck["model"])
-        t.opt.load_state_dict(ck["opt"])
-    if t.ema is not None:
-        t.ema.load_state_dict(ck["ema"])
-    t.step, t.log, t.sums = ck["step"], ck["log"], ck["sums"] if "sums" in ck else ck["acc"]  # "acc" before
-    distributed.set_rng_state(rngs[d.rank], device)
-    t.gen.set_state(ck["gen"])
-
-
-def checkpoint(t: Trainee, path: str, device: torch.device) -> None:
-    """Write (rank 0, atomically) what resume_from reads; every rank takes part in the collectives."""
-    d = distributed.current()
-    rngs = distributed.gather_rng(device)  # collectives first: every rank takes part
-    weights, opt_state = distributed.full_state(t.model, t.opt) if t.cfg.fsdp else \
-        (t.policy.state_dict(), t.opt.state_dict())
-    if d.main:
-        ck = dict(model=weights, opt=opt_state, step=t.step, log=t.log, sums=t.sums, rng=rngs, gen=t.gen.get_state(),
-                  config=t.cfg.saved())
-        if t.ema is not None:
-            ck["ema"] = t.ema.state_dict()
-        atomic_write(path, lambda p: torch.save(ck, p))
-    # no rank goes on before the file is there: a rank that resumed next from an older one (or from none)
-    # would run other steps than rank 0 and wait forever in a collective
-    distributed.barrier()
-
-
-# -----------------------------------------------------------------------------
-# many runs
-
-class Interrupted(Exception):
-    """Ctrl-C: the runs in flight stopped at a step boundary after a checkpoint; the message says what
-    was saved and what was not started."""
-
-
-_STOP = None  # an Event, set on the first Ctrl-C: every run checks it between steps (stop_requested)
-
-
-def stop_requested() -> bool:
-    return _STOP is not None and _STOP.is_set()
-
-
-def _worker_init(stop) -> None:
-    """A worker ignores SIGINT (a terminal's Ctrl-C reaches every process of the group) and stops when the
-    command's parent sets `stop`, so that it checkpoints instead of dying mid-step with a traceback."""
-    global _STOP
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _STOP = stop
-
-
-@contextlib.contextmanager
-def stop_on_ctrl_c(stop):
-    """The first Ctrl-C sets `stop` (the runs checkpoint and stop at their next step); the second stops at
-    once. Only where a handler can be installed (the main thread of a process without torchrun)."""
-    global _STOP
-    if threading.current_thread() is not threading.main_thread() or distributed.launched():
-        yield
-        return
-
-    def first(signum, frame):
-        stop.set()
-        signal.signal(signal.SIGINT, previous)
-        print("\nCtrl-C: checkpointing the runs in flight (Ctrl-C again to stop at once, losing their last "
-              "steps)", file=sys.stderr, flush=True)
-
-    previous, _STOP = signal.signal(signal.SIGINT, first), stop
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        _STOP = None
-
-
-def run_parallel(fn, jobs: list, workers: int, deadline: float | None = None) -> list:
-    """fn(job) for every job, in `workers` one-thread processes (in this process if workers is 1), results
-    in the order of `jobs`. With a `deadline` (a time.time() value) no job is waited for past it: the
-    results of the jobs finished by then return. `fn` must be importable by name (spawned processes).
-    On Ctrl-C, no job starts any more and the ones in flight return once they have checkpointed (`fn`
-    checks stop_requested())."""
-    ctx = mp.get_context("spawn")
-    stop = ctx.Event()
-    with stop_on_ctrl_c(stop):
-        if workers == 1 or len(jobs) == 1:
-            return [fn(j) for j in jobs]
-        results = []
-        # the workers start with SIGINT ignored (inherited through exec), so that a Ctrl-C while they
-        # import torch, before _worker_init, does not kill them either
-        handler = signal.signal(signal.SIGINT, signal.SIG_IGN) if threading.current_thread() is \
-            threading.main_thread() else None
-        try:
-            pool = ctx.Pool(workers, initializer=_worker_init, initargs=(stop,))
-        finally:
-            if handler is not None:
-                signal.signal(signal.SIGINT, handler)
-        with pool:
-            pending = [pool.apply_async(fn, (j,)) for j in jobs]
-            for i, p in enumerate(pending, 1):
-                left = None if deadline is None else deadline - time.time()
-                if left is not None and left <= 0:
-                    break
-                try:
-                    results.append(p.get(timeout=left))
-                except mp.TimeoutError:
-                    break
-                if not stop.is_set():
-                    print(f"[{i}/{len(jobs)}] finished", flush=True)
-            if len(results) == len(jobs):  # let the workers exit on their own: terminated, they would leave
-                pool.close()               # their semaphores (tqdm's lock) to the resource tracker's warning
-                pool.join()
-    if len(results) < len(jobs):
-        print(f"deadline reached: {len(results)} of {len(jobs)} runs finished", flush=True)
-    return results
-
-
-def guarded(job: tuple) -> dict | None:
-    """fn(args) for job = (fn, args), args[0] the run's config, with the faults that must not end the other
-    runs of a command turned into a result: a run that diverged (FloatingPointError) gives
-    dict(diverged=message), one stopped by Ctrl-C (or not started after it) dict(interrupted=what was saved)."""
-    fn, args = job
-    cfg = args[0]
-    if stop_requested():
-        return dict(interrupted=f"{cfg.name} not started")
-    try:
-        return fn(args)
-    except FloatingPointError as e:
-        print(f"  {cfg.name} DIVERGED, stopped, left out of the report; the other runs go on: {e} (a lower --lr "
-              f"than {cfg.lr:g} may train)", flush=True)
-        return dict(diverged=str(e))
-    except Interrupted as e:
-        return dict(interrupted=str(e))
-
-
-def run_guarded(fn, jobs: list, workers: int, deadline: float | None = None) -> list:
-    """run_parallel of fn over jobs (each job's first item its config), each `guarded`: a run that diverged
-    is None in the results (it was reported); after Ctrl-C, Interrupted says what each run saved."""
-    results = run_parallel(guarded, [(fn, j) for j in jobs], workers, deadline)
-    stopped = [r["interrupted"] for r in results if r and "interrupted" in r]
-    if stopped:
-        done = [j[0].name for j, r in zip(jobs, results) if r and not {"interrupted", "diverged"} & set(r)]
-        saved = [s for s in stopped if "not started" not in s]
-        raise Interrupted("; ".join((["saved " + ", ".join(saved)] if saved else [])
-                                    + [s for s in stopped if "not started" in s]
-                                    + (["finished " + ", ".join(done)] if done else [])))
-    return [None if r and "diverged" in r else r for r in results]

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_model, save_model
 
+import toy_data
 import toy_env
 from config import RunConfig
 from train import load_policy, make_policy
@@ -75,7 +76,7 @@ class LeRobotPolicy:
     """A trained LangForcePolicy behind LeRobot's acting interface: reset, select_action, predict_action_chunk."""
 
     def __init__(self, policy, cfg: RunConfig,
-                 seed: int = toy_env.SEEDS["closed_loop"] + toy_env.SEEDS["closed_loop_noise"]):
+                 seed: int = toy_data.SEEDS["closed_loop"] + toy_data.SEEDS["closed_loop_noise"]):
         self.policy, self.cfg = policy.eval(), cfg
         self.device = next(policy.parameters()).device
         self.generator = torch.Generator(self.device).manual_seed(seed)

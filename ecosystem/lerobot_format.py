@@ -21,7 +21,7 @@ path} and beside it as a file), `timestamp` = frame_index / fps, `frame_index`, 
 cache holds (the world's task index, the cue's task, each episode's seed) are extra columns of the
 episodes table, `langforce/...`; a dataset without them (LIBERO's) reads as task -1.
 
-Reading (`read_dataset`) makes what toy_env.generate_dataset returns: per-frame actions chunked at load
+Reading (`read_dataset`) makes what toy_data.generate_dataset returns: per-frame actions chunked at load
 time into (N, T, 2) with `action_is_pad`, padded past an episode's end with "stand still" (a zero step,
 or the last target again: LeRobot's own padding repeats the last frame, the same for targets), the task
 string tokenised, the images resized to the side asked for. This file imports only toy_env, numpy,
@@ -88,7 +88,7 @@ def _png(img: np.ndarray) -> bytes:
 
 
 def write_dataset(data: dict, cfg: "toy_env.EnvConfig", root, fps: int | None = None) -> Path:
-    """The expert data (toy_env.generate_dataset's dict, made with `cfg`) as a LeRobot v3 dataset in `root`,
+    """The expert data (toy_data.generate_dataset's dict, made with `cfg`) as a LeRobot v3 dataset in `root`,
     which must not exist yet (a dataset is written whole, never merged into)."""
     root, fps = Path(root), fps or cfg.control_hz
     if root.exists():
@@ -170,7 +170,7 @@ def _image(cell: dict, root: Path, size: int | None) -> np.ndarray:
 
 def read_dataset(root, horizon: int, image_size: int | None = None, image_key: str | None = None,
                  action: str | None = None) -> dict:
-    """A LeRobot v3 folder as toy_env.generate_dataset's dict (every key, the same dtypes): the per-frame
+    """A LeRobot v3 folder as toy_data.generate_dataset's dict (every key, the same dtypes): the per-frame
     actions chunked to `horizon` with action_is_pad, the task strings tokenised (toy_env.VOCAB: a word
     outside it raises naming it), the frames of `image_key` (default: the first image feature) resized to
     `image_size` (None: as stored). With `action` (toy_env.ACTIONS), a folder whose action names say the

@@ -13,7 +13,7 @@ import os
 import numpy as np
 
 from langforce import MODES, LangForceConfig
-from runs import atomic_write, save_json
+from machinery.folders import atomic_write, save_json
 
 METHOD_DEFAULTS = LangForceConfig()  # runs at the method's defaults are named by their mode alone
 PALETTE = ["tab:blue", "tab:orange", "tab:gray", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink"]

@@ -1,0 +1,274 @@
+"""The toy world's data: the scripted expert, the registry of fixed seeds, the datasets and their caches.
+
+`expert_action` solves the instructed task; `generate_dataset` records its successful episodes as training
+arrays (one row per visited state, the next `horizon` actions as the chunk), cached in the data folder by a
+hash of every setting; `caption_dataset` gives scenes with true captions. Demonstrations and evaluation
+scenes come from disjoint seed ranges (`demo_seeds`, `eval_seeds`), and every fixed seed of the project is
+in `SEEDS`. `to_model_inputs` turns arrays into the policy's tensors.
+"""
+import hashlib
+import json
+import math
+import os
+import sys
+import warnings
+import zipfile
+import zlib
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from toy_env import (ACTION_DIM, AGENT_DIM, GOAL_NAMES, MAX_INSTR_LEN, OBJECT_DIM, PAD_ID, REGIMES, EnvConfig,
+                     PushEnv, detokenize, encode_instruction, segment_distance, task_names)
+
+# -----------------------------------------------------------------------------
+# the fixed seeds
+
+EVAL_SEED_OFFSET = 10**9  # demo seeds are < 10**9, evaluation seeds >= 10**9: disjoint by construction
+_SEEDS_PER_BASE = 10**6   # episode i of base seed s has seed s * 10**6 + i (+ the offset for evaluation)
+# Every fixed seed of the project. Scene bases (of demo_seeds or eval_seeds) own _SEEDS_PER_BASE episodes
+# each, so distinct bases give disjoint scenes; training demos use the run's seed, in [0, heldout_demos).
+# tests/test_evaluate.py checks that all the scene sets are pairwise disjoint.
+SEEDS = dict(
+    heldout_demos=999,     # demo_seeds: evaluate.instruction_nll's held-out demonstrations
+    closed_loop=0,         # eval_seeds: closed-loop success, the task choice, the filmstrip and video
+    cmi_scenes=9,          # eval_seeds: the ambiguous scenes of evaluate.conditional_mi
+    gym_loop_check=500,    # eval_seeds: benchmarks/check_gym_loop.py, scenes no measure uses
+    captions=777,          # eval_seeds: the pretraining captions (pretrain.pretrain_backbone)
+    heldout_captions=778,  # eval_seeds: evaluate.caption_nll
+    # noise, not scenes (torch generators)
+    closed_loop_noise=1,   # the policy's sampling in closed loop (added to the scene base)
+    intent_noise=2,        # the policy's sampling of the first chunks (evaluate.intent)
+    cmi_noise=0,           # the chunks scored by evaluate.conditional_mi
+    pretrain_init=12345,   # the initialisation of the pretrained stand-in VLM
+    pretrain_batches=0,    # its batch order
+)
+DATA_VERSION = 4          # bump when the data-generating code changes, to invalidate cached datasets
+
+# -----------------------------------------------------------------------------
+# scripted expert
+
+
+def _around(p, target, c, radius, turn=0.6):
+    """Waypoint that goes round the disc (c, radius), the shorter way, if the path p -> target cuts it."""
+    if segment_distance(c, p, target) >= radius:
+        return target
+    rel = p - c
+    side = 1.0 if rel[0] * (target - c)[1] - rel[1] * (target - c)[0] > 0 else -1.0
+    ca, sa = math.cos(side * turn), math.sin(side * turn)
+    rot = np.array([ca * rel[0] - sa * rel[1], sa * rel[0] + ca * rel[1]])
+    return c + rot / max(np.linalg.norm(rot), 1e-9) * (radius + 4.0)
+
+
+def expert_action(env, rng=None, noise=0.0, task=None):
+    """Scripted pusher for the instructed task (or `task`): go behind the block on the block-to-goal
+    line (around it and the other blocks), push along the line, and when the contact drifts off the
+    line step back and re-approach. Adds N(0, noise^2) to the step (then needs rng). float32 (2,), in the
+    env's action semantics: the step, or the target it reaches (cfg.action "target")."""
+    cfg = env.cfg
+    bi, gi = divmod(env.task if task is None else task, cfg.n_goals)
+    h, r = cfg.block_size / 2, cfg.agent_radius
+    orbit = h * math.sqrt(2) + r + 6.0  # clear of the block's corners
+    p, b, g = np.array(env.agent.position), np.array(env.blocks[bi].position), np.asarray(env.goals[gi])
+    u = (g - b) / max(np.linalg.norm(g - b), 1e-9)
+    n = np.array([-u[1], u[0]])
+    rel = p - b
+    along, lat, dist = rel @ u, rel @ n, np.linalg.norm(rel)
+    if along < -h and abs(lat) < 0.4 * h and dist < orbit + 4.0:
+        target = p + cfg.max_step_size * u - 0.5 * lat * n      # push, steering back onto the line
+    elif dist < orbit - 2.0:
+        target = b + rel / max(dist, 1e-9) * (orbit + 4.0)      # close but off the line: step back
+    else:
+        target = _around(p, b - orbit * u, b, orbit - 1.0)      # go behind the block
+        for k, other in enumerate(env.blocks):
+            if k != bi:
+                target = _around(p, target, np.array(other.position), orbit)
+    a = (target - p) / cfg.max_step_size
+    a = a / max(1.0, np.abs(a).max())
+    if noise > 0:
+        a = np.clip(a + noise * rng.standard_normal(2), -1.0, 1.0)
+    if cfg.action == "target":  # the point the step reaches, in the observation's [-1, 1] coordinates
+        lo, hi = cfg.agent_radius, cfg.arena - cfg.agent_radius
+        a = np.clip(p + a * cfg.max_step_size, lo, hi) * (2.0 / cfg.arena) - 1.0
+    return a.astype(np.float32)
+
+# -----------------------------------------------------------------------------
+# datasets
+
+
+def demo_seeds(seed, n):
+    n_bases = EVAL_SEED_OFFSET // _SEEDS_PER_BASE
+    if not (0 <= seed < n_bases and 0 <= n <= _SEEDS_PER_BASE):
+        raise ValueError(f"seed={seed} must be in [0, {n_bases}) and n={n} in [0, {_SEEDS_PER_BASE}]")
+    return [seed * _SEEDS_PER_BASE + i for i in range(n)]
+
+
+def eval_seeds(seed, n):
+    return [EVAL_SEED_OFFSET + s for s in demo_seeds(seed, n)]
+
+
+def generate_dataset(cfg, n_demos, horizon, seed=0, cache_dir="data", noise=0.0, progress=None):
+    """n_demos successful expert episodes on demo_seeds(seed, ...), one row per visited state (terminal
+    state excluded): pixels uint8 (N, S, S, 3), objects float32 (N, n_objects, OBJECT_DIM), agent float32
+    (N, 2), instruction int64 (N, L), task, cue_task, episode int64 (N,), actions float32 (N, T, 2) = the
+    actions executed from that state on (the expert's, noise included, so they replay exactly), padded
+    past the episode's end with "stand still" (a zero step, or the last target again), action_is_pad
+    bool (N, T); and episode_seed int64 (n_demos,). An episode the expert
+    fails is skipped for the next seed. Cached in cache_dir as .npz keyed by a hash of all arguments (an
+    unreadable cache file, e.g. truncated, is generated again with a warning naming it); progress=None shows a
+    tqdm bar only on a tty."""
+    if n_demos < 1 or horizon < 1:
+        raise ValueError(f"n_demos={n_demos} and horizon={horizon} must be >= 1")
+    key = json.dumps({"cfg": asdict(cfg), "n": n_demos, "T": horizon, "seed": seed, "noise": noise,
+                      "v": DATA_VERSION}, sort_keys=True)
+    path = Path(cache_dir) / f"push_{hashlib.sha1(key.encode()).hexdigest()[:16]}.npz"
+    if path.exists():
+        try:
+            with np.load(path) as f:
+                data = {k: f[k] for k in f.files}
+            wrong = _dataset_problem(data, cfg, n_demos, horizon)
+            if not wrong:
+                return data
+            warnings.warn(f"dataset cache {path} is not a dataset of these settings ({wrong}); generating it again",
+                          stacklevel=2)
+        except (zipfile.BadZipFile, EOFError, ValueError, zlib.error, OSError) as e:  # a cache: made again, not mended
+            warnings.warn(f"dataset cache {path} is unreadable ({type(e).__name__}: {e}); generating it again",
+                          stacklevel=2)
+    env, episodes, ep_seeds = PushEnv(cfg), [], []
+    with tqdm(total=n_demos, disable=None if progress is None else not progress, desc="demos") as bar:
+        for s in demo_seeds(seed, _SEEDS_PER_BASE):
+            if len(ep_seeds) == n_demos:
+                break
+            obs, info = env.reset(seed=s)
+            rng, frames, acts, done = np.random.default_rng([seed, s]), [], [], False
+            while not done:
+                frames.append(obs)
+                acts.append(expert_action(env, rng, noise))
+                obs, _, term, trunc, info = env.step(acts[-1])
+                done = term or trunc
+            if not info["success"]:
+                continue
+            L = len(acts)
+            idx = np.arange(L)[:, None] + np.arange(horizon)                               # (L, T)
+            still = np.zeros(2, np.float32) if cfg.action == "delta" else acts[-1]
+            padded = np.concatenate([np.stack(acts), np.tile(still, (horizon, 1))])         # (L + T, 2)
+            episodes.append({"pixels": np.stack([f["pixels"] for f in frames]),
+                             "objects": np.stack([f["objects"] for f in frames]),
+                             "agent": np.stack([f["agent"] for f in frames]),
+                             "instruction": np.repeat(obs["instruction"][None], L, 0),
+                             "task": np.full(L, info["task"], np.int64),
+                             "cue_task": np.full(L, info["cue_task"], np.int64),
+                             "episode": np.full(L, len(ep_seeds), np.int64),
+                             "actions": padded[idx], "action_is_pad": idx >= L})
+            ep_seeds.append(s)
+            bar.update(1)
+    data = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
+    data["episode_seed"] = np.array(ep_seeds, np.int64)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")  # write then rename: parallel runs may race
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(tmp, **data)
+        os.replace(tmp, path)
+    except OSError as e:  # a full or read-only folder: the data are here, only the cache is lost
+        tmp.unlink(missing_ok=True)
+        warnings.warn(f"dataset cache {path} cannot be written ({type(e).__name__}: {e}); the data are used "
+                      f"uncached and generated again next time: free space there, or choose another folder "
+                      f"(train.py --data-dir)", stacklevel=2)
+    return data
+
+
+def _dataset_problem(data, cfg, n_demos, horizon):
+    """What makes `data` other than generate_dataset's output for these arguments ('' if nothing): a missing
+    or extra key, a dtype, a shape, or a value that is not finite."""
+    S, N = cfg.image_size, len(data.get("task", ()))
+    want = {"pixels": (np.uint8, (N, S, S, 3)), "objects": (np.float32, (N, cfg.n_objects, OBJECT_DIM)),
+            "agent": (np.float32, (N, AGENT_DIM)), "instruction": (np.int64, (N, MAX_INSTR_LEN)),
+            "task": (np.int64, (N,)), "cue_task": (np.int64, (N,)), "episode": (np.int64, (N,)),
+            "actions": (np.float32, (N, horizon, ACTION_DIM)), "action_is_pad": (np.bool_, (N, horizon)),
+            "episode_seed": (np.int64, (n_demos,))}
+    if set(data) != set(want):
+        missing, extra = sorted(set(want) - set(data)), sorted(set(data) - set(want))
+        return "; ".join(([f"lacks {', '.join(missing)}"] if missing else []) +
+                         ([f"holds unknown {', '.join(extra)}"] if extra else []))
+    for k, (dtype, shape) in want.items():
+        if data[k].dtype != dtype or data[k].shape != shape:
+            return f"{k} is {data[k].dtype} {data[k].shape}, expected {np.dtype(dtype)} {shape}"
+        if data[k].dtype.kind == "f" and not np.isfinite(data[k]).all():
+            return f"{k} holds NaN or inf"
+    return ""
+
+
+DATA_DIR = "LANGFORCE_DATA_DIR"  # the environment variable naming the cache folder (train.py's --data-dir)
+
+
+def data_dir() -> str:
+    """The folder of the cached datasets and pretrained backbones: $LANGFORCE_DATA_DIR, else data/ in the
+    working directory. An environment variable, so that the spawned processes of a command see it too."""
+    return os.environ.get(DATA_DIR) or "data"
+
+
+def load_data(cfg, n_demos: int, seed: int) -> dict:
+    """The expert demonstrations of a run's world (cfg: a config.EvalConfig), from the data folder's cache."""
+    return generate_dataset(cfg.env_config(), n_demos=n_demos, horizon=cfg.horizon, seed=seed,
+                            cache_dir=data_dir(), progress=False)
+
+
+def caption_dataset(env_cfg, n_scenes: int, seed: int, obs: str = "objects") -> tuple[np.ndarray, np.ndarray]:
+    """Scenes (their `obs` observation) and true captions, e.g. "the blue block right the red block
+    left": each block, in random order, with the goal zone it lies nearest to. The cue is drawn but no
+    word describes it."""
+    env, rng = PushEnv(env_cfg), np.random.default_rng(seed)
+    names = [b for b, _ in task_names(env_cfg)[::env_cfg.n_goals]]
+    images, captions = [], []
+    for s in eval_seeds(seed, n_scenes):
+        o, _ = env.reset(seed=s)
+        st = env.get_state()
+        words = []
+        for b in rng.permutation(env_cfg.n_blocks):
+            g = int(np.argmin(np.linalg.norm(st.goals - st.blocks[b, :2], axis=1)))
+            words += ["the", names[b], "block", GOAL_NAMES[g]]
+        images.append(o[obs])
+        captions.append(encode_instruction(" ".join(words)))
+    return np.stack(images), np.stack(captions)
+
+
+def to_model_inputs(vision: np.ndarray, instr: np.ndarray, agent: np.ndarray | None = None, device="cpu"):
+    """v as images uint8 (B, H, W, 3) or object rows float32 (B, N_v, F); int (B, L); float (B, 2) -> the
+    policy's tensors."""
+    x = torch.as_tensor(vision, device=device)
+    x = x.permute(0, 3, 1, 2).float().div(255.0) if x.dtype == torch.uint8 else x.float()  # (B, 3, H, W) / (B, N_v, F)
+    ids = torch.as_tensor(instr, dtype=torch.long, device=device)
+    state = None if agent is None else torch.as_tensor(agent, dtype=torch.float32, device=device)
+    return x, ids, ids != PAD_ID, state
+
+
+if __name__ == "__main__":
+    # a filmstrip of the expert solving one task in each regime
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    regimes = [EnvConfig(regime=r, rho=0.3 if r == "graded" else 0.0) for r in REGIMES]
+    n_frames = 8
+    fig = plt.figure(figsize=(1.6 * n_frames, 2.1 * len(regimes)))
+    for sub, cfg, seed in zip(fig.subfigures(len(regimes), 1), regimes, eval_seeds(0, len(regimes))):
+        env = PushEnv(cfg, render_mode="rgb_array")
+        obs, info = env.reset(seed=seed)
+        frames, done = [env.render()], False
+        while not done:
+            obs, _, term, trunc, info = env.step(expert_action(env))
+            frames.append(env.render())
+            done = term or trunc
+        text = detokenize(obs["instruction"])
+        sub.suptitle(f"{cfg.regime}{f' rho={cfg.rho}' if cfg.regime == 'graded' else ''}: '{text}' "
+                     f"(task {info['task']}, cue says {info['cue_task']}), success={info['success']}", fontsize=9)
+        for ax, t in zip(sub.subplots(1, n_frames), np.linspace(0, len(frames) - 1, n_frames).round().astype(int)):
+            ax.imshow(frames[t])
+            ax.set_axis_off()
+            ax.set_title(f"t={t}", fontsize=8)
+        print(f"{cfg.regime:13s} '{text}' steps={env.steps} success={info['success']}")
+    out = sys.argv[1] if len(sys.argv) > 1 else "expert_filmstrip.png"
+    fig.savefig(out, dpi=80)
+    print(f"wrote {out}")
