@@ -17,7 +17,7 @@ vision-only arm is the exception the claim is about: it is gated on goal-driven 
 tells it the task); elsewhere the verdict is "not decidable: below competence", naming the arms and their
 success. C4's cells are gated one by one.
 
-Measures. The verdicts use the open-loop task choice of evaluate.intent: which task's expert chunk the
+Measures. The verdicts use the open-loop task choice of evaluate.task_choice: which task's expert chunk the
 policy's first sampled chunk is nearer to, pairwise (chance 1/2); the closed-loop numbers are reported
 beside them, and the competence gate above decides whether a verdict is drawn at all (the README gives
 the steps a competent policy needs). The "words score" is the mean of the task-choice accuracy with no
@@ -57,7 +57,7 @@ SEEDS = (0, 1, 2)
 ABLATION_CELL = dict(rho=0.1, pretrain=True)
 EQUIV = 0.15            # "about equal" band for success rates
 COMPETENCE = 0.8        # the gate: mean closed-loop ID success every compared arm must reach
-GRID_BUDGET = dict(steps=1000, eval_episodes=40, cmi_states=0, guidance=False)  # and RunConfig.n_demos
+GRID_BUDGET = dict(steps=1000, eval_episodes=40, cmi_scenes=0, guidance=False)  # and RunConfig.n_demos
 STUDY_MINUTES = 45      # no run is waited for past this; claims without their runs are reported "not run"
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
 CALIBRATION_THRESHOLD = 0.7   # open-loop pairwise task-choice accuracy that counts as "solved" (chance 0.5)
@@ -154,7 +154,7 @@ def judge(results: list[dict]) -> list[dict]:
                and np.mean(s) < COMPETENCE]
         return ", ".join(f"{label} {m:.2f} < {COMPETENCE}" for label, m in low)
 
-    v, b = get("intent_train_words", "vision_only", **det), get("intent_train_words", "baseline", **det)
+    v, b = get("choice_train_words", "vision_only", **det), get("choice_train_words", "baseline", **det)
     fv, fb = get("fm_post_final", "vision_only", **det), get("fm_post_final", "baseline", **det)
     sv, sb = get("id_success", "vision_only", **det), get("id_success", "baseline", **det)
     verdict, detail = about_equal(v, b)
@@ -163,7 +163,7 @@ def judge(results: list[dict]) -> list[dict]:
           verdict, "task choice: " + detail, needs=(v, b),
           arms=(("vision-only", "vision_only", det), ("baseline", "baseline", det)))
 
-    v, b = get("intent_train_words", "vision_only", **amb), get("intent_train_words", "baseline", **amb)
+    v, b = get("choice_train_words", "vision_only", **amb), get("choice_train_words", "baseline", **amb)
     sv, sb = get("id_success", "vision_only", **amb), get("id_success", "baseline", **amb)
     g = greater(b, v)
     at_chance = ("reproduced" if v and report.mean_ci(v)[0] <= 0.5 + 0.1 else "not reproduced", "")
@@ -172,8 +172,8 @@ def judge(results: list[dict]) -> list[dict]:
           "baseline > vision-only: " + g[1] + "; vision-only <= chance + 0.1", needs=(v, b),
           arms=(("baseline (ambiguous)", "baseline", amb), ("vision-only (goal-driven)", "vision_only", det)))
 
-    scene, words = get("intent_cf_both_scene", "baseline", **det), get("intent_cf_both_words", "baseline", **det)
-    ood, idd = get("intent_ood_nocue_words", "baseline", **det), get("intent_train_words", "baseline", **det)
+    scene, words = get("choice_cf_both_scene", "baseline", **det), get("choice_cf_both_words", "baseline", **det)
+    ood, idd = get("choice_ood_nocue_words", "baseline", **det), get("choice_train_words", "baseline", **det)
     g1, g2 = greater(scene, words), greater(idd, ood)
     claim("C3", "goal-driven baseline follows the scene on counterfactuals and fails without the cue", "Sec. 2, Exp. 1-3",
           f"CF: scene {fmt(scene)} vs words {fmt(words)}; task choice ID {fmt(idd)} vs no cue {fmt(ood)}; success "
@@ -186,7 +186,7 @@ def judge(results: list[dict]) -> list[dict]:
         for rho in RHOS:
             want = dict(regime="deterministic" if rho == 0 else "graded", rho=rho, pretrain=pretrain)
             lw, bw = get("words_score", "langforce", **want), get("words_score", "baseline", **want)
-            li, bi = get("intent_train_words", "langforce", **want), get("intent_train_words", "baseline", **want)
+            li, bi = get("choice_train_words", "langforce", **want), get("choice_train_words", "baseline", **want)
             if not lw or not bw:
                 continue
             g = greater(lw, bw)
@@ -269,7 +269,7 @@ def steps_to_solve(cfg: RunConfig, out_dir: str, every: int) -> tuple[int | None
     curve = []
     for stop in range(every, cfg.steps + 1, every):
         policy = train.train_policy(cfg, out_dir, resume=True, stop_after=stop)
-        curve.append((stop, evaluate.intent(evaluate.policy_fn(policy, seed=2), cfg, "train")["intent_train_words"]))
+        curve.append((stop, evaluate.task_choice(evaluate.policy_fn(policy, seed=2), cfg, "train")["choice_train_words"]))
         if curve[-1][1] >= CALIBRATION_THRESHOLD:
             return stop, curve
     return None, curve
@@ -286,7 +286,7 @@ def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], 
     """Steps a vision-only policy needs to solve goal-driven data by reading the cue, per cue strength,
     against the steps the baseline needs when the cue is removed and only the words tell the task."""
     import multiprocessing as mp
-    base = RunConfig(regime="deterministic", steps=steps, n_demos=n_demos, eval_episodes=40, cmi_states=0)
+    base = RunConfig(regime="deterministic", steps=steps, n_demos=n_demos, eval_episodes=40, cmi_scenes=0)
     every = max(50, steps // 6)
     jobs = [(dataclasses.replace(base, mode="vision_only", cue_strength=s), f"{out}/cue_{s:g}", every)
             for s in CALIBRATION_STRENGTHS]

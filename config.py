@@ -1,13 +1,11 @@
-"""config.py: every setting of a training run, each declared once, and the configs a run builds from them.
+"""Every setting of a run, each declared once: `EvalConfig` (the world and the evaluation) and `RunConfig`.
 
-`RunConfig` is one run: the world (every field of toy_env.EnvConfig) and the evaluation (evaluate.EvalConfig)
-by inheritance; the method, the stand-in VLM and the action head as fields named after those of
-langforce.LangForceConfig, tiny_vlm.VLMConfig and dit.DiTConfig (`head_` before the head's), which take
-their defaults from there (MIRRORED); and the training budget. `method_config`, `vlm_config` and
-`head_config` build those configs from a RunConfig, deriving what the world and the backbone fix (the
-vocabulary, the object rows, the action size, the condition width). train.py generates its command line
-from the fields: one flag each, its help the comment beside the field (`field_help`), so a setting is
-written in exactly one place and every one of them is reachable from the command line.
+`RunConfig` is one run: the world (toy_env.EnvConfig's fields) and the evaluation (EvalConfig's) by
+inheritance; the method, the stand-in VLM and the action head as fields named after those of
+langforce.LangForceConfig, tiny_vlm.VLMConfig and dit.DiTConfig (`head_` before the head's), taking their
+defaults from there (MIRRORED); and the training budget. `method_config`, `vlm_config` and `head_config`
+build those configs from a RunConfig, deriving what the world and the backbone fix (vocabulary, object
+rows, action size, condition width). machinery/flags.py makes every field a flag.
 
 A stored run (metrics.json, checkpoint.pt) holds `saved()`: the fields of the first stored format always,
 and every later field only where it differs from its default, so runs stored before a field existed still
@@ -25,6 +23,7 @@ import toy_data
 import toy_env
 from dit import DiTConfig
 from langforce import MODES, LangForceConfig
+from machinery.folders import upgrade_stored
 from tiny_vlm import VLMConfig
 
 QWEN3VL_PATCH_MERGE = 32  # an image side Qwen3-VL takes is a multiple of patch 16 x merge 2
@@ -47,7 +46,7 @@ class EvalConfig(toy_env.EnvConfig):
     n_action_steps: int = 4     # actions executed per chunk in closed loop
     eval_episodes: int = 100    # episodes (scenes) per evaluation split
     guidance: bool = True       # langforce: also evaluate guided sampling, w in {0, 1, 2, 3}
-    cmi_states: int = 8         # ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)
+    cmi_scenes: int = 8         # ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)
     device: str = "cpu"         # torch device ('cuda' for a real Qwen3-VL)
 
     def __post_init__(self):
@@ -71,7 +70,7 @@ class EvalConfig(toy_env.EnvConfig):
 
 @dataclass(frozen=True)
 class RunConfig(EvalConfig):
-    """One training run: evaluate.EvalConfig (the world and the evaluation) plus the method, the model and
+    """One training run: EvalConfig (the world and the evaluation) plus the method, the model and
     the training budget; `name` names its folder. Validated on construction, with every config the run
     builds, so a bad value is refused before anything starts. Fields without a comment mirror the field
     of the same name (after the prefix) in the config of their section, and take its default."""
@@ -194,7 +193,7 @@ class RunConfig(EvalConfig):
 
 # the fields that runs stored before RunConfig held every setting; the others are stored only where changed
 FIRST_FORMAT = frozenset(
-    "action backbone batch_size beta cmi_states cue_strength d_model device ema eval_episodes eval_every guidance "
+    "action backbone batch_size beta cmi_scenes cue_strength d_model device ema eval_episodes eval_every guidance "
     "head_depth head_repeats horizon lam lr mode model_id n_action_steps n_demos n_layers n_queries obs pretrain "
     "regime resize_to rho seed steps".split())
 # the configs a run builds from its fields, and the prefix of their fields in RunConfig
@@ -228,7 +227,8 @@ def from_stored(stored: dict, source: str) -> RunConfig:
     """The RunConfig of a stored run (its `saved()` dict, from a checkpoint or metrics.json at `source`).
     A key this RunConfig does not know (written by another version) is dropped, and a field of the first
     stored format that is missing takes its default, each with a warning naming the keys; a value this
-    version refuses is a ValueError naming the file."""
+    version refuses is a ValueError naming the file. Settings renamed since are read under today's names."""
+    stored = upgrade_stored(stored)
     known = {f.name for f in dataclasses.fields(RunConfig)}
     unknown, missing = sorted(set(stored) - known), sorted(FIRST_FORMAT - set(stored))
     if unknown:

@@ -15,12 +15,12 @@ sampling noise, so that the same seed gives the same number:
    names another task than the words (another block, another goal, or both),
      words = P(first task done = instructed task),   scene = P(first task done = cue's task).
    Chance 1/n each; a policy that follows the vision shortcut has scene > words.
-3. Task choice, open loop (`intent`, `intent_<split>_words`, `intent_cf_*_scene`): the first sampled
+3. Task choice, open loop (`task_choice`, `choice_<split>_words`, `choice_cf_*_scene`): the first sampled
    chunk a^ of each scene against the expert's first chunks a*_t of every task t (`expert_chunk`),
      d_t = mean_(k, i) (a^_ki - a*_t,ki)^2,
      words = mean over scenes and tasks t' != task, where |a*_task - a*_t'|^2 > min_gap, of 1[d_task < d_t'],
      scene = the same over the pair (cue task, instructed task) only: 1[d_cue < d_task].
-   Chance 1/2 (pairwise; a policy that sets out on a task drawn at random). `words_score` = mean(intent_ood_nocue_words, intent_cf_both_words): the task
+   Chance 1/2 (pairwise; a policy that sets out on a task drawn at random). `words_score` = mean(choice_ood_nocue_words, choice_cf_both_words): the task
    choice with no cue and against a contradicting cue, chance 1/2. NOTE: not in the paper; closed-loop
    success of these small policies stays near the floor at a CPU budget, where the task choice still
    shows which signal a policy acts on.
@@ -186,7 +186,7 @@ def rate(episodes, key) -> float:
     return float(np.mean([key(e) for e in episodes]))
 
 
-def intent(act, cfg: EvalConfig, split: str, seed: int = SEEDS["closed_loop"], min_gap: float = 0.25) -> dict:
+def task_choice(act, cfg: EvalConfig, split: str, seed: int = SEEDS["closed_loop"], min_gap: float = 0.25) -> dict:
     """Open loop, the first chunk of each scene: which task does it set out to do? Cheap, and informative
     where closed-loop success is at the floor.
 
@@ -216,9 +216,9 @@ def intent(act, cfg: EvalConfig, split: str, seed: int = SEEDS["closed_loop"], m
                 words.append(dist[task] < dist[other])
                 if other == cue:
                     scene.append(dist[cue] < dist[task])
-    out = {f"intent_{split}_words": float(np.mean(words)) if words else float("nan")}
+    out = {f"choice_{split}_words": float(np.mean(words)) if words else float("nan")}
     if split.startswith("cf_"):
-        out[f"intent_{split}_scene"] = float(np.mean(scene)) if scene else float("nan")
+        out[f"choice_{split}_scene"] = float(np.mean(scene)) if scene else float("nan")
     return out
 
 
@@ -240,28 +240,28 @@ def instruction_nll(policy, cfg: EvalConfig) -> dict:
 
 
 @torch.no_grad()
-def conditional_mi(policy, cfg: EvalConfig, n_states: int, seed: int = SEEDS["cmi_noise"],
+def conditional_mi(policy, cfg: EvalConfig, n_scenes: int, seed: int = SEEDS["cmi_noise"],
                    ode_steps: int = 8) -> dict:
     """I(l; a | v) of the policy on ambiguous scenes with a uniform instruction, by Bayes inversion:
     mean over states and l of log pi(a | v, l) - log mean_l' pi(a | v, l'), with a ~ pi(. | v, l)."""
     env_cfg = dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0)
     env = toy_env.PushEnv(env_cfg)
-    first = [env.reset(seed=s)[0] for s in toy_data.eval_seeds(SEEDS["cmi_scenes"], n_states)]
+    first = [env.reset(seed=s)[0] for s in toy_data.eval_seeds(SEEDS["cmi_scenes"], n_scenes)]
     images, agent = np.stack([o[cfg.obs] for o in first]), np.stack([o["agent"] for o in first])
     instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(t, 1)) for t in toy_env.task_names(env_cfg)])
     n_l = len(instr)
-    # every (state, instruction) pair: (n_states * n_l, ...)
+    # every (state, instruction) pair: (n_scenes * n_l, ...)
     rep = lambda a: np.repeat(a, n_l, axis=0)
-    x, ids, mask, state = to_model_inputs(rep(images), np.tile(instr, (n_states, 1)), rep(agent), cfg.device)
+    x, ids, mask, state = to_model_inputs(rep(images), np.tile(instr, (n_scenes, 1)), rep(agent), cfg.device)
     cond, cond_mask = policy.condition(x, ids, mask)
     gen = torch.Generator(cfg.device).manual_seed(seed)
     a = policy.head.sample(cond, cond_mask=cond_mask, state=state, generator=gen)   # (S*n_l, T, A)
     # score each sampled chunk under every instruction of its state
-    pick = lambda t: t.view(n_states, 1, n_l, *t.shape[1:]).expand(-1, n_l, -1, *[-1] * (t.dim() - 1)) \
+    pick = lambda t: t.view(n_scenes, 1, n_l, *t.shape[1:]).expand(-1, n_l, -1, *[-1] * (t.dim() - 1)) \
         .reshape(-1, *t.shape[1:])
-    a_rep = a.view(n_states, n_l, 1, *a.shape[1:]).expand(-1, -1, n_l, -1, -1).reshape(-1, *a.shape[1:])
+    a_rep = a.view(n_scenes, n_l, 1, *a.shape[1:]).expand(-1, -1, n_l, -1, -1).reshape(-1, *a.shape[1:])
     logp = policy.head.log_prob(a_rep, pick(cond), cond_mask=None if cond_mask is None else pick(cond_mask),
-                                state=pick(state), steps=ode_steps).view(n_states, n_l, n_l)
+                                state=pick(state), steps=ode_steps).view(n_scenes, n_l, n_l)
     own = logp.diagonal(dim1=1, dim2=2)                                      # log pi(a_l | v, l)
     mix = torch.logsumexp(logp, dim=2) - math.log(n_l)                     # log mean_l' pi(a_l | v, l')
     cmi = float((own - mix).mean())
@@ -294,13 +294,13 @@ def all_measures(policy, cfg: EvalConfig) -> dict:
     for o in ("blank", "shuffled"):
         m[f"{o}_success"] = rate(closed_loop(policy, cfg, "train", override=o), lambda e: e["success"])
     for s in toy_env.SPLITS:
-        m.update(intent(policy_fn(policy, seed=SEEDS["intent_noise"]), cfg, s))
+        m.update(task_choice(policy_fn(policy, seed=SEEDS["choice_noise"]), cfg, s))
     # how much the policy acts on the words: task choice with no cue, and against the cue
-    m["words_score"] = float(np.mean([m["intent_ood_nocue_words"], m["intent_cf_both_words"]]))
+    m["words_score"] = float(np.mean([m["choice_ood_nocue_words"], m["choice_cf_both_words"]]))
     m.update(instruction_nll(policy, cfg))
     m["H_l_given_v"] = toy_env.task_entropy(cfg.env_config())
-    if cfg.cmi_states:
-        m.update(conditional_mi(policy, cfg, cfg.cmi_states))
+    if cfg.cmi_scenes:
+        m.update(conditional_mi(policy, cfg, cfg.cmi_scenes))
     if policy.cfg.mode == "langforce" and cfg.guidance:
         for w in (0.0, 1.0, 2.0, 3.0):
             m[f"guided_w{w:g}_ood_nocue"] = rate(closed_loop(policy, cfg, "ood_nocue", guidance=w), lambda e: e["success"])
@@ -322,6 +322,6 @@ if __name__ == "__main__":
     random_tasks = np.random.default_rng(0).integers(cfg.env_config().n_tasks, size=len(seeds))
     oracles["a die"] = np.stack([expert_chunk(env, s, int(t), cfg.horizon) for s, t in zip(seeds, random_tasks)])
     for follow, chunks in oracles.items():
-        got = intent(lambda images, agent, instr: chunks, cfg, "cf_both")
-        print(f"an oracle that follows {follow:9s}: task choice words {got['intent_cf_both_words']:.2f}, "
-              f"scene {got['intent_cf_both_scene']:.2f}")
+        got = task_choice(lambda images, agent, instr: chunks, cfg, "cf_both")
+        print(f"an oracle that follows {follow:9s}: task choice words {got['choice_cf_both_words']:.2f}, "
+              f"scene {got['choice_cf_both_scene']:.2f}")

@@ -41,7 +41,7 @@ SEEDS = dict(
     heldout_captions=778,  # eval_seeds: evaluate.caption_nll
     # noise, not scenes (torch generators)
     closed_loop_noise=1,   # the policy's sampling in closed loop (added to the scene base)
-    intent_noise=2,        # the policy's sampling of the first chunks (evaluate.intent)
+    choice_noise=2,        # the policy's sampling of the first chunks (evaluate.task_choice)
     cmi_noise=0,           # the chunks scored by evaluate.conditional_mi
     pretrain_init=12345,   # the initialisation of the pretrained stand-in VLM
     pretrain_batches=0,    # its batch order

@@ -1,20 +1,16 @@
-"""train.py: one policy's training on the toy world, and the command line that trains and reports many.
+"""One policy's training on the toy world, and the command line that trains, evaluates and reports many.
 
     python train.py                  goal-driven data (deterministic regime, H(l|v) = 0)
     python train.py --ambiguous      ambiguous data (H(l|v) = log #tasks)
     python train.py --rho 0.1        graded: a fraction rho of the scenes is ambiguous
     python train.py --quick          the same path on tiny budgets (CI; --help says what it sets)
     python train.py --config runs/x/deterministic_rho0/baseline_s0/metrics.json   repeat a stored run
-    torchrun --nproc_per_node N train.py ...   each run as one policy across N processes (distributed.py)
+    torchrun --nproc_per_node N train.py ...   each run as one policy across N processes
 
-(The claims study and the cue calibration sit on top of this file: `python claims.py [--calibrate]`.)
-
-Stages: expert data (toy_env.py, or a LeRobot folder: lerobot.py); optionally the stand-in for VLM
-pretraining (pretrain.py); post-training in one of the four modes of langforce.py (`train_policy`); every
-measure of evaluate.py (`run_one`). Runs go to parallel one-thread processes (runs.py); report.py gives
-each measure's mean and 95% interval over seeds. Every setting is a field of config.RunConfig and a flag,
-its help the field's comment. Under torchrun `--batch-size` is the global batch, split over the ranks;
-rank 0 alone writes and evaluates (README, "More than one GPU").
+Stages: expert data (toy_data.py, or a LeRobot folder); optionally the stand-in VLM's pretraining
+(pretrain.py); post-training in one of the modes of langforce.py (`train_policy`); every measure of
+evaluate.py (`run_one`). Every setting is a field of config.RunConfig and a flag (machinery/flags.py).
+Under torchrun `--batch-size` is the global batch, split over the ranks; rank 0 alone writes and evaluates.
 """
 
 import argparse
@@ -264,7 +260,7 @@ def run_one(job: tuple) -> dict | None:
                       os.path.join(out_dir, "seconds.json"))
     why = report.divergence(metrics)
     print(f"  done {cfg.name} ({cfg.regime}, rho {cfg.rho:g}{', pretrained' if cfg.pretrain else ''}) in "
-          f"{time.time() - t0:.0f}s: ID choice {metrics['intent_train_words']:.2f}, words score "
+          f"{time.time() - t0:.0f}s: ID choice {metrics['choice_train_words']:.2f}, words score "
           f"{metrics['words_score']:.2f} (the task choice with no cue and against the cue, chance 0.5), "
           f"ID success {metrics['id_success']:.2f}"
           + (f"; DIVERGED ({why}): left out of the means" if why else ""), flush=True)

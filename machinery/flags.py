@@ -14,6 +14,7 @@ import warnings
 import toy_env
 from config import FIRST_FORMAT, MIRRORED, EvalConfig, RunConfig
 from langforce import MODES
+from machinery.folders import upgrade_stored
 
 NOT_FLAGS = ("mode", "seed", "split")  # --methods and --seeds give the first two; each measure sets its split
 
@@ -63,7 +64,7 @@ def stored_defaults(path: str) -> dict:
         stored = json.load(open(path))
     except (OSError, ValueError) as e:
         raise ValueError(f"--config {path} cannot be read as JSON: {e}") from e
-    stored = stored.get("config", stored)
+    stored = upgrade_stored(stored.get("config", stored))
     unknown = sorted(set(stored) - {f.name for f in dataclasses.fields(RunConfig)})
     if unknown:
         raise ValueError(f"--config {path} holds settings this RunConfig does not know: {', '.join(unknown)}")

@@ -79,9 +79,9 @@ def num(x: float, digits: int = 2) -> str:
 # -----------------------------------------------------------------------------
 # tables and plots
 
-TABLE = [("intent_train_words", "ID choice"), ("intent_cf_both_words", "CF choice: words"),
-         ("intent_cf_both_scene", "CF choice: scene"), ("intent_ood_nocue_words", "no-cue choice"),
-         ("intent_ood_novel_words", "novel-cue choice"), ("id_success", "ID success"), ("ood_nocue_success", "no-cue success"),
+TABLE = [("choice_train_words", "ID choice"), ("choice_cf_both_words", "CF choice: words"),
+         ("choice_cf_both_scene", "CF choice: scene"), ("choice_ood_nocue_words", "no-cue choice"),
+         ("choice_ood_novel_words", "novel-cue choice"), ("id_success", "ID success"), ("ood_nocue_success", "no-cue success"),
          ("blank_success", "blank-l success"), ("fm_post_final", "final FM"), ("nll_post_token", "NLL l|v"),
          ("cmi_frac", "I(l;a|v)/log n")]
 
@@ -179,7 +179,7 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
     for ax, s in zip(axes, ("cf_block", "cf_goal", "cf_both")):
         for i, m in enumerate(shown):
             for j, (what, hatch) in enumerate((("words", ""), ("scene", "//"))):
-                mu, ci = summary[m][f"intent_{s}_{what}"]
+                mu, ci = summary[m][f"choice_{s}_{what}"]
                 ax.bar(i * 3 + j, mu, yerr=0 if math.isnan(ci) else ci, color=colors[m], hatch=hatch)
         ax.axhline(0.5, color="k", lw=0.8, ls=":")  # pairwise choice: chance is 1/2
         ax.set(title={"cf_block": "the cue names another block", "cf_goal": "the cue names another goal",
@@ -298,7 +298,7 @@ def report(results: list[dict], run_dirs: list[str], out_dir: str, title: str, w
             f"wall time {wall:.0f} s ({time_breakdown(results, run_dirs)}).\n\n{table}\n\n"
             f"Mean ± 95% interval over the seeds that did not diverge ('diverged': runs whose I(l;a|v)/log n fell "
             f"below {CMI_FLOOR:g} or whose final FM loss exceeds {FM_GROWTH:g}x its first logged value, left out). 'choice' columns: open-loop "
-            f"task choice of the first chunk (evaluate.intent), pairwise, chance 0.5: ID = instructed task in "
+            f"task choice of the first chunk (evaluate.task_choice), pairwise, chance 0.5: ID = instructed task in "
             f"distribution; CF = counterfactual scenes whose cue contradicts both block and goal of the words "
             f"(words: the instructed task chosen; scene: the cue's task chosen); no-cue / novel-cue = out of "
             f"distribution, only the words tell the task. 'success' columns: closed loop. NLL l|v: nats/token.\n\n"

@@ -31,8 +31,8 @@ def test_rules_on_paired_differences():
 
 def fake_run(mode, seed, success, regime="deterministic", **metrics):
     """A result as run_one returns it, with every measure judge() reads set to 0.6 unless given."""
-    names = ("intent_train_words", "fm_post_final", "intent_cf_both_scene", "intent_cf_both_words",
-             "intent_ood_nocue_words", "ood_nocue_success", "words_score", "nll_post_token", "caption_nll")
+    names = ("choice_train_words", "fm_post_final", "choice_cf_both_scene", "choice_cf_both_words",
+             "choice_ood_nocue_words", "ood_nocue_success", "words_score", "nll_post_token", "caption_nll")
     config = dict(mode=mode, seed=seed, regime=regime, rho=0.0, pretrain=False, lam=0.3, beta=0.1, n_queries=8)
     return dict(config=config, id_success=success, **{n: 0.6 for n in names}, **metrics)
 

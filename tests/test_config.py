@@ -156,3 +156,18 @@ def test_no_literal_default_of_a_config_field_appears_twice_in_the_code():
 def test_the_scan_finds_a_restated_default(tmp_path, text):
     (tmp_path / "x.py").write_text(text)
     assert restated([str(tmp_path / "x.py")]), text
+
+
+def test_a_run_stored_under_the_old_names_is_read_under_todays(tmp_path):
+    """Runs stored before `cmi_states` became `cmi_scenes` and the task choice's `intent_*` measures became
+    `choice_*` still resume, compare equal to today's config, and report under today's names."""
+    import json
+    from machinery import folders
+    cfg = RunConfig(cmi_scenes=3)
+    old_config = {("cmi_states" if k == "cmi_scenes" else k): v for k, v in cfg.saved().items()}
+    path = tmp_path / "metrics.json"
+    path.write_text(json.dumps({"config": old_config, "intent_train_words": 0.5, "id_success": 0.25}))
+    stored = folders.load_stored(str(path), cfg.saved())  # raises if the configs compared unequal
+    assert stored["choice_train_words"] == 0.5 and stored["id_success"] == 0.25
+    assert "intent_train_words" not in stored and "cmi_states" not in stored["config"]
+    assert config.from_stored(old_config, str(path)) == cfg

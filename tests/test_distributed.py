@@ -31,7 +31,7 @@ from toy_data import load_data, to_model_inputs
 
 WORLD = 2
 CFG = train.RunConfig(mode="langforce", regime="ambiguous", steps=4, batch_size=8, n_demos=6, eval_episodes=2,
-                      cmi_states=1, eval_every=0)
+                      cmi_scenes=1, eval_every=0)
 HAS_TRANSFORMERS = __import__("importlib").util.find_spec("transformers") is not None
 
 
@@ -145,7 +145,7 @@ def test_resume_refuses_a_checkpoint_of_another_world_size(two_ranks, tmp_path, 
 
 
 FSDP_CFG = train.RunConfig(mode="langforce", regime="ambiguous", backbone="qwen3vl-tiny", obs="pixels", steps=3,
-                           batch_size=4, n_demos=4, eval_episodes=1, cmi_states=1, eval_every=0, fsdp=True)
+                           batch_size=4, n_demos=4, eval_episodes=1, cmi_scenes=1, eval_every=0, fsdp=True)
 
 
 @pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the tiny Qwen3-VL needs transformers")
@@ -200,7 +200,7 @@ def test_the_backbone_and_the_queries_and_head_step_at_their_own_rates(tmp_path,
     step itself tells each weight's rate."""
     monkeypatch.chdir(tmp_path)
     cfg = train.RunConfig(mode="langforce", regime="ambiguous", steps=1, batch_size=8, n_demos=6, eval_episodes=1,
-                          cmi_states=1, eval_every=0, lr=1e-4, backbone_lr=1e-5)
+                          cmi_scenes=1, eval_every=0, lr=1e-4, backbone_lr=1e-5)
     before, after, _ = first_step(cfg, monkeypatch)
     for prefix, lr in (("backbone.", 1e-5), ("queries.", 1e-4), ("head.", 1e-4)):
         names = [k for k in before if k.startswith(prefix) and k != "gate_nll_ema"]
@@ -217,7 +217,7 @@ def test_under_bf16_autocast_the_master_weights_stay_float32_and_keep_updates_be
         tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = train.RunConfig(mode="langforce", regime="ambiguous", steps=1, batch_size=8, n_demos=6, eval_episodes=1,
-                          cmi_states=1, eval_every=0, lr=1e-6, bf16=True)
+                          cmi_scenes=1, eval_every=0, lr=1e-6, bf16=True)
     before, after, dtypes = first_step(cfg, monkeypatch)
     assert torch.bfloat16 in dtypes  # autocast ran the matmuls in bf16
     assert {v.dtype for k, v in after.items() if v.is_floating_point()} == {torch.float32}

@@ -5,7 +5,7 @@ import pytest
 import toy_data
 import toy_env
 from config import EvalConfig
-from evaluate import expert_chunk, intent, rollout
+from evaluate import expert_chunk, rollout, task_choice
 from toy_data import caption_dataset, eval_seeds, expert_action
 from toy_env import PAD_ID, EnvConfig, PushEnv, parse_instruction
 
@@ -23,18 +23,18 @@ def test_captions_are_true_of_the_scene():
 
 
 @pytest.mark.parametrize("follow", ["words", "scene"])
-def test_intent_scores_an_oracle_that_follows_the_words_or_the_scene(follow):
+def test_task_choice_scores_an_oracle_that_follows_the_words_or_the_scene(follow):
     cfg = EvalConfig(regime="deterministic", eval_episodes=8)
     env = toy_env.PushEnv(cfg.env_config("cf_both"))
     seeds = toy_data.eval_seeds(0, cfg.eval_episodes)
     infos = [env.reset(seed=s)[1] for s in seeds]
     chunks = np.stack([expert_chunk(env, s, info["task" if follow == "words" else "cue_task"], cfg.horizon)
                        for s, info in zip(seeds, infos)])
-    got = intent(lambda images, agent, instr: chunks, cfg, "cf_both")
+    got = task_choice(lambda images, agent, instr: chunks, cfg, "cf_both")
     if follow == "words":  # the instructed task beats every other task, the cue's included
-        assert got["intent_cf_both_words"] == 1.0 and got["intent_cf_both_scene"] == 0.0
+        assert got["choice_cf_both_words"] == 1.0 and got["choice_cf_both_scene"] == 0.0
     else:
-        assert got["intent_cf_both_scene"] == 1.0 and got["intent_cf_both_words"] < 0.5
+        assert got["choice_cf_both_scene"] == 1.0 and got["choice_cf_both_words"] < 0.5
 
 
 def test_bad_config_names_the_bad_value():
@@ -128,7 +128,7 @@ def test_the_fixed_scene_seeds_are_pairwise_disjoint_and_the_measures_use_them(m
                         real_eval_seeds(seed, n))
     monkeypatch.setattr(evaluate, "load_data", lambda cfg, n_demos, seed: asked.append(("demo_seeds", seed)) or
                         real_load(cfg, 2, seed))
-    cfg = train.RunConfig(mode="langforce", regime="ambiguous", eval_episodes=2, cmi_states=2, guidance=False)
+    cfg = train.RunConfig(mode="langforce", regime="ambiguous", eval_episodes=2, cmi_scenes=2, guidance=False)
     evaluate.all_measures(train.make_policy(cfg).eval(), cfg)
     scene = {k: v for k, v in toy_data.SEEDS.items() if not k.endswith("noise") and not k.startswith("pretrain")}
     used = {(space, base) for space, base in asked}

@@ -15,7 +15,7 @@ import toy_env
 import train
 from config import RunConfig
 
-CFG = RunConfig(mode="baseline", regime="ambiguous", steps=6, batch_size=8, n_demos=4, eval_episodes=1, cmi_states=0,
+CFG = RunConfig(mode="baseline", regime="ambiguous", steps=6, batch_size=8, n_demos=4, eval_episodes=1, cmi_scenes=0,
                 ema=0.9)
 
 

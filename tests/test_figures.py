@@ -34,7 +34,7 @@ def result(mode, seed, rng):
     log = [dict(step=s, fm_post=1.0 / s, fm_prior=float("nan"), llr=float("nan"), nll_post=2.0, nll_prior=float("nan"),
                 id_success=float(rng.random())) for s in (10, 20, 30)]
     return dict(config=dict(mode=mode, seed=seed, lam=0.3, beta=0.1, n_queries=8), log=log, fm_post_final=0.1,
-                **{f"intent_{s}_{w}": float(rng.random()) for s in SPLITS for w in ("words", "scene")})
+                **{f"choice_{s}_{w}": float(rng.random()) for s in SPLITS for w in ("words", "scene")})
 
 
 def test_every_seed_has_its_own_line_style_and_the_bars_name_their_methods_with_one_legend(saved):

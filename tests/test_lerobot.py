@@ -130,7 +130,7 @@ def test_train_py_trains_from_the_folder_as_from_the_cache(tmp_path, monkeypatch
     monkeypatch.chdir(tmp_path)
     torch.set_num_threads(1)
     cfg = train.RunConfig(mode="baseline", regime="ambiguous", steps=3, batch_size=8, n_demos=4, eval_episodes=1,
-                          cmi_states=0)
+                          cmi_scenes=0)
     lerobot_format.write_dataset(train.load_data(cfg, cfg.n_demos, cfg.seed), cfg.env_config(), "ds")
     a = train.train_policy(cfg, "runs/a")
     b = train.train_policy(dataclasses.replace(cfg, dataset="ds"), "runs/b")

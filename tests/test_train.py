@@ -12,7 +12,7 @@ from machinery import report
 import train
 
 TINY = train.RunConfig(mode="langforce", regime="ambiguous", steps=12, batch_size=8, n_demos=6,
-                       eval_episodes=2, cmi_states=1)
+                       eval_episodes=2, cmi_scenes=1)
 
 
 @pytest.fixture(autouse=True)

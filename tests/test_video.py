@@ -15,7 +15,7 @@ import toy_env
 import train
 
 CFG = train.RunConfig(mode="baseline", regime="ambiguous", steps=2, batch_size=8, n_demos=4, eval_episodes=1,
-                      cmi_states=0, render_size=64)
+                      cmi_scenes=0, render_size=64)
 
 
 @pytest.fixture(autouse=True)
