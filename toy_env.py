@@ -107,7 +107,7 @@ OBJECT_DIM = len(OBJECT_KINDS) + 7  # kind one-hot, x, y, cos 4 theta, sin 4 the
 ACTION_DIM = 2   # an action: a step or a target of the agent, (x, y)
 AGENT_DIM = 2    # the "agent" observation: its position (x, y) in [-1, 1]
 OBS_KINDS = ("objects", "pixels")  # the observation entries a policy may read as v
-OBS_TYPES = (None, "pixels", "pixels_agent_pos", "environment_state_agent_pos")  # PushEnv(obs_type=...)
+OBS_TYPES = (None, "pixels", "pixels_agent_pos", "environment_state_agent_pos", "state")  # PushEnv(obs_type=...)
 SPLITS = ("train", "cf_block", "cf_goal", "cf_both", "ood_nocue", "ood_novel")
 EVAL_SEED_OFFSET = 10**9  # demo seeds are < 10**9, evaluation seeds >= 10**9: disjoint by construction
 _SEEDS_PER_BASE = 10**6   # episode i of base seed s has seed s * 10**6 + i (+ the offset for evaluation)
@@ -440,7 +440,8 @@ class PushEnv(gymnasium.Env):
     instruction as text, which LeRobot's evaluation passes to the policy), and `obs_type`, one of
     OBS_TYPES: None is the Dict above; the others use gym-pusht's names, "pixels" (the image alone),
     "pixels_agent_pos" and "environment_state_agent_pos" (Dicts of "pixels" or "environment_state", the
-    object rows flattened to (n_objects * OBJECT_DIM,), and "agent_pos", the "agent" entry). Those carry no
+    object rows flattened to (n_objects * OBJECT_DIM,), and "agent_pos", the "agent" entry) and "state"
+    (gym-pusht's default: one flat vector, the object rows flattened then the agent). Those carry no
     instruction ids: the words come as text. gymnasium.make applies a TimeLimit of EnvConfig.max_steps
     (the env truncates there itself too); with another max_steps pass max_episode_steps to make as well."""
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -465,6 +466,7 @@ class PushEnv(gymnasium.Env):
             "environment_state_agent_pos": lambda: spaces.Dict({
                 "environment_state": spaces.Box(-1.0, 1.0, (self.cfg.n_objects * OBJECT_DIM,), np.float32),
                 "agent_pos": agent}),
+            "state": lambda: spaces.Box(-1.0, 1.0, (self.cfg.n_objects * OBJECT_DIM + AGENT_DIM,), np.float32),
         }[obs_type]()
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.space = None
@@ -553,6 +555,8 @@ class PushEnv(gymnasium.Env):
             return render(state, self.cfg, self.cfg.image_size)
         if self.obs_type == "pixels_agent_pos":
             return {"pixels": render(state, self.cfg, self.cfg.image_size), "agent_pos": agent.astype(np.float32)}
+        if self.obs_type == "state":
+            return np.concatenate([object_features(state, self.cfg).reshape(-1), agent]).astype(np.float32)
         return {"environment_state": object_features(state, self.cfg).reshape(-1),
                 "agent_pos": agent.astype(np.float32)}
 

@@ -59,6 +59,10 @@ def test_gym_pusht_observation_types_hold_the_same_numbers(obs_type):
         if obs_type == "pixels":
             assert np.array_equal(got, want["pixels"])
             continue
+        if obs_type == "state":  # gym-pusht's flat vector: the object rows, then the agent
+            assert got.shape == (cfg.n_objects * OBJECT_DIM + 2,) and got.dtype == np.float32
+            assert np.array_equal(got, np.concatenate([want["objects"].reshape(-1), want["agent"]]))
+            continue
         assert np.array_equal(got["agent_pos"], want["agent"])
         if obs_type == "pixels_agent_pos":
             assert set(got) == {"pixels", "agent_pos"} and np.array_equal(got["pixels"], want["pixels"])
@@ -72,8 +76,8 @@ def test_gym_pusht_observation_types_hold_the_same_numbers(obs_type):
 def test_the_default_observation_is_unchanged():
     obs, _ = PushEnv().reset(seed=1)
     assert set(obs) == {"pixels", "objects", "agent", "instruction"}
-    with pytest.raises(ValueError, match="obs_type='state'"):
-        PushEnv(obs_type="state")
+    with pytest.raises(ValueError, match="obs_type='keypoints'"):
+        PushEnv(obs_type="keypoints")
 
 
 def test_vector_env_reads_the_limit_and_the_task_text():
