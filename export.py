@@ -2,21 +2,27 @@
 
     python export.py runs/ambiguous/ambiguous_rho0/baseline_s0/checkpoint.pt exported/baseline_s0
 
-Files, as a LeRobot policy folder holds them: `config.json`, the run's stored config (RunConfig.saved(),
-the same dict metrics.json holds; `load` rebuilds the policy from it), and `model.safetensors`, the
-weights (the EMA's where the run kept one, as the evaluation used). The stand-in VLM ties its word
-embedding and LM head to one tensor; safetensors' save_file refuses shared storage, save_model writes it
-once and load_model ties it again.
+Files, as a LeRobot policy folder holds them (checked against huggingface/lerobot v0.4.4, docs/lerobot.md):
+`config.json`, LeRobot's policy-config fields (`type`, `input_features`, `output_features` as PolicyFeature
+{type, shape}, `normalization_mapping`, ...) and, under "langforce", the run's stored config
+(RunConfig.saved(), the dict metrics.json holds; `load` rebuilds the policy from it); `model.safetensors`,
+the weights (the EMA's where the run kept one, as the evaluation used); `policy_preprocessor.json` and
+`policy_postprocessor.json`, LeRobot's processor pipelines, their normaliser steps' statistics (the
+training data's, lerobot.dataset_stats, with quantiles) in safetensors beside them. The stand-in VLM ties
+its word embedding and LM head to one tensor; safetensors' save_file refuses shared storage, save_model
+writes it once and load_model ties it again. NOTE: the policy reads the env's values as they are
+(positions and actions in [-1, 1], images in [0, 1]), so every normalisation mode is IDENTITY.
 
-Interface (`LeRobotPolicy`), as LeRobot's policies act in its evaluation loop: `select_action(batch)` gives
+Interface (`LeRobotPolicy`, an nn.Module with PreTrainedPolicy's methods): `select_action(batch)` gives
 one action per environment from a queue of `n_action_steps` actions, refilled by `predict_action_chunk`
-(a whole chunk of T); `reset()` empties the queue at each episode's start. A batch holds LeRobot's keys:
-`observation.state` (B, 2), `observation.environment_state` (B, n_objects * OBJECT_DIM) or
-`observation.image` (B, 3, H, W) float in [0, 1], and `task`, a list of B instruction strings.
-`lerobot_batch` makes one from an observation of PushEnv(obs_type="environment_state_agent_pos" or
-"pixels_agent_pos") and its task_description, as LeRobot's preprocess_observation would. The sampling
-noise comes from the wrapper's own generator, seeded like evaluate.closed_loop's, so a plain gymnasium
-loop over one scene takes exactly the actions of the batched evaluation run on that scene alone.
+(a whole chunk of T); `reset()` empties the queue at each episode's start; `forward(batch)` is the
+training loss, (loss, {term: float}); `get_optim_params()` train.py's parameter groups. A batch holds
+LeRobot's keys: `observation.state` (B, 2), `observation.environment_state` (B, n_objects * OBJECT_DIM)
+or one camera, `observation.image` or `observation.images.<camera>` (B, 3, H, W) float in [0, 1],
+`task`, a list of B instruction strings, and for `forward` `action` (B, T, 2) with `action_is_pad`.
+`lerobot_batch` makes one from an observation of PushEnv(obs_type=...) and its task_description, as
+LeRobot's preprocess_observation would. The sampling noise comes from the wrapper's own generator, seeded
+like evaluate.closed_loop's. lerobot_policy_langforce.py registers the type with LeRobot itself.
 """
 import json
 import os
@@ -25,21 +31,73 @@ from collections import deque
 
 import numpy as np
 import torch
-from safetensors.torch import load_model, save_model
+from safetensors.torch import load_model, save_file, save_model
 
+import lerobot
 import toy_env
 from config import RunConfig
-from train import load_policy, make_policy
+from train import load_policy, make_policy, param_groups, training_data
 
 WEIGHTS, CONFIG = "model.safetensors", "config.json"
+POLICY_TYPE = "langforce"  # config.json's "type", the name lerobot_policy_langforce registers
+PREPROCESSOR, POSTPROCESSOR = "policy_preprocessor", "policy_postprocessor"  # LeRobot's default pipeline names
+NORMALIZATION = {"VISUAL": "IDENTITY", "STATE": "IDENTITY", "ENV": "IDENTITY", "ACTION": "IDENTITY"}
+EPS = 1e-8  # LeRobot's normaliser's default eps
 
 
-def export(policy, cfg: RunConfig, out_dir: str) -> str:
-    """config.json and model.safetensors of `policy` (a LangForcePolicy built from `cfg`) in `out_dir`."""
+def policy_features(cfg: RunConfig) -> tuple[dict, dict]:
+    """LeRobot's input_features and output_features of the policy: {key: {"type", "shape"}}, images (C, H, W)."""
+    inputs = {"observation.state": {"type": "STATE", "shape": [toy_env.AGENT_DIM]}}
+    if cfg.obs == "objects":
+        inputs["observation.environment_state"] = {"type": "ENV", "shape": [cfg.n_objects * toy_env.OBJECT_DIM]}
+    else:
+        inputs[lerobot.IMAGE_KEY] = {"type": "VISUAL", "shape": [3, cfg.image_size, cfg.image_size]}
+    return inputs, {"action": {"type": "ACTION", "shape": [toy_env.ACTION_DIM]}}
+
+
+def lerobot_config(cfg: RunConfig) -> dict:
+    """config.json: PreTrainedConfig's fields (those of LeRobot 0.4.4 that newer releases keep), the chunking
+    fields LeRobot's policies carry, and the run's own config under "langforce"."""
+    inputs, outputs = policy_features(cfg)
+    return {"type": POLICY_TYPE, "n_obs_steps": 1, "input_features": inputs, "output_features": outputs,
+            "device": cfg.device, "use_amp": False, "push_to_hub": False, "repo_id": None, "private": None,
+            "tags": None, "license": None, "normalization_mapping": NORMALIZATION, "chunk_size": cfg.horizon,
+            "n_action_steps": cfg.n_action_steps, "langforce": cfg.saved()}
+
+
+def _write_pipeline(out_dir: str, name: str, steps: list, stats: dict) -> None:
+    """A PolicyProcessorPipeline's files as its save_pretrained writes them: {name}.json and, for each step
+    with a state (the normalisers), {name}_step_{i}_{registry_name}.safetensors of "<feature>.<stat>" tensors."""
+    for i, step in enumerate(steps):
+        if step["registry_name"].endswith("normalizer_processor"):
+            step["state_file"] = f"{name}_step_{i}_{step['registry_name']}.safetensors"
+            save_file({f"{k}.{q}": torch.tensor(v, dtype=torch.float32) for k in step["config"]["features"]
+                       for q, v in stats[k].items()}, os.path.join(out_dir, step["state_file"]))
+    with open(os.path.join(out_dir, f"{name}.json"), "w") as f:
+        json.dump({"name": name, "steps": steps}, f, indent=2)
+
+
+def export(policy, cfg: RunConfig, out_dir: str, stats: dict | None = None) -> str:
+    """LeRobot's policy folder of `policy` (a LangForcePolicy built from `cfg`) in `out_dir`; `stats`
+    (lerobot.dataset_stats' form) default to those of the run's training data."""
+    inputs, outputs = policy_features(cfg)
+    stats = stats or lerobot.dataset_stats(training_data(cfg))
+    missing = sorted((set(inputs) | set(outputs)) - set(stats))
+    if missing:
+        raise ValueError(f"stats hold no {missing}: the normalisers need every feature the policy reads")
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, CONFIG), "w") as f:
-        json.dump(cfg.saved(), f, indent=1, sort_keys=True)
+        json.dump(lerobot_config(cfg), f, indent=1, sort_keys=True)
     save_model(policy, os.path.join(out_dir, WEIGHTS))
+    norm = {"eps": EPS, "norm_map": NORMALIZATION}
+    _write_pipeline(out_dir, PREPROCESSOR, [
+        {"registry_name": "rename_observations_processor", "config": {"rename_map": {}}},
+        {"registry_name": "to_batch_processor", "config": {}},
+        {"registry_name": "device_processor", "config": {"device": cfg.device, "float_dtype": None}},
+        {"registry_name": "normalizer_processor", "config": {"features": inputs | outputs, **norm}}], stats)
+    _write_pipeline(out_dir, POSTPROCESSOR, [
+        {"registry_name": "unnormalizer_processor", "config": {"features": outputs, **norm}},
+        {"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": None}}], stats)
     return out_dir
 
 
@@ -54,29 +112,39 @@ def load(path: str, device: str | None = None):
     for name in (CONFIG, WEIGHTS):
         if not os.path.isfile(os.path.join(path, name)):
             raise FileNotFoundError(f"{path} holds no {name}: not a folder written by export.export")
-    cfg = RunConfig(**json.load(open(os.path.join(path, CONFIG))))
+    stored = json.load(open(os.path.join(path, CONFIG)))
+    cfg = RunConfig(**stored.get("langforce", stored))  # a folder of an earlier export holds RunConfig's keys alone
     policy = make_policy(cfg, device=device)
     load_model(policy, os.path.join(path, WEIGHTS), strict=True, device=str(device or cfg.device))
     return policy.eval(), cfg
 
 
-def lerobot_batch(obs: dict, task: str) -> dict:
+def lerobot_batch(obs, task: str) -> dict:
     """One observation of PushEnv(obs_type=...) and its task text as LeRobot's batch of one: the keys
-    LeRobot's preprocess_observation maps gym-pusht's to, images as float (1, 3, H, W) in [0, 1]."""
+    LeRobot's preprocess_observation maps gym-pusht's to, images as it makes them (contiguous float32
+    (1, 3, H, W) / 255); obs_type "state", one flat vector, split into the object rows and the agent."""
+    if not isinstance(obs, dict):  # "state": the object rows flattened, then the agent
+        obs = {"environment_state": obs[:-toy_env.AGENT_DIM], "agent_pos": obs[-toy_env.AGENT_DIM:]}
     batch = {"observation.state": torch.as_tensor(obs["agent_pos"])[None], "task": [task]}
     if "environment_state" in obs:
         batch["observation.environment_state"] = torch.as_tensor(obs["environment_state"])[None]
     if "pixels" in obs:
-        batch["observation.image"] = torch.as_tensor(obs["pixels"]).permute(2, 0, 1)[None].float().div(255.0)
+        img = torch.as_tensor(obs["pixels"])[None].permute(0, 3, 1, 2).contiguous()
+        batch[lerobot.IMAGE_KEY] = img.to(torch.float32) / 255
     return batch
 
 
-class LeRobotPolicy:
-    """A trained LangForcePolicy behind LeRobot's acting interface: reset, select_action, predict_action_chunk."""
+class LeRobotPolicy(torch.nn.Module):
+    """A trained LangForcePolicy behind LeRobot's PreTrainedPolicy interface (policies/pretrained.py):
+    reset, select_action, predict_action_chunk, forward, get_optim_params; `name` its config's type."""
+    name = POLICY_TYPE
+    config_class = RunConfig  # what the policy is built from; lerobot_policy_langforce's class names LeRobot's
 
     def __init__(self, policy, cfg: RunConfig,
                  seed: int = toy_env.SEEDS["closed_loop"] + toy_env.SEEDS["closed_loop_noise"]):
-        self.policy, self.cfg = policy.eval(), cfg
+        super().__init__()
+        self.policy, self.cfg = policy, cfg
+        self.eval()
         self.device = next(policy.parameters()).device
         self.generator = torch.Generator(self.device).manual_seed(seed)
         self.queue = deque()
@@ -91,6 +159,17 @@ class LeRobotPolicy:
         if seed is not None:
             self.generator.manual_seed(seed)
 
+    def get_optim_params(self) -> list[dict]:
+        """train.py's AdamW groups: the backbone at backbone_lr, queries and head at lr (extra keys: peak, name)."""
+        return param_groups(self.policy, self.cfg)
+
+    def _image(self, batch: dict) -> torch.Tensor:
+        cams = [k for k in batch if k == lerobot.IMAGE_KEY or k.startswith("observation.images.")]
+        if len(cams) != 1:
+            raise KeyError(f"the policy reads one camera, 'observation.image' or 'observation.images.<camera>': "
+                           f"the batch holds {sorted(batch)}")
+        return batch[cams[0]]
+
     def _inputs(self, batch: dict):
         cfg = self.cfg
         if cfg.obs == "objects":
@@ -99,22 +178,30 @@ class LeRobotPolicy:
                                f"it holds {sorted(batch)}")
             x = batch["observation.environment_state"].float().reshape(-1, cfg.n_objects, toy_env.OBJECT_DIM)
         else:
-            if "observation.image" not in batch:
-                raise KeyError(f"the policy reads images: the batch needs 'observation.image', it holds "
-                               f"{sorted(batch)}")
-            x = batch["observation.image"].float()
-        ids = torch.as_tensor(np.stack([toy_env.encode_instruction(t) for t in batch["task"]]), dtype=torch.long)
+            x = self._image(batch).float()
+        ids = torch.as_tensor(np.stack([lerobot.encode_task(t) for t in batch["task"]]), dtype=torch.long)
         return (x.to(self.device), ids.to(self.device), (ids != toy_env.PAD_ID).to(self.device),
                 batch["observation.state"].float().to(self.device))
 
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """The training loss of a LeRobot batch, (total, {term: float}) with the terms the mode computes.
+        NOTE: LeRobot's loader pads an action chunk past the episode's end with its last frame; for steps
+        (dx, dy) the toy's "stand still" is a zero step, so padded steps are zeroed, as the toy's data are."""
+        x, ids, mask, state = self._inputs(batch)
+        actions = batch["action"].float().to(self.device)                                  # (B, T, 2)
+        if self.cfg.action == "delta" and "action_is_pad" in batch:
+            actions = actions.masked_fill(batch["action_is_pad"].to(self.device)[..., None], 0.0)
+        terms = self.policy.loss(x, ids, mask, actions, state=state)
+        return terms["total"], {k: v.item() for k, v in terms.items() if not torch.isnan(v)}
+
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict) -> torch.Tensor:
+    def predict_action_chunk(self, batch: dict, **kwargs) -> torch.Tensor:
         """(B, T, 2): a whole chunk for each environment of the batch."""
         x, ids, mask, state = self._inputs(batch)
         return self.policy.act(x, ids, mask, state=state, generator=self.generator)
 
     @torch.no_grad()
-    def select_action(self, batch: dict) -> torch.Tensor:
+    def select_action(self, batch: dict, **kwargs) -> torch.Tensor:
         """(B, 2): the next action of the queue, refilled with the first n_action_steps of a new chunk."""
         if not self.queue:
             self.queue.extend(self.predict_action_chunk(batch)[:, :self.cfg.n_action_steps].transpose(0, 1))
@@ -124,4 +211,5 @@ class LeRobotPolicy:
 if __name__ == "__main__":
     if len(sys.argv) != 3:
         sys.exit("usage: python export.py RUN/checkpoint.pt OUT_DIR")
-    print(f"wrote {export_checkpoint(sys.argv[1], sys.argv[2])}/{{{CONFIG},{WEIGHTS}}}")
+    print(f"wrote {export_checkpoint(sys.argv[1], sys.argv[2])}/{{{CONFIG},{WEIGHTS},{PREPROCESSOR}.json,"
+          f"{POSTPROCESSOR}.json}} and the normalisers' statistics")

@@ -281,11 +281,13 @@ def _tasks(root: Path) -> dict:
     return dict(zip(table.column("task_index").to_pylist(), table.column(names[0]).to_pylist()))
 
 
-def _encode(text: str, root: Path) -> np.ndarray:
+def encode_task(text: str, where: str = "") -> np.ndarray:
+    """A task string as the policy's token ids (toy_env.encode_instruction); a word outside toy_env.VOCAB is
+    refused naming it and the vocabulary (docs/lerobot.md says what to change to train on another)."""
     unknown = [w for w in text.lower().split() if w not in toy_env.VOCAB[1:]]
     if unknown:
-        raise ValueError(f"{root}: the task {text!r} has words outside the vocabulary, {unknown}; the vocabulary "
-                         f"is {toy_env.VOCAB[1:]} (docs/lerobot.md: training on another vocabulary)")
+        raise ValueError(f"{where}the task {text!r} has words outside the vocabulary, {unknown}; the vocabulary is "
+                         f"{toy_env.VOCAB[1:]} (docs/lerobot.md: training on another vocabulary)")
     return toy_env.encode_instruction(text)
 
 
@@ -353,7 +355,7 @@ def read_dataset(root, horizon: int, image_size: int | None = None, image_key: s
     if still_is_zero:
         chunks[pad] = 0.0
     task_ids = _column(table, "task_index", np.int64)
-    ids = {t: _encode(text[t], root) for t in np.unique(task_ids).tolist()}
+    ids = {t: encode_task(text[t], f"{root}: ") for t in np.unique(task_ids).tolist()}
     ep_files = sorted((root / "meta/episodes").glob("*/*.parquet"))
     episodes = {} if not ep_files else \
         pa.concat_tables([pq.read_table(f) for f in ep_files]).sort_by("episode_index").to_pydict()
