@@ -33,8 +33,8 @@ time into (N, T, 2) with `action_is_pad`, padded past an episode's end with "sta
 or the last target again: LeRobot's own padding repeats the last frame, the same for targets), the task
 string tokenised (words outside toy_env.VOCAB refused naming them and the vocabulary), both namings of
 tasks.parquet's string column read (LeRobot 0.4.4 leaves the pandas index unnamed, `__index_level_0__`;
-newer writers name it `task`), video features decoded, the images resized to the side asked for. This file imports only toy_env, numpy,
-pyarrow and PIL (and av inside the video functions).
+newer writers name it `task`), video features decoded, the images resized to the side asked for. This file
+imports only toy_env, numpy, pyarrow and PIL (and av inside the video functions).
 """
 import io
 import json
@@ -56,7 +56,7 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # LeRobot's DEFAULT_QUANTILES, stored as q01 ... q99
 # codec, pixel format, encoder options of each video setting (measured losses: docs/lerobot.md)
 CODECS = {"lossless": ("libx264rgb", "rgb24", {"qp": "0"}),          # RGB H.264, no quantisation: frame-exact
-          "h264": ("libx264", "yuv420p", {}),                        # LeRobot's evaluation videos (io_utils.write_video)
+          "h264": ("libx264", "yuv420p", {}),                        # LeRobot's eval videos (io_utils.write_video)
           "av1": ("libsvtav1", "yuv420p", {"crf": "30", "g": "2"})}  # LeRobot's datasets (encode_video_frames)
 VIDEO_INSTALL = "pip install -r requirements-video.txt"
 IMAGE_KEY = "observation.image"

@@ -431,7 +431,11 @@ def write_videos(base: RunConfig, methods: list[str], seed: int, out: str, n: in
             report.gif([(f"{m}, seed {seed}", ep["frames"], ep["outcome"])], f'"{ep["words"]}"',
                        os.path.join(out, "videos", f"{m}_s{seed}_{split}_{i}.gif"),
                        toy_env.PushEnv.metadata["render_fps"], key=f"split {split}, episode {i}: {cue}")
-    print(f"wrote {n} episode(s) of each split of each method to {out}/videos", flush=True)
+            if lerobot.video_available():  # and as LeRobot's evaluation names its videos (PyAV, optional)
+                mp4 = os.path.join(out, "videos", f"{m}_s{seed}_{split}", f"eval_episode_{i}.mp4")
+                lerobot.write_mp4(ep["frames"], mp4, toy_env.PushEnv.metadata["render_fps"])
+    print(f"wrote {n} episode(s) of each split of each method to {out}/videos"
+          + ("" if lerobot.video_available() else f" (GIFs only; mp4s too after {lerobot.VIDEO_INSTALL})"), flush=True)
 
 
 def run_main(args) -> int | None:

@@ -6,6 +6,7 @@ import io
 import json
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
@@ -141,3 +142,120 @@ def test_train_py_trains_from_the_folder_as_from_the_cache(tmp_path, monkeypatch
     lerobot.write_dataset(toy_env.generate_dataset(one_goal, 2, 8, cache_dir="data", progress=False), one_goal, "ds1")
     with pytest.raises(ValueError, match=r"reads 6 object rows of 11, the folder holds \(5, 11\)"):
         train.training_data(dataclasses.replace(cfg, dataset="ds1"))
+
+
+# LeRobot 0.4.4 writes tasks.parquet with pandas: DataFrame({"task_index": range(n)}, index=tasks).to_parquet(path)
+# (datasets/lerobot_dataset.py save_episode_tasks, datasets/utils.py write_tasks). The index is unnamed, so pyarrow
+# stores it as the last column, "__index_level_0__", and names it in the pandas metadata; newer releases name the
+# index "task". The metadata below is the literal pandas 2 writes for such a frame.
+def lerobot_044_tasks(path, tasks: list[str]) -> None:
+    pandas_meta = {"index_columns": ["__index_level_0__"], "column_indexes": [
+        {"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+         "metadata": {"encoding": "UTF-8"}}], "columns": [
+        {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+         "metadata": None},
+        {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object",
+         "metadata": None}], "creator": {"library": "pyarrow", "version": "21.0.0"}, "pandas_version": "2.3.3"}
+    table = pa.table({"task_index": pa.array(np.arange(len(tasks), dtype=np.int64)),
+                      "__index_level_0__": pa.array(tasks, pa.string())})
+    pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)}), path)
+
+
+def test_tasks_written_as_lerobot_044_writes_them_read_back(exported):
+    cfg, data, root = exported
+    tasks = pq.read_table(root / "meta/tasks.parquet").to_pydict()
+    lerobot_044_tasks(root / "meta/tasks.parquet", tasks["task"])
+    assert pq.read_table(root / "meta/tasks.parquet").column_names == ["task_index", "__index_level_0__"]
+    back = lerobot.read_dataset(root, horizon=8)
+    assert np.array_equal(back["instruction"], data["instruction"]) and np.array_equal(back["actions"], data["actions"])
+    pq.write_table(pa.table({"task_index": pa.array([0]), "words": pa.array(["push"])}), root / "meta/tasks.parquet")
+    with pytest.raises(ValueError, match=r"no task strings beside task_index \(columns \['task_index', 'words'\]"):
+        lerobot.read_dataset(root, horizon=8)
+
+
+def test_stats_carry_lerobots_quantiles_as_numpy_computes_them(exported):
+    cfg, data, root = exported
+    stats = json.loads((root / "meta/stats.json").read_text())
+    arrays = {"action": data["actions"][:, 0], "observation.state": data["agent"],
+              "observation.environment_state": data["objects"].reshape(len(data["agent"]), -1)}
+    for key, x in arrays.items():
+        assert {"q01", "q10", "q50", "q90", "q99"} <= set(stats[key])  # LeRobot's DEFAULT_QUANTILES' keys
+        for q in (1, 10, 50, 90, 99):
+            np.testing.assert_allclose(stats[key][f"q{q:02d}"], np.quantile(x.astype(np.float64), q / 100, axis=0),
+                                       rtol=1e-12, atol=0, err_msg=f"{key} q{q:02d}")
+    # images: per channel over every pixel, in [0, 1], shaped (3, 1, 1) as LeRobot's validator requires
+    px = data["pixels"].reshape(-1, 3) / 255.0
+    assert np.shape(stats["observation.image"]["q50"]) == (3, 1, 1)
+    np.testing.assert_allclose(np.ravel(stats["observation.image"]["q99"]), np.quantile(px, 0.99, axis=0), rtol=1e-12)
+    assert stats["observation.image"]["count"] == [len(data["pixels"])]
+
+
+def test_words_outside_the_vocabulary_are_refused_naming_them(exported):
+    cfg, data, root = exported
+    tasks = pq.read_table(root / "meta/tasks.parquet")
+    strings = ["put the bowl on the plate"] + tasks.column("task").to_pylist()[1:]
+    pq.write_table(tasks.set_column(0, "task", pa.array(strings)), root / "meta/tasks.parquet")
+    with pytest.raises(ValueError, match=r"'put the bowl on the plate' has words outside the vocabulary, \['put', "
+                                         r"'bowl', 'on', 'plate'\]; the vocabulary is \['block', 'to', 'goal'"):
+        lerobot.read_dataset(root, horizon=8)
+
+
+# LeRobot's video feature (datasets/utils.py DEFAULT_VIDEO_PATH, video_utils.get_video_info, lerobot_dataset.py
+# _save_episode_video): one mp4 per key holds episode after episode; each episode's row says where.
+LEROBOT_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+LEROBOT_VIDEO_INFO = {"video.height", "video.width", "video.codec", "video.pix_fmt", "video.is_depth_map", "video.fps",
+                      "video.channels", "has_audio"}
+LEROBOT_VIDEO_COLUMNS = {"videos/observation.image/" + c for c in ("chunk_index", "file_index", "from_timestamp",
+                                                                    "to_timestamp")}
+
+
+def test_video_features_follow_lerobots_layout_and_lossless_reads_back_exactly(tmp_path):
+    pytest.importorskip("av", reason=lerobot.VIDEO_INSTALL)
+    cfg = EnvConfig(regime="ambiguous", action="target")
+    data = toy_env.generate_dataset(cfg, n_demos=3, horizon=8, seed=3, cache_dir=tmp_path / "cache", progress=False)
+    root = lerobot.write_dataset(data, cfg, tmp_path / "ds", video="lossless")
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["video_path"] == LEROBOT_VIDEO_PATH
+    feat = info["features"]["observation.image"]
+    assert feat["dtype"] == "video" and feat["shape"] == [32, 32, 3] and set(feat["info"]) == LEROBOT_VIDEO_INFO
+    assert (feat["info"]["video.fps"], feat["info"]["video.height"], feat["info"]["has_audio"]) == (10, 32, False)
+    frames = pq.read_table(root / LEROBOT_DATA_PATH.format(chunk_index=0, file_index=0))
+    assert "observation.image" not in frames.column_names and not (root / "images").exists()
+    episodes = pq.read_table(root / LEROBOT_EPISODES_PATH.format(chunk_index=0, file_index=0)).to_pydict()
+    assert LEROBOT_VIDEO_COLUMNS <= set(episodes)
+    lengths = np.bincount(data["episode"])
+    assert np.allclose(episodes["videos/observation.image/from_timestamp"], np.r_[0, np.cumsum(lengths)[:-1]] / 10)
+    assert np.allclose(episodes["videos/observation.image/to_timestamp"], np.cumsum(lengths) / 10)
+    mp4, times = lerobot.read_mp4(root / LEROBOT_VIDEO_PATH.format(video_key="observation.image", chunk_index=0,
+                                                                    file_index=0))
+    assert np.allclose(times, np.arange(len(data["pixels"])) / 10)
+    back = lerobot.read_dataset(root, horizon=8)
+    for k in data:
+        assert np.array_equal(back[k], data[k]), k
+
+
+@pytest.mark.parametrize("codec", ["h264", "av1"])
+def test_lossy_codecs_stay_within_their_measured_loss(tmp_path, codec):
+    """yuv420p halves the colour planes: on 32-pixel frames the edges of small objects lose most (docs/lerobot.md
+    measures max 123 and 110, mean 4.2 and 3.6 grey levels); the bound is the measured mean with a margin."""
+    pytest.importorskip("av", reason=lerobot.VIDEO_INSTALL)
+    cfg = EnvConfig(regime="ambiguous", action="target")
+    data = toy_env.generate_dataset(cfg, n_demos=3, horizon=8, seed=3, cache_dir=tmp_path / "cache", progress=False)
+    back = lerobot.read_dataset(lerobot.write_dataset(data, cfg, tmp_path / "ds", video=codec), horizon=8)
+    err = np.abs(back["pixels"].astype(int) - data["pixels"])
+    assert back["pixels"].shape == data["pixels"].shape and 0 < err.mean() < 6
+    assert np.array_equal(back["actions"], data["actions"])
+
+
+def test_video_needs_pyav_and_says_how_to_install_it(monkeypatch, tmp_path):
+    import builtins
+    real = builtins.__import__
+    monkeypatch.setattr(builtins, "__import__", lambda name, *a, **k: (_ for _ in ()).throw(ImportError(name))
+                        if name == "av" else real(name, *a, **k))
+    assert not lerobot.video_available()
+    with pytest.raises(ImportError, match="pip install -r requirements-video.txt"):
+        lerobot.write_mp4(np.zeros((2, 4, 4, 3), np.uint8), tmp_path / "x.mp4", 10)
+    with pytest.raises(ValueError, match="even height and width"):
+        lerobot.write_mp4(np.zeros((2, 5, 4, 3), np.uint8), tmp_path / "x.mp4", 10)
+    with pytest.raises(ValueError, match="video='vp9'"):
+        lerobot.write_dataset({}, EnvConfig(), tmp_path / "ds", video="vp9")

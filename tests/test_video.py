@@ -8,6 +8,7 @@ import torch
 from PIL import Image, ImageSequence
 
 import evaluate
+import lerobot
 import report
 import runs
 import toy_env
@@ -75,4 +76,10 @@ def test_video_writes_n_episodes_of_every_split_for_each_method():
     import glob
     got = sorted(glob.glob(f"{out}/videos/*.gif"))
     assert got == sorted(f"{out}/videos/{m}_s0_{s}_0.gif" for m in ("baseline", "vision_only") for s in toy_env.SPLITS)
+    if lerobot.video_available():  # beside each GIF, the mp4 as LeRobot's evaluation names it: the same frames
+        mp4s = sorted(glob.glob(f"{out}/videos/*/eval_episode_*.mp4"))
+        assert mp4s == sorted(f"{out}/videos/{m}_s0_{s}/eval_episode_0.mp4" for m in ("baseline", "vision_only")
+                              for s in toy_env.SPLITS)
+        frames, times = lerobot.read_mp4(mp4s[0])
+        assert frames.shape[1:] == (64, 64, 3) and np.allclose(times, np.arange(len(frames)) / 10)
     assert train.parse_args(["--video", "2", "--out", out]).video == 2
