@@ -13,7 +13,6 @@ from safetensors.torch import load_file
 
 import evaluate
 import export
-import lerobot
 import toy_env
 import train
 from config import RunConfig

@@ -1,6 +1,7 @@
 """lerobot.py: the expert data out as a LeRobot v3 dataset and back in, bit for bit; the schema against
 LeRobot's definition of v3 (the literals below are read off huggingface/lerobot's
-src/lerobot/datasets/utils.py, not off lerobot.py); train.py training from such a folder."""
+src/lerobot/datasets/utils.py, not off lerobot.py); train.py training from such a folder; tasks.parquet as LeRobot
+0.4.4 writes it, the quantiles against numpy, words outside the vocabulary, video features and the codecs' loss."""
 import dataclasses
 import io
 import json
