@@ -84,7 +84,7 @@ class RunConfig(EvalConfig):
     n_demos: int = 1000         # expert demonstrations in the training set
     ema: float = 0.0            # largest decay of the evaluated weights' EMA (0: none; Diffusion Policy: 0.9999)
     eval_every: int = 1000      # closed-loop ID success every this many steps, into the log (0: only at the end)
-    dataset: str = ""           # a LeRobot v3 folder to train on (lerobot.py), not the expert data (n_demos: unused)
+    dataset: str = ""           # a LeRobot v3 folder to train on (ecosystem/lerobot_format.py), not the expert data (n_demos: unused)
     # the method: langforce.LangForceConfig
     n_queries: int = LangForceConfig.n_queries
     lam: float = LangForceConfig.lam

@@ -1,4 +1,5 @@
-"""The episodes a command shows after its runs: one scene side by side (the filmstrip) and --video's GIFs.
+"""The episodes a command shows after its runs: one scene side by side (the filmstrip) and --video's GIFs
+(and mp4s as LeRobot's evaluation writes them, with PyAV installed).
 
 The policies come back from their checkpoints through the caller's `load_policy` (train.load_policy), so
 nothing here imports the training code.
@@ -8,6 +9,7 @@ import os
 
 import evaluate
 import toy_env
+from ecosystem import lerobot_format
 from machinery import report
 from machinery.folders import run_folder
 
@@ -29,7 +31,11 @@ def write_videos(base, methods: list[str], seed: int, out: str, n: int, load_pol
             report.gif([(f"{m}, seed {seed}", ep["frames"], ep["outcome"])], f'"{ep["words"]}"',
                        os.path.join(out, "videos", f"{m}_s{seed}_{split}_{i}.gif"),
                        toy_env.PushEnv.metadata["render_fps"], key=f"split {split}, episode {i}: {cue_said(ep)}")
-    print(f"wrote {n} episode(s) of each split of each method to {out}/videos", flush=True)
+            if lerobot_format.video_available():  # and as LeRobot's evaluation names its videos (PyAV, optional)
+                mp4 = os.path.join(out, "videos", f"{m}_s{seed}_{split}", f"eval_episode_{i}.mp4")
+                lerobot_format.write_mp4(ep["frames"], mp4, toy_env.PushEnv.metadata["render_fps"])
+    gifs_only = "" if lerobot_format.video_available() else f" (GIFs only; mp4s too after {lerobot_format.VIDEO_INSTALL})"
+    print(f"wrote {n} episode(s) of each split of each method to {out}/videos{gifs_only}", flush=True)
 
 
 def show_episodes(base, methods: list[str], seed: int, out: str, video: int, load_policy) -> None:

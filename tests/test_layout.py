@@ -5,6 +5,7 @@ Layers, top to bottom (a module may import only modules of lower layers, anywher
 bodies and __main__ demos included):
 
     claims                                   the study
+    ecosystem.lerobot_policy                 the exported policy as a LeRobot policy type (needs LeRobot)
     ecosystem.export                         a trained policy as LeRobot's files and acting interface
     train                                    one policy's training and the command line
     machinery.videos                         the episodes a command shows
@@ -26,7 +27,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FOLDERS = ("machinery", "ecosystem")
-LAYER = {"claims": 12, "ecosystem.export": 11, "train": 10, "machinery.videos": 9, "pretrain": 8,
+LAYER = {"claims": 13, "ecosystem.lerobot_policy": 12, "ecosystem.export": 11, "train": 10, "machinery.videos": 9, "pretrain": 8,
          "machinery.flags": 8, "machinery.report": 7, "evaluate": 6, "config": 5, "machinery.checkpoints": 4,
          "machinery.pool": 4, "machinery.folders": 3, "machinery.distributed": 3, "tiny_vlm": 2,
          "ecosystem.qwen3vl": 2, "ecosystem.lerobot_format": 2, "langforce": 1, "toy_data": 1, "queries": 0,
@@ -99,7 +100,7 @@ def test_the_method_knows_no_toy_world_no_machinery_and_no_transformers(module):
 
 def test_the_dataset_format_needs_only_the_world_and_its_file_libraries():
     top = {name.split(".")[0] for name in imported("ecosystem.lerobot_format")}
-    assert top - {"io", "json", "pathlib"} == {"toy_env", "numpy", "pyarrow", "PIL"}
+    assert top - {"io", "json", "fractions", "pathlib"} == {"toy_env", "numpy", "pyarrow", "PIL", "av"}
 
 
 def test_no_module_of_ours_shadows_a_package_a_user_may_install():
