@@ -128,6 +128,7 @@ def test_help_states_what_quick_sets_and_how_long_it_takes(capsys):
 # -----------------------------------------------------------------------------
 # --resume, end to end on the smallest run
 
+@pytest.mark.slow
 def test_resume_refuses_stored_runs_made_with_other_settings(capsys):
     train.main(TINY + ["--out", "x"])
     first = capsys.readouterr().out

@@ -68,6 +68,7 @@ def test_every_field_is_a_flag_with_help_and_its_default():
     assert "--head-repeats" in text and "DiTConfig.n_heads: attention heads" in text
 
 
+@pytest.mark.slow
 def test_each_flag_parses_its_own_default():
     """The flag of every field takes its default written out, and gives back the same config."""
     base = train.parse_args(["--methods", "baseline", "--seeds", "0"]).cfgs[0]

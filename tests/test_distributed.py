@@ -29,6 +29,8 @@ import train
 from evaluate import all_measures
 from toy_data import load_data, to_model_inputs
 
+pytestmark = pytest.mark.slow  # every test here starts torchrun ranks or trains
+
 WORLD = 2
 CFG = train.RunConfig(mode="langforce", regime="ambiguous", steps=4, batch_size=8, n_demos=6, eval_episodes=2,
                       cmi_scenes=1, eval_every=0)

@@ -117,6 +117,7 @@ def test_rollout_fixed_scenes_zero_policy_and_overrides():
         rollout(still, cfg, M, seed=1, obs="image")
 
 
+@pytest.mark.slow
 def test_the_fixed_scene_seeds_are_pairwise_disjoint_and_the_measures_use_them(monkeypatch, tmp_path):
     """Training demonstrations (every run seed), the held-out demonstrations, each measure's scenes and the
     benchmark's are different episodes: checked on the seeds the measures actually ask for."""

@@ -59,6 +59,7 @@ def test_json_files_are_strict_with_null_for_a_missing_figure():
 # -----------------------------------------------------------------------------
 # one command per folder
 
+@pytest.mark.slow
 def test_a_folder_belongs_to_one_command_at_a_time():
     with folders.Lock("x"):
         assert open("x/.lock").read().split()[0] == str(os.getpid())
@@ -70,6 +71,7 @@ def test_a_folder_belongs_to_one_command_at_a_time():
     assert not os.path.exists("x/.lock")  # released on exit
 
 
+@pytest.mark.slow
 def test_a_stale_lock_is_named_with_what_to_do():
     gone = subprocess.Popen([sys.executable, "-c", "pass"])
     gone.wait()  # its pid names no process now
@@ -82,6 +84,7 @@ def test_a_stale_lock_is_named_with_what_to_do():
                     f"--resume to continue)")
 
 
+@pytest.mark.slow
 def test_results_of_other_settings_are_refused_or_moved_aside_with_overwrite_and_every_json_is_strict(capsys):
     train.main(TINY + ["--out", "x", "--data-dir", "dd"])
     assert os.listdir("dd") and all(f.startswith("push_") for f in os.listdir("dd")) and not os.path.exists("data")
@@ -120,6 +123,7 @@ def test_a_device_this_machine_lacks_is_refused_when_the_flags_are_read(capsys):
     assert not os.path.exists("data")  # refused before anything starts
 
 
+@pytest.mark.slow
 def test_ctrl_c_checkpoints_the_runs_in_flight_and_prints_the_resume_line():
     """A terminal's Ctrl-C reaches every process of the group: here the parent and its two spawned workers.
     The signal is sent once both runs have written their first checkpoint (step 250), so both are in flight."""
@@ -144,6 +148,7 @@ def test_ctrl_c_checkpoints_the_runs_in_flight_and_prints_the_resume_line():
     assert min(steps) >= 250 and not os.path.exists("x/.lock")
 
 
+@pytest.mark.slow
 def test_a_diverged_run_is_reported_and_the_others_finish(monkeypatch, capsys):
     real = train.train_policy
 
@@ -299,6 +304,7 @@ def test_float64_actions_and_states_are_cast_as_float64_images_are():
         torch.testing.assert_close(got[k], want[k], equal_nan=True, msg=k)
 
 
+@pytest.mark.slow
 def test_a_hub_id_that_cannot_be_reached_offline_says_so_in_one_line():
     pytest.importorskip("transformers")
     env = dict(os.environ, HF_HUB_OFFLINE="1", HF_HOME=os.path.abspath("hf"))  # an empty cache

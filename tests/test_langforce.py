@@ -212,6 +212,7 @@ def test_shortcut_gate_weights_each_sample_by_its_posterior_nll():
 
 # --- 9/10. training and acting ------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", MODES)
 def test_every_mode_overfits_a_tiny_batch(mode):
     policy = TINY.policy(mode)

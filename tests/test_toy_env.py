@@ -111,6 +111,7 @@ extreme = st.one_of(st.floats(-1, 1), st.sampled_from([-np.inf, np.inf, -1e30, 1
                     st.floats(allow_nan=False, allow_infinity=True))
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None, derandomize=True, database=None)
 @given(seed=st.integers(0, 10**5), actions=st.lists(st.tuples(extreme, extreme), min_size=20, max_size=150))
 def test_fuzzed_actions_stay_inside_and_finite(seed, actions):

@@ -20,6 +20,7 @@ def in_tmp(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # data/ and runs/ caches stay inside the test's folder
 
 
+@pytest.mark.slow
 def test_same_seed_same_metrics():
     a = train.run_one((TINY, "runs/a", False, None))
     b = train.run_one((TINY, "runs/b", False, None))

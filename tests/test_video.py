@@ -67,6 +67,7 @@ def test_the_gif_holds_every_frame_side_by_side_at_the_envs_fps(tmp_path):
         assert np.abs(right - b[min(t, 1)]).mean() <= 2                    # the shorter one holds its last frame
 
 
+@pytest.mark.slow
 def test_video_writes_n_episodes_of_every_split_for_each_method():
     out = "runs/v"
     for m in ("baseline", "vision_only"):
