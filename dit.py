@@ -1,32 +1,11 @@
-"""The flow-matching action head: a small DiT over the action chunk, trained by flow matching.
+"""The flow-matching action head: a small DiT v_psi(x_t, t, C) over the action chunk, trained by Eq. 8.
 
-The head models pi(a | C), where a is an action chunk (B, T, A) and C (B, K, D_c) are condition tokens
-(LangForce: the latent action query states H_Q of either branch; the baseline: the hidden states of the
-whole [v, l] sequence, padded, hence `cond_mask`). It implements the flow-matching loss of Eq. 8,
-
-    L_FM(psi; C) = E_{t, a_0, a_1} || v_psi(a_t, t, C) - (a_1 - a_0) ||^2,   a_t = (1 - t) a_0 + t a_1,
-
-an Euler sampler (with optional guidance by a negative condition), and the exact log-likelihood of a
-chunk under the flow (for the information measures of the evaluation, not for training): the ODE is
-integrated from the data back to the noise by classic RK4 on a fixed grid (default 64 steps), with the
-divergence computed exactly by autograd (the chunk has only T * A dimensions).
-
-Convention (GR00T; stated once, used everywhere): t = 0 is noise, t = 1 is data.
-    x_t = (1 - t) * eps + t * a,   eps ~ N(0, I),   target velocity a - eps,
-    sampling integrates dx/dt = v(x, t, C) from t = 0 (x = eps) to t = 1 (x = a).
-    Training times t = (0.999 - u) / 0.999 with u ~ Beta(1.5, 1): biased towards noisy t,
-    t lies in [-1/999, 1] (the rule allows a hair below 0; kept as in GR00T).
-
-Architecture: the noisy chunk becomes T tokens (linear + learned position embedding), optionally
-preceded by one state token; `depth` blocks alternate cross-attention to C (even blocks) and
-self-attention (odd blocks), each followed by an MLP; the time enters every block and the output
-layer by adaLN-Zero (DiT) from a sinusoidal embedding of t * 1000; an MLP decodes each token to A.
-As in DiT, the adaLN modulations and the last output layer start at zero, so the untrained head is the
-identity in every block and predicts v = 0 (training still converges in a few hundred CPU steps).
-
-Differences from GR00T's head, marked NOTE: in the code: the time embedding is continuous (GR00T floors
-t * 1000 to an integer bucket); the time enters only through adaLN (GR00T also mixes it into the action
-encoder); one head for one embodiment (no category-specific MLPs).
+C (B, K, D_c) are condition tokens: H_Q of a branch, or for the baseline every hidden state of [v, l] (padded,
+hence `cond_mask`). Flow time, stated once and used everywhere (GR00T's convention): t = 0 is noise, t = 1 is data,
+x_t = (1 - t) eps + t a with eps ~ N(0, I), target velocity a - eps; `sample` integrates dx/dt = v by Euler from
+t = 0 to 1, and `log_prob` (evaluation only) integrates back from the data to the noise.
+NOTE (deviations from GR00T's head): a continuous time embedding (GR00T floors t * 1000 to an integer), the time
+enters only by adaLN (GR00T also feeds it to its action encoder), one head for one embodiment.
 """
 import math
 from dataclasses import dataclass, fields
@@ -49,7 +28,7 @@ class DiTConfig:
     depth: int = 4             # number of blocks; even blocks cross-attend to C, odd ones self-attend
     n_heads: int = 4           # attention heads (width must be divisible by it)
     mlp_ratio: float = 4.0     # MLP hidden size / width
-    repeats: int = 1           # fresh (eps, t) draws per sample in the loss (public code: 4)
+    repeats: int = 1           # R, fresh (eps, t) draws per sample in the loss (public code: 4)
     time_scale: float = 1000.0 # the sinusoidal embedding sees t * time_scale (GR00T: 1000 buckets)
 
     def __post_init__(self):
@@ -68,7 +47,8 @@ class DiTConfig:
 # helpers
 
 def sample_time(n, generator=None, device=None, dtype=torch.float32):
-    """(n,) training times by GR00T's rule t = (0.999 - u) / 0.999, u ~ Beta(1.5, 1)."""
+    """(n,) training times by GR00T's rule t = (0.999 - u) / 0.999, u ~ Beta(1.5, 1): biased towards noisy t.
+    t lies in [-1/999, 1]: the rule allows a hair below 0, kept as in GR00T."""
     # Beta(1.5, 1) has CDF u^1.5, so u = U^(2/3) by inversion: exact, and seeded by `generator`
     # (torch.distributions.Beta takes no generator).
     u = torch.rand(n, generator=generator, device=device, dtype=dtype) ** (1 / 1.5)
@@ -92,30 +72,27 @@ def modulate(x, shift, scale):
 # building blocks
 
 class Attention(nn.Module):
-    """Multi-head attention of the tokens x (B, N, W) over kv (B, M, D_kv); kv_mask (B, M) True = attend."""
+    """Multi-head attention of the tokens x (B, N, W) over context (B_c, M, D_c); context_mask (B_c, M) True =
+    attend. B may be R * B_c: each context row then serves R consecutive rows of x (the loss's R draws)."""
 
-    def __init__(self, width, kv_dim, n_heads):
+    def __init__(self, width, context_dim, n_heads):
         super().__init__()
         self.n_heads = n_heads
         self.q = nn.Linear(width, width)
-        self.kv = nn.Linear(kv_dim, 2 * width)  # keys and values straight from kv's own width
+        self.kv = nn.Linear(context_dim, 2 * width)  # keys and values straight from the context's own width
         self.proj = nn.Linear(width, width)
 
-    def keys_values(self, kv):
-        """The keys and the values over kv (B, M, D_kv): each (B, H, M, W/H)."""
-        B, M, _ = kv.shape
-        H, W = self.n_heads, self.q.out_features
-        k, v = self.kv(kv).view(B, M, 2, H, W // H).permute(2, 0, 3, 1, 4)
-        return k, v
-
-    def forward(self, x, kv, kv_mask=None, keys_values=None):
-        """`keys_values`: (k, v) of self.keys_values, computed beforehand (then kv is not read)."""
+    def forward(self, x, context, context_mask=None):
         B, N, W = x.shape
+        B_c, M, _ = context.shape
         H = self.n_heads
-        q = self.q(x).view(B, N, H, W // H).transpose(1, 2)                 # (B, H, N, W/H)
-        k, v = self.keys_values(kv) if keys_values is None else keys_values  # each (B, H, M, W/H)
-        mask = None if kv_mask is None else kv_mask[:, None, None, :]        # (B, 1, 1, M)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)         # (B, H, N, W/H)
+        q = self.q(x).view(B, N, H, W // H).transpose(1, 2)                          # (B, H, N, W/H)
+        k, v = self.kv(context).view(B_c, M, 2, H, W // H).permute(2, 0, 3, 1, 4)    # each (B_c, H, M, W/H)
+        mask = None if context_mask is None else context_mask[:, None, None, :]      # (B_c, 1, 1, M)
+        if B != B_c:  # project each context row once, then repeat it for its R rows of x
+            k, v = k.repeat_interleave(B // B_c, dim=0), v.repeat_interleave(B // B_c, dim=0)  # (B, H, M, W/H)
+            mask = None if mask is None else mask.repeat_interleave(B // B_c, dim=0)          # (B, 1, 1, M)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)                  # (B, H, N, W/H)
         return self.proj(y.transpose(1, 2).reshape(B, N, W))
 
 
@@ -133,10 +110,10 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(W, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, W))
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(W, 6 * W))  # shift, scale, gate for each sublayer
 
-    def forward(self, x, c, cond, cond_mask, keys_values=None):
+    def forward(self, x, c, cond, cond_mask):
         shift1, scale1, gate1, shift2, scale2, gate2 = self.ada(c)[:, None].chunk(6, dim=-1)  # (B, 1, W) each
         h = modulate(self.norm1(x), shift1, scale1)
-        h = self.attn(h, cond, cond_mask, keys_values) if self.cross else self.attn(h, h)
+        h = self.attn(h, cond, cond_mask) if self.cross else self.attn(h, h)
         x = x + gate1 * h
         return x + gate2 * self.mlp(modulate(self.norm2(x), shift2, scale2))
 
@@ -147,10 +124,11 @@ class Block(nn.Module):
 class FlowMatchingHead(nn.Module):
     """v_psi(x_t, t, C): the DiT, with the flow-matching loss (Eq. 8), the Euler sampler and log_prob.
 
-    `loss`, `sample` and `log_prob` reach the network only through `self.velocity`, so a subclass can
-    swap in any field (the tests plug in exact closed-form fields). The head's own field takes a faster
-    path to the same numbers in `loss` and `sample`: the keys and values over C are projected once per
-    sample (not once per repeat or Euler step), and the input checks run once per call, not per step.
+    The noisy chunk enters as T tokens (after an optional state token); blocks alternate cross-attention to C and
+    self-attention; the time enters every block and the output layer by adaLN-Zero from a sinusoidal embedding of
+    t * time_scale, and DiT's zero init makes the untrained head the identity in every block, predicting v = 0.
+    `loss`, `sample` and `log_prob` reach the network only through `velocity`, so a subclass can swap in any
+    field (the tests plug in exact closed-form fields).
     """
 
     def __init__(self, cfg: DiTConfig):
@@ -170,10 +148,10 @@ class FlowMatchingHead(nn.Module):
             nn.init.zeros_(layer.bias)
 
     # -- input checks (every public method runs them, so a swapped-in `velocity` is checked too) --
-    def _check(self, cond, cond_mask=None, state=None, actions=None, name="actions"):
-        cfg = self.cfg
-        if cond.dim() != 3 or cond.shape[-1] != cfg.cond_dim:
-            raise ValueError(f"cond must be (B, K, {cfg.cond_dim}), got {tuple(cond.shape)}")
+    def _check_cond(self, cond, cond_mask=None):
+        """C (B_c, K, D_c) finite, its mask bool (B_c, K) with a True in every row; returns B_c."""
+        if cond.dim() != 3 or cond.shape[-1] != self.cfg.cond_dim:
+            raise ValueError(f"cond must be (B, K, {self.cfg.cond_dim}), got {tuple(cond.shape)}")
         B, K, _ = cond.shape
         if not torch.isfinite(cond).all():
             raise ValueError("cond contains NaN or inf")
@@ -182,69 +160,55 @@ class FlowMatchingHead(nn.Module):
                 raise ValueError(f"cond_mask must be bool ({B}, {K}), got {cond_mask.dtype} {tuple(cond_mask.shape)}")
             if not cond_mask.any(dim=1).all():
                 raise ValueError(f"cond_mask rows {(~cond_mask.any(1)).nonzero().flatten().tolist()} mask every token")
+        return B
+
+    def _check_rows(self, B, state=None, chunks=None, name="actions"):
+        """The state (B, state_dim), given iff the config has one, and finite chunks (B, T, A) if given."""
+        cfg = self.cfg
         if cfg.state_dim == 0 and state is not None:
             raise ValueError("state given but cfg.state_dim = 0")
         if cfg.state_dim and (state is None or state.shape != (B, cfg.state_dim)):
             got = None if state is None else tuple(state.shape)
             raise ValueError(f"state must be ({B}, {cfg.state_dim}), got {got}")
-        if actions is not None:
-            if actions.shape != (B, cfg.horizon, cfg.action_dim):
-                raise ValueError(f"{name} must be ({B}, {cfg.horizon}, {cfg.action_dim}), got {tuple(actions.shape)}")
-            if not torch.isfinite(actions).all():
+        if chunks is not None:
+            if chunks.shape != (B, cfg.horizon, cfg.action_dim):
+                raise ValueError(f"{name} must be ({B}, {cfg.horizon}, {cfg.action_dim}), got {tuple(chunks.shape)}")
+            if not torch.isfinite(chunks).all():
                 raise ValueError(f"{name} has NaN or inf entries")
 
     def velocity(self, x_t, t, cond, cond_mask=None, state=None):
-        """(B, T, A) predicted velocity at the noisy chunk x_t (B, T, A) and times t (B,)."""
-        self._check(cond, cond_mask, state, x_t, name="x_t")
-        B, T, A = x_t.shape
+        """(B, T, A) v_psi(x_t, t, C) at the noisy chunks x_t (B, T, A), times t (B,) and state (B, state_dim).
+
+        cond (B_c, K, D_c) and cond_mask (B_c, K) may have fewer rows than x_t, B = R * B_c: each condition then
+        serves R consecutive rows (the loss's R draws per sample), its keys and values projected once."""
+        B_c = self._check_cond(cond, cond_mask)
+        B, T = x_t.shape[:2]
+        if B % B_c:
+            raise ValueError(f"x_t has {B} rows, not a multiple of the {B_c} rows of cond")
+        self._check_rows(B, state, x_t, name="x_t")
         if t.shape != (B,):
             raise ValueError(f"t must be ({B},), got {tuple(t.shape)}")
-        return self._velocity(x_t, t, self._condition(cond, cond_mask), state)
-
-    # -- the network itself, without the checks, on a condition projected once (_condition) --
-    @property
-    def _own_field(self) -> bool:
-        """True unless a subclass swapped in its own `velocity`: loss and sample may then take the fast
-        path (_condition once, _velocity without the checks); otherwise they call `velocity`."""
-        return type(self).velocity is FlowMatchingHead.velocity
-
-    def _condition(self, cond, cond_mask=None, repeats=1):
-        """The condition as the blocks read it: per cross-attention block its keys and values over C, each
-        (B * repeats, H, K, W/H), and the mask (B * repeats, K). Each sample's keys and values are projected
-        once, then repeated, which gives the same numbers as projecting every repeated row (the loss's
-        `repeats` draws and the sampler's Euler steps share one condition)."""
-        rep = (lambda z: z) if repeats == 1 else (lambda z: z.repeat_interleave(repeats, dim=0))  # noqa: E731
-        kvs = [tuple(rep(z) for z in block.attn.keys_values(cond)) if block.cross else None for block in self.blocks]
-        return kvs, None if cond_mask is None else rep(cond_mask)
-
-    def _velocity(self, x_t, t, condition, state=None):
-        """velocity() on a condition from _condition, without the input checks (the callers ran them)."""
-        kvs, cond_mask = condition
-        T = x_t.shape[1]
         h = self.action_in(x_t) + self.pos                                   # (B, T, W)
         if self.state_in is not None:
             h = torch.cat([self.state_in(state)[:, None], h], dim=1)         # (B, 1 + T, W)
         # NOTE: time enters by adaLN only; GR00T also feeds it to its action encoder.
         c = self.time_mlp(timestep_embedding(t, self.cfg.width, self.cfg.time_scale))  # (B, W)
-        for block, kv in zip(self.blocks, kvs):
-            h = block(h, c, None, cond_mask, kv)
+        for block in self.blocks:
+            h = block(h, c, cond, cond_mask)
         shift, scale = self.final_ada(c)[:, None].chunk(2, dim=-1)
         return self.decoder(modulate(self.final_norm(h[:, -T:]), shift, scale))  # (B, T, A)
 
     def loss(self, actions, cond, cond_mask=None, state=None, generator=None):
         """Eq. 8: MSE between v(x_t, t, C) and a - eps, over all elements and cfg.repeats draws of (eps, t)."""
-        self._check(cond, cond_mask, state, actions)
-        B, T, A = actions.shape
+        B = self._check_cond(cond, cond_mask)
+        self._check_rows(B, state, actions)
         R = self.cfg.repeats
-        rep = lambda z: None if z is None else z.repeat_interleave(R, dim=0)  # noqa: E731
-        a, state = rep(actions), rep(state)  # (B * R, ...)
+        a = actions.repeat_interleave(R, dim=0)                                   # (B * R, T, A)
+        state = None if state is None else state.repeat_interleave(R, dim=0)     # (B * R, state_dim)
         eps = torch.randn(a.shape, generator=generator, device=a.device, dtype=a.dtype)
         t = sample_time(B * R, generator, a.device, a.dtype)
         x_t = (1 - t)[:, None, None] * eps + t[:, None, None] * a
-        if self._own_field:  # C's keys and values once per sample, not once per draw
-            v = self._velocity(x_t, t, self._condition(cond, cond_mask, repeats=R), state)
-        else:
-            v = self.velocity(x_t, t, rep(cond), rep(cond_mask), state)
+        v = self.velocity(x_t, t, cond, cond_mask, state)  # C itself, not repeated: its keys and values once per sample
         return F.mse_loss(v, a - eps)
 
     @torch.no_grad()
@@ -257,27 +221,18 @@ class FlowMatchingHead(nn.Module):
             raise ValueError(f"w must be finite, got {w!r}")
         if cond_neg is None and cond_neg_mask is not None:
             raise ValueError("cond_neg_mask given without cond_neg")
-        self._check(cond, cond_mask, state)
-        B = cond.shape[0]
-        if cond_neg is not None:
-            self._check(cond_neg, cond_neg_mask, state)
-            if cond_neg.shape[0] != B:
-                raise ValueError(f"cond_neg batch {cond_neg.shape[0]} != cond batch {B}")
+        B = self._check_cond(cond, cond_mask)
+        self._check_rows(B, state)
+        if cond_neg is not None and self._check_cond(cond_neg, cond_neg_mask) != B:
+            raise ValueError(f"cond_neg batch {cond_neg.shape[0]} != cond batch {B}")
         x = torch.randn(B, self.cfg.horizon, self.cfg.action_dim, generator=generator, device=cond.device,
                         dtype=cond.dtype)  # x_0 = eps
-        if self._own_field:  # every Euler step reads the same condition: project it once
-            pos = self._condition(cond, cond_mask)
-            neg = None if cond_neg is None else self._condition(cond_neg, cond_neg_mask)
-            field = lambda x, t, c: self._velocity(x, t, c, state)  # noqa: E731
-        else:
-            pos, neg = (cond, cond_mask), (cond_neg, cond_neg_mask)
-            field = lambda x, t, c: self.velocity(x, t, *c, state)  # noqa: E731
         dt = 1.0 / steps
         for i in range(steps):
             t = torch.full((B,), i * dt, device=x.device, dtype=x.dtype)
-            v = field(x, t, pos)
+            v = self.velocity(x, t, cond, cond_mask, state)
             if cond_neg is not None:
-                v_neg = field(x, t, neg)
+                v_neg = self.velocity(x, t, cond_neg, cond_neg_mask, state)
                 v = v_neg + w * (v - v_neg)
             x = x + dt * v
         return x
@@ -299,12 +254,13 @@ class FlowMatchingHead(nn.Module):
     def log_prob(self, actions, cond, cond_mask=None, state=None, steps=64):
         """(B,) exact log-density (nats) of the chunks under the flow (instantaneous change of variables):
         log p_1(a) = log N(x_0; 0, I) - int_0^1 div v(x_t, t) dt, with x_t integrated from x_1 = a back to
-        t = 0 by classic RK4 on `steps` equal steps, together with the divergence integral. Evaluation only:
-        the result carries no graph."""
+        t = 0 by classic RK4 on `steps` equal steps, together with the divergence integral. The divergence is
+        exact (autograd: the chunk has only T * A dimensions). Evaluation only: the result carries no graph."""
         if not isinstance(steps, int) or steps < 1:
             raise ValueError(f"steps must be an int >= 1, got {steps!r}")
-        self._check(cond, cond_mask, state, actions)
-        B, T, A = actions.shape
+        B = self._check_cond(cond, cond_mask)
+        self._check_rows(B, state, actions)
+        T, A = actions.shape[1:]
         x, delta = actions.detach(), torch.zeros(B, device=actions.device, dtype=actions.dtype)
         f = lambda x, t: self.velocity_and_divergence(x, t, cond, cond_mask, state)  # noqa: E731
         h = -1.0 / steps  # backwards: data (t = 1) -> noise (t = 0)

@@ -88,7 +88,7 @@ def test_loss_interpolation_target_and_repeats():
     eps = torch.randn(B * R, 3, 2, dtype=F64, generator=torch.Generator().manual_seed(4))
     a_rep = a.repeat_interleave(R, 0)  # each sample R times, each with its own (eps, t)
     t = seen["t"]
-    assert t.shape == (B * R,) and torch.equal(seen["cond"], cond.repeat_interleave(R, 0))
+    assert t.shape == (B * R,) and seen["cond"] is cond  # C once per sample: velocity gives it to its R rows
     assert torch.unique(t).numel() == B * R
     assert torch.allclose(seen["x_t"], (1 - t)[:, None, None] * eps + t[:, None, None] * a_rep, atol=1e-14)
     assert torch.allclose(loss, ((a_rep - eps) ** 2).mean(), atol=1e-14)  # MSE of v = 0 against a - eps

@@ -1,6 +1,13 @@
-"""The head's fast path (keys and values over C projected once per sample, no checks inside the network)
-against a naive reference: the previous implementation, written out here, which repeats C for every draw of
-(eps, t) and projects it in every block call. Loss, gradients of every parameter and of C, and samples."""
+"""The head against a naive reference: its previous implementation, written out here, which repeats C for every
+draw of (eps, t) and projects it in every block call. dit.py projects each condition's keys and values once per
+sample and repeats them (Attention), and reaches the network only through `velocity`.
+
+Tolerances: the two compute the same sums in another grouping (a projection weight's gradient sums the B * R rows
+per sample first, then over samples; matmuls may block differently at other row counts), so they agree to
+rounding, not to the bit. TOL64 = 1e-12 is 4 orders above float64's rounding (measured <= 7e-16 relative to the
+largest entry); TOL32 = 2e-6 is 5x the largest float32 difference measured here (4e-7 of the largest entry) and 30x
+its unit roundoff. A row paired with the wrong condition moves the numbers by O(0.1-1) (checked below).
+"""
 import pytest
 import torch
 import torch.nn.functional as F
@@ -8,6 +15,12 @@ import torch.nn.functional as F
 from dit import DiTConfig, FlowMatchingHead, modulate, sample_time, timestep_embedding
 
 torch.set_num_threads(1)
+TOL = {torch.float64: 1e-12, torch.float32: 2e-6}
+
+
+def close(got, want, tol):
+    """|got - want| <= tol * max |want| everywhere: an error relative to the tensor's scale."""
+    return (got - want).abs().max().item() <= tol * max(want.abs().max().item(), 1e-30)
 
 
 def naive_attention(attn, x, kv, kv_mask):
@@ -21,7 +34,7 @@ def naive_attention(attn, x, kv, kv_mask):
 
 
 def naive_velocity(head, x_t, t, cond, cond_mask=None, state=None):
-    """The previous FlowMatchingHead.velocity: every block projects C itself."""
+    """The previous FlowMatchingHead.velocity: one condition row per row of x_t, every block projects C itself."""
     T = x_t.shape[1]
     h = head.action_in(x_t) + head.pos
     if head.state_in is not None:
@@ -93,52 +106,54 @@ def loss_and_grads(head, fn, actions, cond, mask, state):
     return loss.detach(), {n: p.grad.clone() for n, p in head.named_parameters()}, cond.grad.clone()
 
 
-@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 1e-6)])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("kw,masked", [(dict(), True), (dict(), False), (dict(repeats=1), True),
-                                       (dict(state_dim=0, depth=2), True)])
-def test_loss_and_gradients_match_the_naive_reference(dtype, tol, kw, masked):
+                                       (dict(state_dim=0, depth=2), True), (dict(depth=6), True)])
+def test_loss_and_gradients_match_the_naive_reference(dtype, kw, masked):
     head = random_head(dtype, **kw)
     actions, cond, mask, state = batch(head, dtype, masked=masked)
-    fast = FlowMatchingHead.loss
-    l1, g1, c1 = loss_and_grads(head, lambda h, *a: fast(h, *a[:4], generator=a[4]), actions, cond, mask, state)
+    l1, g1, c1 = loss_and_grads(head, lambda h, *a: h.loss(*a[:4], generator=a[4]), actions, cond, mask, state)
     l0, g0, c0 = loss_and_grads(head, lambda h, *a: naive_loss(h, *a[:4], generator=a[4]), actions, cond, mask, state)
     assert l0.item() > 0.1  # a non-trivial loss
-    assert torch.allclose(l1, l0, rtol=tol, atol=tol)
+    assert close(l1, l0, TOL[dtype])
     assert g1.keys() == g0.keys()
     for n in g0:
-        assert torch.allclose(g1[n], g0[n], rtol=tol, atol=tol), n
-    assert c0.abs().max() > 0 and torch.allclose(c1, c0, rtol=tol, atol=tol)
+        assert g0[n].abs().max() > 0 and close(g1[n], g0[n], TOL[dtype]), n
+    assert c0.abs().max() > 0 and close(c1, c0, TOL[dtype])
 
 
-def test_the_forward_is_bit_identical_to_the_reference():
-    # the same float32 numbers: the keys and values of each sample are computed once and copied, not recomputed
-    head = random_head(torch.float32)
-    actions, cond, mask, state = batch(head, torch.float32)
-    with torch.no_grad():
-        fast = head.loss(actions, cond, mask, state, generator=torch.Generator().manual_seed(7))
-        ref = naive_loss(head, actions, cond, mask, state, generator=torch.Generator().manual_seed(7))
-    assert torch.equal(fast, ref)
-
-
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("guided", [False, True])
-def test_sample_matches_the_naive_reference(guided):
-    head = random_head(torch.float32)
-    _, cond, mask, state = batch(head, torch.float32)
+def test_sample_matches_the_naive_reference(dtype, guided):
+    head = random_head(dtype)
+    _, cond, mask, state = batch(head, dtype)
     cond = cond.detach()
-    neg = cond.flip(0) if guided else None
-    kw = dict(cond_neg=neg, w=2.0) if guided else {}
-    fast = head.sample(cond, mask if not guided else None, state, generator=torch.Generator().manual_seed(3), **kw)
-    ref = naive_sample(head, cond, mask if not guided else None, state, generator=torch.Generator().manual_seed(3), **kw)
-    assert torch.equal(fast, ref)
+    kw = dict(cond_neg=cond.flip(0), w=2.0) if guided else {}
+    mask = None if guided else mask
+    got = head.sample(cond, mask, state, generator=torch.Generator().manual_seed(3), **kw)
+    want = naive_sample(head, cond, mask, state, generator=torch.Generator().manual_seed(3), **kw)
+    assert close(got, want, TOL[dtype])
 
 
-def test_velocity_is_the_reference_field():
-    head = random_head(torch.float32)
-    _, cond, mask, state = batch(head, torch.float32)
-    x = torch.randn(cond.shape[0], head.cfg.horizon, head.cfg.action_dim)
-    t = torch.rand(cond.shape[0])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_a_condition_serves_its_consecutive_rows(dtype):
+    # velocity with C (B, K, D_c) and x_t (R * B, T, A) is the reference field with C repeated row by row
+    head = random_head(dtype)
+    _, cond, mask, _ = batch(head, dtype)
+    cond, R, B = cond.detach(), 3, cond.shape[0]
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(R * B, head.cfg.horizon, head.cfg.action_dim, generator=g, dtype=dtype)
+    t, state = torch.rand(R * B, generator=g, dtype=dtype), torch.randn(R * B, 2, generator=g, dtype=dtype)
     with torch.no_grad():
-        assert torch.equal(head.velocity(x, t, cond, mask, state), naive_velocity(head, x, t, cond, mask, state))
+        got = head.velocity(x, t, cond, mask, state)
+        rep = lambda z: z.repeat_interleave(R, dim=0)  # noqa: E731
+        want = naive_velocity(head, x, t, rep(cond), rep(mask), state)
+        assert close(got, want, TOL[dtype])
+        assert close(head.velocity(x, t, rep(cond), rep(mask), state), want, TOL[dtype])  # R = 1: the plain case
+        wrong = naive_velocity(head, x, t, rep(cond.flip(0)), rep(mask.flip(0)), state)  # rows paired wrongly
+        assert (wrong - want).abs().max() > 1e4 * TOL[dtype] * want.abs().max()
+    with pytest.raises(ValueError, match=r"x_t has 18 rows, not a multiple of the 4 rows of cond"):
+        head.velocity(x, t, cond[:4], mask[:4], state)
 
 
 def test_a_swapped_in_velocity_still_serves_loss_and_sample():
@@ -146,10 +161,10 @@ def test_a_swapped_in_velocity_still_serves_loss_and_sample():
 
     class Counted(FlowMatchingHead):
         def velocity(self, x_t, t, cond, cond_mask=None, state=None):
-            calls.append(cond.shape[0])
+            calls.append((x_t.shape[0], cond.shape[0]))
             return torch.zeros_like(x_t)
 
     head = Counted(DiTConfig(action_dim=2, horizon=3, cond_dim=8, width=32, depth=2, n_heads=4, repeats=3))
     head.loss(torch.randn(5, 3, 2), torch.randn(5, 2, 8))
     head.sample(torch.randn(5, 2, 8), steps=2)
-    assert calls == [15, 5, 5]  # the loss's repeated condition, then one call per Euler step
+    assert calls == [(15, 5), (5, 5), (5, 5)]  # the loss's 3 draws per condition, then one call per Euler step
