@@ -1,9 +1,9 @@
-"""The flow-matching action head: a small DiT v_psi(x_t, t, C) over the action chunk, trained by Eq. 8.
+"""The flow-matching action head: a small DiT v_psi(x_t, t, C) over the action chunk a (B, T, A) (paper Eq. 8).
 
 C (B, K, D_c) are condition tokens: H_Q of a branch, or for the baseline every hidden state of [v, l] (padded,
 hence `cond_mask`). Flow time, stated once and used everywhere (GR00T's convention): t = 0 is noise, t = 1 is data,
-x_t = (1 - t) eps + t a with eps ~ N(0, I), target velocity a - eps; `sample` integrates dx/dt = v by Euler from
-t = 0 to 1, and `log_prob` (evaluation only) integrates back from the data to the noise.
+x_t = (1 - t) eps + t a with eps ~ N(0, I) (the paper's a_0 and a_1), and the loss regresses v on a - eps (Eq. 8).
+`sample` integrates dx/dt = v by Euler from t = 0 to 1; `log_prob` (evaluation only) integrates back to the noise.
 NOTE (deviations from GR00T's head): a continuous time embedding (GR00T floors t * 1000 to an integer), the time
 enters only by adaLN (GR00T also feeds it to its action encoder), one head for one embodiment.
 """
@@ -110,8 +110,8 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(W, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, W))
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(W, 6 * W))  # shift, scale, gate for each sublayer
 
-    def forward(self, x, c, cond, cond_mask):
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.ada(c)[:, None].chunk(6, dim=-1)  # (B, 1, W) each
+    def forward(self, x, time_emb, cond, cond_mask):
+        shift1, scale1, gate1, shift2, scale2, gate2 = self.ada(time_emb)[:, None].chunk(6, dim=-1)  # (B, 1, W) each
         h = modulate(self.norm1(x), shift1, scale1)
         h = self.attn(h, cond, cond_mask) if self.cross else self.attn(h, h)
         x = x + gate1 * h
@@ -192,10 +192,10 @@ class FlowMatchingHead(nn.Module):
         if self.state_in is not None:
             h = torch.cat([self.state_in(state)[:, None], h], dim=1)         # (B, 1 + T, W)
         # NOTE: time enters by adaLN only; GR00T also feeds it to its action encoder.
-        c = self.time_mlp(timestep_embedding(t, self.cfg.width, self.cfg.time_scale))  # (B, W)
+        time_emb = self.time_mlp(timestep_embedding(t, self.cfg.width, self.cfg.time_scale))  # (B, W)
         for block in self.blocks:
-            h = block(h, c, cond, cond_mask)
-        shift, scale = self.final_ada(c)[:, None].chunk(2, dim=-1)
+            h = block(h, time_emb, cond, cond_mask)
+        shift, scale = self.final_ada(time_emb)[:, None].chunk(2, dim=-1)
         return self.decoder(modulate(self.final_norm(h[:, -T:]), shift, scale))  # (B, T, A)
 
     def loss(self, actions, cond, cond_mask=None, state=None, generator=None):

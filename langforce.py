@@ -1,40 +1,20 @@
 """LangForce: the dual-branch policy and its losses (paper Sec. 3, Eq. 5-9), on any VLM backbone.
 
-Two parts, top to bottom:
-1. `Backbone`, the interface the method needs from a VLM: run one branch ('prior' [v, Q, l],
-   'posterior' [v, l, Q] or 'plain' [v, l]) and return the hidden states, H_Q and the per-token
-   instruction log-probs. Two implementations: `tiny_vlm.TinyVLM`, a small stand-in trained from scratch
-   on a CPU, and `qwen3vl.Qwen3VLBackbone` on Hugging Face's Qwen3-VL.
-2. `LangForcePolicy`: the backbone, the queries and the flow-matching head (dit.py), in one of four modes:
-     baseline     QwenGR00T: the head reads the hidden states of the whole [v, l] sequence, no queries
-     queries      the "+ Action Query" ablation: [v, l, Q], the head reads H_Q only
-     vision_only  the instruction removed: the head reads the hidden states of v only
-     langforce    both branches, with the loss of Eq. 9:
-        total = (1 - lam) FM(H_Q^post) + lam FM(sg(H_Q^prior)) - beta LLR
-        LLR   = mean-token log p(l | v, H_Q^prior) - sg(mean-token log p(l | v))     (Eq. 7)
-   Acting always runs one branch (posterior, or plain for the two baselines): no extra cost at test time.
-   Training runs both branches through `Backbone.forward_branches`: v opens both sequences and under the
-   causal mask sees only itself, so a backbone computes it once and adds only the suffixes [Q, l] and
-   [l, Q] (LangForceConfig.shared_prefix; False runs two full passes, the reference it is tested against).
+`Backbone` is what the method needs from a VLM: one pass over a branch, prior [v, Q, l] (Eq. 5), posterior
+[v, l, Q] (Eq. 6) or plain [v, l], giving the hidden states, H_Q and the instruction's per-token log-probs.
+`LangForcePolicy` adds the queries (queries.py) and the flow-matching head (dit.py, Eq. 8), in one of MODES:
+baseline (QwenGR00T: the head reads every hidden state of [v, l]), queries (the head reads H_Q of [v, l, Q]),
+vision_only (the head reads the states of v), and langforce, trained by Eq. 9 with the LLR of Eq. 7:
 
-What the stop-gradients do, which the tests check to the bit: FM(sg(H_Q^prior)) trains the action head
-only; -beta LLR is beta times the prior-branch instruction cross-entropy plus a constant, so it trains
-the backbone and the queries and never the head.
+    total = (1 - lam) FM(H_Q^post) + lam FM(sg(H_Q^prior)) - beta LLR
+    LLR   = mean-token log p(l | v, H_Q^prior) - sg(mean-token log p(l | v))
 
-NOTE (deviations, all deliberate):
-- vision_only runs [v, l] and conditions on the states of v only; under the causal mask they are exactly
-  the states of [v] alone, and the same pass yields the instruction NLL given v for the collapse meter.
-- The paper extends the VLM vocabulary with K tokens; here Q is a separate parameter (queries.py) written
-  into the input embeddings, which is equivalent and leaves the vocabulary alone.
-- An instruction without a real token (all pads, L = 0) raises in `loss` and `llr` (check_scored)
-  instead of scoring 0; `act` takes it (a blank instruction is an evaluation input). Both refuse an empty
-  batch, a non-finite state and a pad id under a True mask, and cast float64 actions and states
-  (check_batch).
-- The public code's extras are options, off by default: hard-token LLR (mean over the k instruction tokens
-  with the highest posterior NLL) and the shortcut gate LLR_b * sigmoid((tau - NLL_post_b) / temp) with
-  tau = ratio * EMA of the batch-mean posterior NLL.
-
-No demo here: a policy needs a backbone; `python tiny_vlm.py` trains every mode on the stand-in VLM.
+so FM(sg(H_Q^prior)) trains the head only, and -beta LLR (beta times the prior branch's instruction cross-entropy,
+plus a constant) the backbone and the queries only (the tests check both to the bit). Acting runs one branch.
+NOTE (deviations): Q is a parameter written into the input embeddings, not K new vocabulary rows (equivalent);
+vision_only reads the states of v from a [v, l] pass (under the causal mask, those of [v] alone); an instruction
+without a real token raises in `loss` and `llr` (check_scored) instead of scoring 0; the public code's hard-token
+LLR and shortcut gate are options, off by default. No demo here: `python tiny_vlm.py` trains every mode.
 """
 
 import math
@@ -60,12 +40,12 @@ class LangForceConfig:
     n_queries: int = 8        # K, the number of Latent Action Queries (paper: 64)
     lam: float = 0.3          # lambda, weight of the prior-branch FM loss (Eq. 9)
     beta: float = 0.1         # beta, weight of the LLR (Eq. 9)
-    hard_token_k: int = 0     # public-code extra: LLR over the k tokens of highest posterior NLL (0 = all; public: 16)
+    hard_token_k: int = 0     # public-code extra: LLR over the k tokens of highest posterior NLL (0: all; public: 16)
     shortcut_gate: bool = False  # public-code extra: weight each sample's LLR by how predictable l is from v
     gate_ratio: float = 0.7   # tau = gate_ratio * EMA(mean posterior NLL)
     gate_momentum: float = 0.99  # EMA momentum of that mean
     gate_temp: float = 0.5    # temperature of the gate's sigmoid
-    shared_prefix: bool = True  # both branches through one pass over v (Backbone.forward_branches); False: two full passes
+    shared_prefix: bool = True  # one pass over v for both branches (Backbone.forward_branches); False: 2 passes
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -87,7 +67,7 @@ class LangForceConfig:
 # -----------------------------------------------------------------------------
 # checks: bad input is named where it enters, not where it first breaks something
 
-def _samples(flags: torch.Tensor) -> str:
+def _which_samples(flags: torch.Tensor) -> str:
     """'sample 2' or 'samples 0, 1, 2' for the True entries of a (B,) bool tensor (the first 8 named)."""
     idx = flags.nonzero().flatten().tolist()
     names = ", ".join(map(str, idx[:8])) + (f" and {len(idx) - 8} more" if len(idx) > 8 else "")
@@ -100,7 +80,7 @@ def check_obs(obs: torch.Tensor) -> None:
     contains NaN or inf"."""
     bad = ~torch.isfinite(obs).flatten(1).all(1)
     if bad.any():
-        raise ValueError(f"obs (v) holds NaN or inf in {_samples(bad)}")
+        raise ValueError(f"obs (v) holds NaN or inf in {_which_samples(bad)}")
 
 
 PAD_ID = 0  # word id 0 is the pad in every backbone's vocabulary (tiny_vlm.TinyVLM, qwen3vl's word map)
@@ -117,13 +97,13 @@ def check_batch(obs, instr_ids, instr_mask, state=None, actions=None, dtype=torc
         raise ValueError(f"empty batch: obs has shape {tuple(obs.shape)} (B = 0); give at least one sample")
     if instr_ids.dim() == 2 and instr_mask.shape == instr_ids.shape and (instr_mask & (instr_ids == PAD_ID)).any():
         raise ValueError(f"pad id {PAD_ID} under a True instr_mask in "
-                         f"{_samples((instr_mask & (instr_ids == PAD_ID)).any(1))}: mark pads False in instr_mask "
-                         f"(evaluate.to_model_inputs does: instr_ids != PAD_ID)")
+                         f"{_which_samples((instr_mask & (instr_ids == PAD_ID)).any(1))}: mark pads False in "
+                         f"instr_mask (evaluate.to_model_inputs does: instr_ids != PAD_ID)")
     if state is not None:
         if not state.is_floating_point():
             raise ValueError(f"state must be a float tensor (B, state_dim), got dtype {state.dtype}")
         if not torch.isfinite(state).flatten(1).all(1).all():
-            raise ValueError(f"state holds NaN or inf in {_samples(~torch.isfinite(state).flatten(1).all(1))}")
+            raise ValueError(f"state holds NaN or inf in {_which_samples(~torch.isfinite(state).flatten(1).all(1))}")
         state = state.to(dtype)
     if actions is not None:
         if actions.dim() != 3 or not actions.is_floating_point():
@@ -142,7 +122,7 @@ def check_scored(instr_mask: torch.Tensor) -> None:
     """
     empty = ~instr_mask.any(1)
     if empty.any():
-        raise ValueError(f"no real instruction token in {_samples(empty)} (instr_mask all False"
+        raise ValueError(f"no real instruction token in {_which_samples(empty)} (instr_mask all False"
                          f"{', L = 0' if instr_mask.shape[1] == 0 else ''}): the LLR and the instruction NLLs "
                          f"average over the real tokens (Eq. 7); give every sample of a loss batch its words")
 
@@ -163,7 +143,8 @@ class BranchOutput:
 
 class Backbone(nn.Module):
     """The operations LangForce needs from a VLM. Subclasses set `d_model` and implement forward_branch;
-    they may override forward_branches to share the vision prefix between branches."""
+    they may override forward_branches to share the vision prefix between branches. Two implementations:
+    tiny_vlm.TinyVLM, a small stand-in trained from scratch on a CPU, and qwen3vl.Qwen3VLBackbone on Qwen3-VL."""
     d_model: int
 
     def forward_branch(self, obs: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
@@ -224,11 +205,12 @@ class LangForcePolicy(nn.Module):
             lambda *a: Backbone.forward_branches(self.backbone, *a)
         return run(obs, instr_ids, instr_mask, self.queries(), tuple(orders))
 
-    def _condition(self, out: BranchOutput) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _condition_from(self, out: BranchOutput) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The head's condition C and its mask, read from the acting branch of this mode."""
         if self.cfg.mode == "baseline":
             return out.hidden, out.valid          # (B, S, D): every token of [v, l]
         if self.cfg.mode == "vision_only":
+            # NOTE: the states of v from the [v, l] pass: the same pass yields the NLL of l given v (collapse meter)
             return out.vision, None               # (B, N_v, D)
         return out.h_q, None                      # (B, K, D): H_Q^post
 
@@ -243,7 +225,7 @@ class LangForcePolicy(nn.Module):
 
     def condition(self, obs, instr_ids, instr_mask) -> tuple[torch.Tensor, torch.Tensor | None]:
         """C (B, K', D) and its mask for pi(a | v, l): one pass of the acting branch."""
-        return self._condition(self.branch(obs, instr_ids, instr_mask, self.acting_order))
+        return self._condition_from(self.branch(obs, instr_ids, instr_mask, self.acting_order))
 
     def llr(self, prior: BranchOutput, post: BranchOutput) -> torch.Tensor:
         """Eq. 7 per sample: mean-token log p(l | v, H_Q^prior) - sg(mean-token log p(l | v)), (B,)."""
@@ -279,11 +261,12 @@ class LangForcePolicy(nn.Module):
         langforce = self.cfg.mode == "langforce"
         post, *prior = self.branches(obs, instr_ids, instr_mask,
                                      (self.acting_order, "prior") if langforce else (self.acting_order,))
-        cond, cond_mask = self._condition(post)
+        cond, cond_mask = self._condition_from(post)
         fm_post = self.head.loss(actions, cond, cond_mask=cond_mask, state=state)
         nll_post = -mean_token(post.instr_logp, instr_mask).mean().detach()
         if not langforce:
-            return dict(total=fm_post, fm_post=fm_post.detach(), fm_prior=nan, llr=nan, nll_post=nll_post, nll_prior=nan)
+            return dict(total=fm_post, fm_post=fm_post.detach(), fm_prior=nan, llr=nan, nll_post=nll_post,
+                        nll_prior=nan)
         prior, = prior
         fm_prior = self.head.loss(actions, prior.h_q.detach(), state=state)   # sg(H_Q^prior): head only
         llr = self.llr(prior, post).mean()
@@ -311,5 +294,6 @@ class LangForcePolicy(nn.Module):
         if self.cfg.mode != "langforce":
             raise ValueError(f"guidance needs the prior branch of mode 'langforce', not mode {self.cfg.mode!r}")
         post, prior = self.branches(obs, instr_ids, instr_mask, ("posterior", "prior"))
-        return self.head.sample(post.h_q, state=state, steps=steps, generator=generator, cond_neg=prior.h_q, w=guidance)
+        return self.head.sample(post.h_q, state=state, steps=steps, generator=generator, cond_neg=prior.h_q,
+                                w=guidance)
 

@@ -1,34 +1,21 @@
-"""Latent Action Queries and the two input sequences of the dual branch (paper Sec. 3.2-3.3, Eq. 5-7).
+"""Latent Action Queries and the sequences of the dual branch (paper Sec. 3.2-3.3, Eq. 5-7).
 
-LangForce appends K learnable embeddings Q (the Latent Action Queries) to the VLM input and reads only
-their last-layer hidden states H_Q (B, K, D) into the action head. Where Q sits decides what H_Q can see,
-because a decoder-only VLM attends causally:
+K learnable embeddings Q join the VLM input, and only their last-layer states H_Q (B, K, D) reach the action head.
+Under causal attention, where Q sits decides what H_Q sees, and what the LM scores (the two terms of Eq. 7's LLR):
 
-    prior      [v, Q, l]   (Eq. 5)  Q sees only v        -> H_Q^prior models p(a | v)
-                                    l sees v and Q       -> the LM scores log p(l | v, H_Q^prior)  (Eq. 7)
-    posterior  [v, l, Q]   (Eq. 6)  Q sees v and l       -> H_Q^post models pi(a | v, l)
-                                    l sees only v        -> the LM scores log p(l | v)             (Eq. 7, sg term)
-    plain      [v, l]               no queries: the QwenGR00T baseline, whose head reads every hidden state.
+    prior      [v, Q, l]  (Eq. 5)  Q sees v only: H_Q^prior models p(a | v);    l is scored as log p(l | v, H_Q^prior)
+    posterior  [v, l, Q]  (Eq. 6)  Q sees v and l: H_Q^post models pi(a | v, l); l is scored as log p(l | v)
+    plain      [v, l]              no queries: the QwenGR00T baseline, whose head reads every hidden state
 
-Conventions
-- Positions are built, never searched for. `build_layout` returns the index of every vision token, every
-  Q token and every instruction slot, and `pred_pos`, the index of the hidden state that predicts each
-  instruction token (the one just before it: next-token prediction). The public code located the
-  instruction span by a special-token id, had the wrong id, and its LLR was silently zero for months;
-  here nothing downstream looks at token ids to find a span.
-- A batch holds instructions of different lengths, right-padded to L, with `instr_mask` True on real
-  tokens. NOTE: the pads stay inside the instruction slot, [v, Q, l_1..l_n, pad..] and
-  [v, l_1..l_n, pad.., Q], so every Q index is the same for the whole batch. Pads are hidden from every
-  other token by the attention mask, so a padded sample computes what it computes alone. (A Hugging Face
-  backbone left-pads instead: its adapter builds its own layout.)
-- NOTE: position ids name a token's role, not its place in the sequence: v_i -> i, l_j -> N_v + j,
-  Q_k -> N_v + L_max + k, in every order; only the causal mask differs between the branches. A VLM with
-  rotary positions (Qwen3-VL) sees mostly relative offsets, but with a learned absolute table (the
-  stand-in VLM) sequential ids would give l another embedding in each branch (N_v + K + j in the prior,
-  N_v + j in the posterior), and the LLR would measure that offset instead of what Q carries: on a trained
-  toy model the whole logged LLR survived setting Q to zero.
-- The attention mask is boolean (B, S, S), True = may attend: causal, minus padded keys. A pad row
-  attends to itself only, so no softmax row is empty.
+Positions are built, never searched for: `build_layout` returns the index of every token and `pred_pos`, the hidden
+state that predicts each instruction token (the one before it), so nothing looks for a span by its token ids.
+Instructions are right-padded to L (instr_mask True on real tokens); the attention mask is boolean (B, S, S),
+True = may attend: causal minus padded keys, a pad row attending to itself only (no empty softmax row).
+NOTE: pads stay inside the instruction slot, [v, Q, l.., pad..] and [v, l.., pad.., Q], so Q's indices are the same
+for the whole batch and a padded sample computes what it computes alone (Hugging Face backbones left-pad: their
+adapter builds its own layout).
+NOTE: position ids name a token's role, not its place: v_i -> i, l_j -> N_v + j, Q_k -> N_v + L_max + k in every
+order, so a learned absolute table gives l the same embedding in both branches; only the causal mask differs.
 """
 
 from dataclasses import dataclass
@@ -106,12 +93,12 @@ def build_layout(n_vision: int, instr_mask: torch.Tensor, n_queries: int, order:
     B, L = instr_mask.shape
     K, dev = n_queries, instr_mask.device
     S = n_vision + K + L
-    ar = lambda start, n: torch.arange(start, start + n, device=dev)
-    vision_pos = ar(0, n_vision)
+    span = lambda start, n: torch.arange(start, start + n, device=dev)  # noqa: E731
+    vision_pos = span(0, n_vision)
     if order == "prior":
-        query_pos, instr_pos = ar(n_vision, K), ar(n_vision + K, L)
+        query_pos, instr_pos = span(n_vision, K), span(n_vision + K, L)
     else:  # the instruction directly follows v; the queries (if any) close the sequence
-        instr_pos, query_pos = ar(n_vision, L), ar(n_vision + L, K)
+        instr_pos, query_pos = span(n_vision, L), span(n_vision + L, K)
     # The token before slot j predicts token j. Slots are contiguous and real tokens come first, so the
     # predictor of token 0 is the last Q (prior) or the last vision token (posterior, plain).
     pred_pos = instr_pos - 1
@@ -122,7 +109,7 @@ def build_layout(n_vision: int, instr_mask: torch.Tensor, n_queries: int, order:
     valid = torch.ones(B, S, dtype=torch.bool, device=dev)
     valid[:, instr_pos] = instr_mask
     role = torch.empty(S, dtype=torch.long, device=dev)
-    role[vision_pos], role[instr_pos], role[query_pos] = ar(0, n_vision), ar(n_vision, L), ar(n_vision + L_max, K)
+    role[vision_pos], role[instr_pos], role[query_pos] = span(0, n_vision), span(n_vision, L), span(n_vision + L_max, K)
     position_ids = role.expand(B, S)
     causal = torch.ones(S, S, dtype=torch.bool, device=dev).tril()
     eye = torch.eye(S, dtype=torch.bool, device=dev)
@@ -153,7 +140,8 @@ def gather_queries(hidden: torch.Tensor, layout: Layout) -> torch.Tensor:
     return hidden[:, layout.query_pos]
 
 
-def instruction_logprobs(hidden: torch.Tensor, layout: Layout, instr_ids: torch.Tensor, lm_head: nn.Module) -> torch.Tensor:
+def instruction_logprobs(hidden: torch.Tensor, layout: Layout, instr_ids: torch.Tensor,
+                         lm_head: nn.Module) -> torch.Tensor:
     """log p(l_j | everything before l_j) for every instruction slot, (B, L) float32, 0 on pads.
 
     The LM head runs only at the L predictor positions, in float32 (a real vocabulary is ~152k wide), also

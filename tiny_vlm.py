@@ -1,36 +1,16 @@
 """The stand-in VLM: a small causal transformer that implements langforce.Backbone (paper Sec. 3.2-3.3, Eq. 5-7).
 
-`TinyVLM` stands in for Qwen3-VL on a laptop CPU; `qwen3vl.py` is the other implementation of the same
-interface. One branch is one pass over the sequence that queries.build_layout lays out,
-
-    prior      [v, Q, l]   (Eq. 5)
-    posterior  [v, l, Q]   (Eq. 6)
-    plain      [v, l]      (the QwenGR00T baseline)
-
-and returns the last-layer hidden states, H_Q and log p(l_j | what precedes l_j) (Eq. 7). `forward_branches`
-runs several branches in one pass over [v | suffix_1 | suffix_2 ..], v computed once (shared_prefix_mask).
-
-Conventions
-- v, one of two vision towers (`VLMConfig.vision`):
-  "pixels"   images (B, 3, H, W), floats in [0, 1], cut into (H / patch)^2 = N_v patches, each embedded by
-             one convolution into a vision token of width D;
-  "objects"  object rows (B, N_v, F) (toy_env.object_features: kind, position, angle, colour), each
-             embedded by a two-layer MLP into one vision token: a perfect detector standing in for the
-             vision tower. The words must still be bound to the objects by the transformer.
-- l: right-padded instruction ids (B, L) in a small vocabulary, pad id 0, with instr_mask True on real
-  tokens; word embeddings, tied to the LM head as in GPT-2.
-- Positions are a learned absolute table indexed by role (queries.py): v_i -> i, l_j -> N_v + j,
-  Q_k -> N_v + L_max + k, in every branch.
-- Pre-LN transformer blocks whose attention obeys the layout's boolean (B, S, S) mask (causal, minus pads).
-- Bad input: images of any float dtype are computed in the weights' dtype; NaN or inf in them raises
-  naming the samples (langforce.check_obs); an id in a pad slot is ignored, whatever its value.
-- NOTE: each image is standardised per channel before the patch embedding (embed_obs says why).
-- NOTE: the output projection of every residual branch (attention and MLP) starts at zero, so each block
-  starts as the identity (as DiT's adaLN-Zero, or the zero-init residuals of Goyal et al. 2017): with
-  GPT-2's N(0, 0.02) there, the blocks' random mixing of the tokens made a from-scratch policy slow to act
-  on object positions (measured in the README's "How the policies got here").
-
-`build_policy` puts a LangForcePolicy on it; the demo below trains every mode briefly on one random batch.
+`TinyVLM` stands in for Qwen3-VL (qwen3vl.py) on a CPU. One branch is one pass over the sequence that
+queries.build_layout lays out, prior [v, Q, l] (Eq. 5), posterior [v, l, Q] (Eq. 6) or plain [v, l], returning the
+last-layer hidden states, H_Q and log p(l_j | what precedes l_j) (Eq. 7); `forward_branches` runs several branches
+in one pass over [v | suffix_1 | suffix_2 ..], v computed once (shared_prefix_mask).
+v comes from one of two towers (VLMConfig.vision): "pixels" cuts images (B, 3, H, W) in [0, 1] into patches, one
+token each; "objects" embeds each object row (B, N_v, F) as a token, a perfect detector (the transformer must still
+bind the words to the objects). l: right-padded word ids, pad 0, embeddings tied to the LM head as in GPT-2.
+Positions: a learned absolute table indexed by role (queries.py). Pre-LN blocks obey the layout's (B, S, S) mask.
+NOTE: each image is standardised per channel before the patch embedding (embed_obs says why).
+NOTE: the output projection of every residual branch (attention and MLP) starts at zero, so each block starts as
+the identity (as DiT's adaLN-Zero, or the zero-init residuals of Goyal et al. 2017), not GPT-2's N(0, 0.02).
 """
 
 from dataclasses import dataclass
@@ -52,9 +32,9 @@ class VLMConfig:
     """Size and vision tower of the stand-in VLM (TinyVLM). Validated on construction."""
     image_size: int = 32      # H = W of the input image
     patch_size: int = 8       # side of a square patch; N_v = (H / patch)^2 vision tokens
-    vision: str = "pixels"    # the vision tower: "pixels" (patches of an image) or "objects" (one token per object)
+    vision: str = "pixels"    # the vision tower: "pixels" (image patches) or "objects" (one token per object)
     n_objects: int = 6        # "objects": N_v, rows per observation
-    object_dim: int = 11      # "objects": F, features per row
+    object_dim: int = 11      # "objects": F, features per row (toy_env.object_features: kind, position, angle, colour)
     vocab_size: int = 32      # instruction vocabulary, pad (id 0) included
     max_instr_len: int = 16   # L, the longest instruction the position table holds
     max_queries: int = 64     # the largest K the position table holds
@@ -92,7 +72,8 @@ class Block(nn.Module):
         self.n_heads = cfg.n_heads
         self.ln1, self.ln2 = nn.LayerNorm(D), nn.LayerNorm(D)
         self.qkv, self.proj = nn.Linear(D, 3 * D), nn.Linear(D, D)
-        self.mlp = nn.Sequential(nn.Linear(D, int(cfg.mlp_ratio * D)), nn.GELU(), nn.Linear(int(cfg.mlp_ratio * D), D))
+        hidden = int(cfg.mlp_ratio * D)
+        self.mlp = nn.Sequential(nn.Linear(D, hidden), nn.GELU(), nn.Linear(hidden, D))
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor) -> torch.Tensor:
         B, S, D = x.shape
@@ -140,13 +121,13 @@ class TinyVLM(Backbone):
         self.ln_f = nn.LayerNorm(D)
         self.lm_head = nn.Linear(D, cfg.vocab_size, bias=False)
         self.lm_head.weight = self.words.weight  # tied, as in GPT-2
-        self.apply(self._init)
+        self.apply(self._init_weights)
         for block in self.blocks if cfg.zero_init else ():  # NOTE: zero-init residual branches (docstring)
             nn.init.zeros_(block.proj.weight)
             nn.init.zeros_(block.mlp[-1].weight)
 
     @staticmethod
-    def _init(m: nn.Module):
+    def _init_weights(m: nn.Module):
         if isinstance(m, (nn.Linear, nn.Embedding, nn.Conv2d)):
             nn.init.normal_(m.weight, std=0.02)
             if getattr(m, "bias", None) is not None:
@@ -169,7 +150,7 @@ class TinyVLM(Backbone):
         obs = obs.to(self.patch.weight.dtype)  # any float precision: the convolution needs the weights'
         # NOTE: each image is standardised per channel first. A uniform background fills most of every
         # patch; unnormalised, its constant colour swamped the vision tokens and the toy's policies
-        # learned to ignore the image (shuffling the images changed their loss by less than 1e-6).
+        # learned to ignore the image (docs/notes.md, section 8).
         x = (obs - obs.mean((2, 3), keepdim=True)) / (obs.std((2, 3), keepdim=True) + 1e-2)
         return self.patch(x).flatten(2).transpose(1, 2)
 
@@ -187,7 +168,8 @@ class TinyVLM(Backbone):
         if instr_ids.shape[0] != B:
             raise ValueError(f"batch of {B} images but {instr_ids.shape[0]} instructions")
         if instr_ids.shape[1] > self.cfg.max_instr_len:
-            raise ValueError(f"instruction length {instr_ids.shape[1]} exceeds max_instr_len {self.cfg.max_instr_len}")
+            raise ValueError(f"instruction length {instr_ids.shape[1]} exceeds max_instr_len "
+                             f"{self.cfg.max_instr_len}")
         K = 0 if queries is None else queries.shape[0]
         if K > self.cfg.max_queries:
             raise ValueError(f"K = {K} queries exceed max_queries {self.cfg.max_queries}")
@@ -215,8 +197,7 @@ class TinyVLM(Backbone):
         """The branches of `orders` in one pass over one sequence, [v | Q l | l Q] for (prior, posterior):
         v once, then each branch's suffix, under shared_prefix_mask (Backbone.forward_branches says why that
         is exact). NOTE: chosen over caching v's keys and values and running the suffixes against them (the
-        same FLOPs): one pass over the longer sequence launches half the small ops, and its training step
-        was ~7% faster at a VLM's proportions (benchmarks/bench_model.py)."""
+        same FLOPs): one pass over the longer sequence launches half the small ops (timing: docs/notes.md, 8)."""
         instr_ids = self.instruction(instr_ids, instr_mask)
         vision = self.embed_obs(obs)  # (B, N_v, D), once
         N_v = vision.shape[1]
