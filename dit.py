@@ -89,9 +89,10 @@ class Attention(nn.Module):
         q = self.q(x).view(B, N, H, W // H).transpose(1, 2)                          # (B, H, N, W/H)
         k, v = self.kv(context).view(B_c, M, 2, H, W // H).permute(2, 0, 3, 1, 4)    # each (B_c, H, M, W/H)
         mask = None if context_mask is None else context_mask[:, None, None, :]      # (B_c, 1, 1, M)
-        if B != B_c:  # project each context row once, then repeat it for its R rows of x
-            k, v = k.repeat_interleave(B // B_c, dim=0), v.repeat_interleave(B // B_c, dim=0)  # (B, H, M, W/H)
-            mask = None if mask is None else mask.repeat_interleave(B // B_c, dim=0)          # (B, 1, 1, M)
+        if B != B_c:  # each context row serves R = B / B_c consecutive rows of x: projected once, then repeated
+            R = B // B_c
+            k, v = k.repeat_interleave(R, dim=0), v.repeat_interleave(R, dim=0)          # each (B, H, M, W/H)
+            mask = None if mask is None else mask.repeat_interleave(R, dim=0)            # (B, 1, 1, M)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)                  # (B, H, N, W/H)
         return self.proj(y.transpose(1, 2).reshape(B, N, W))
 

@@ -45,7 +45,8 @@ def prior_cross_entropy(case, policy, images, ids, mask):
 def test_prior_queries_are_blind_to_the_instruction_and_posterior_ones_are_not(case):
     policy = case.policy()
     images, ids, mask, _ = case.batch()
-    other = torch.randint(1, case.vocab_size, ids.shape, generator=torch.Generator().manual_seed(9)).masked_fill(~mask, 0)
+    other = torch.randint(1, case.vocab_size, ids.shape, generator=torch.Generator().manual_seed(9))
+    other = other.masked_fill(~mask, 0)
     run = lambda im, i, order: policy.backbone.forward_branch(im, i, mask, policy.queries(), order).h_q
     assert torch.equal(run(images, ids, "prior"), run(images, other, "prior"))  # to the bit
     assert not torch.allclose(run(images, ids, "posterior"), run(images, other, "posterior"))
@@ -311,7 +312,8 @@ def test_an_instruction_without_a_real_token_is_refused_where_it_is_scored(case,
         with pytest.raises(ValueError, match="sample 2 "):
             policy.llr(run("prior"), run("posterior"))
     # acting with a blank instruction is legitimate (the 'blank' evaluation override does it)
-    chunk = policy.act(images, torch.zeros_like(ids), torch.zeros_like(mask), generator=torch.Generator().manual_seed(0))
+    chunk = policy.act(images, torch.zeros_like(ids), torch.zeros_like(mask),
+                       generator=torch.Generator().manual_seed(0))
     assert chunk.shape == (4, case.head.horizon, case.head.action_dim) and torch.isfinite(chunk).all()
 
 
