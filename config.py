@@ -16,6 +16,7 @@ import math
 import os
 import warnings
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 
@@ -40,14 +41,14 @@ class EvalConfig(toy_env.EnvConfig):
     policy sees of it, the chunk length T and how many of its actions run in closed loop, and the evaluation
     budget. RunConfig extends it with the model and the training budget. Validated on construction."""
     # NOTE: the run's chunks are absolute target positions; toy_env.EnvConfig's own default is "delta" steps
-    action: str = "target"      # toy_env action semantics of the chunks: "target" positions or "delta" steps
-    obs: str = "objects"        # what the policy sees of v, one of toy_env.OBS_KINDS: "objects" or "pixels"
-    horizon: int = 8            # T, action chunk length
-    n_action_steps: int = 4     # actions executed per chunk in closed loop
-    eval_episodes: int = 100    # episodes (scenes) per evaluation split
-    guidance: bool = True       # langforce: also evaluate guided sampling, w in {0, 1, 2, 3}
-    cmi_scenes: int = 8         # ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)
-    device: str = "cpu"         # torch device ('cuda' for a real Qwen3-VL)
+    action: Annotated[str, "toy_env action semantics of the chunks: 'target' positions or 'delta' steps"] = "target"
+    obs: Annotated[str, "what the policy sees of v, one of toy_env.OBS_KINDS: 'objects' or 'pixels'"] = "objects"
+    horizon: Annotated[int, "T, action chunk length"] = 8
+    n_action_steps: Annotated[int, "actions executed per chunk in closed loop"] = 4
+    eval_episodes: Annotated[int, "episodes (scenes) per evaluation split"] = 100
+    guidance: Annotated[bool, "langforce: also evaluate guided sampling, w in {0, 1, 2, 3}"] = True
+    cmi_scenes: Annotated[int, "ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)"] = 8
+    device: Annotated[str, "torch device ('cuda' for a real Qwen3-VL)"] = "cpu"
 
     def __post_init__(self):
         super().__post_init__()  # the world's fields
@@ -75,16 +76,17 @@ class RunConfig(EvalConfig):
     builds, so a bad value is refused before anything starts. Fields without a comment mirror the field
     of the same name (after the prefix) in the config of their section, and take its default."""
     # the run
-    mode: str = LangForceConfig.mode  # one of langforce.MODES (the command line takes --methods)
-    seed: int = 0               # seeds data order, initialisation, noise (the command line takes --seeds)
-    pretrain: bool = False      # start from the captioning-pretrained backbone
-    steps: int = 4000           # optimizer steps of post-training (closed-loop learning curves: README)
-    batch_size: int = 64        # B (under torchrun: the global batch)
-    lr: float = 1e-3            # peak AdamW learning rate (linear warm-up, cosine decay to 10%)
-    n_demos: int = 1000         # expert demonstrations in the training set
-    ema: float = 0.0            # largest decay of the evaluated weights' EMA (0: none; Diffusion Policy: 0.9999)
-    eval_every: int = 1000      # closed-loop ID success every this many steps, into the log (0: only at the end)
-    dataset: str = ""           # a LeRobot v3 folder to train on (ecosystem/lerobot_format.py), not the expert data (n_demos: unused)
+    mode: Annotated[str, "one of langforce.MODES (the command line takes --methods)"] = LangForceConfig.mode
+    seed: Annotated[int, "seeds data order, initialisation, noise (the command line takes --seeds)"] = 0
+    pretrain: Annotated[bool, "start from the captioning-pretrained backbone"] = False
+    steps: Annotated[int, "optimizer steps of post-training (closed-loop learning curves: README)"] = 4000
+    batch_size: Annotated[int, "B (under torchrun: the global batch)"] = 64
+    lr: Annotated[float, "peak AdamW learning rate (linear warm-up, cosine decay to 10%)"] = 1e-3
+    n_demos: Annotated[int, "expert demonstrations in the training set"] = 1000
+    ema: Annotated[float, "largest decay of the evaluated weights' EMA (0: none; Diffusion Policy: 0.9999)"] = 0.0
+    eval_every: Annotated[int, "closed-loop ID success every this many steps, into the log (0: only at the end)"] = 1000
+    dataset: Annotated[str, "a LeRobot v3 folder to train on (ecosystem/lerobot_format.py), not the expert data "
+                            "(n_demos: unused)"] = ""
     # the method: langforce.LangForceConfig
     n_queries: int = LangForceConfig.n_queries
     lam: float = LangForceConfig.lam
@@ -104,18 +106,19 @@ class RunConfig(EvalConfig):
     zero_init: bool = VLMConfig.zero_init
     # the action head: dit.DiTConfig, each field prefixed head_
     head_width: int = DiTConfig.width
-    head_depth: int = 2         # DiT blocks, cross- and self-attention alternate (NOTE: DiTConfig's default is 4)
+    head_depth: Annotated[int, "DiT blocks, cross- and self-attention alternate (NOTE: DiTConfig's default is 4)"] = 2
     head_n_heads: int = DiTConfig.n_heads
     head_mlp_ratio: float = DiTConfig.mlp_ratio
-    head_repeats: int = 4       # fresh (eps, t) draws per sample in the head's loss (the public code's; DiTConfig: 1)
+    head_repeats: Annotated[int, "fresh (eps, t) draws per sample in the head's loss "
+                                 "(the public code's; DiTConfig: 1)"] = 4
     head_time_scale: float = DiTConfig.time_scale
     # the backbone and the hardware
-    backbone: str = "tiny"      # one of BACKBONES: tiny_vlm.TinyVLM, a tiny random or a real Qwen3-VL
-    model_id: str = ""          # Hugging Face id or local directory for backbone 'qwen3vl'
-    resize_to: int = 0          # backbone 'qwen3vl': resize images to this side first (0: keep 32; 4B needs 32k)
-    backbone_lr: float = 0.0    # peak learning rate of the backbone (0: lr, that of the queries and the head)
-    bf16: bool = False          # bf16 autocast over float32 weights (the recipe for a real Qwen3-VL on CUDA)
-    fsdp: bool = False          # shard the model over torchrun's ranks with FSDP2 (a Qwen3-VL backbone)
+    backbone: Annotated[str, "one of BACKBONES: tiny_vlm.TinyVLM, a tiny random or a real Qwen3-VL"] = "tiny"
+    model_id: Annotated[str, "Hugging Face id or local directory for backbone 'qwen3vl'"] = ""
+    resize_to: Annotated[int, "backbone 'qwen3vl': resize images to this side first (0: keep 32; 4B needs 32k)"] = 0
+    backbone_lr: Annotated[float, "peak learning rate of the backbone (0: lr, that of the queries and the head)"] = 0.0
+    bf16: Annotated[bool, "bf16 autocast over float32 weights (the recipe for a real Qwen3-VL on CUDA)"] = False
+    fsdp: Annotated[bool, "shard the model over torchrun's ranks with FSDP2 (a Qwen3-VL backbone)"] = False
 
     def __post_init__(self):
         super().__post_init__()  # the world, the evaluation budget and the chunk length
@@ -208,7 +211,7 @@ def sub_config(cls, cfg: RunConfig, prefix: str = "", **derived):
 
 def vlm_config(cfg: RunConfig) -> VLMConfig:
     """The stand-in VLM of backbone 'tiny': its vision tower sees what cfg.obs names, its vocabulary is the world's."""
-    return sub_config(VLMConfig, cfg, vision=cfg.obs, n_objects=cfg.n_objects, object_dim=toy_env.OBJECT_DIM,
+    return sub_config(VLMConfig, cfg, obs=cfg.obs, n_objects=cfg.n_objects, object_dim=toy_env.OBJECT_DIM,
                       vocab_size=len(toy_env.VOCAB), max_instr_len=toy_env.MAX_INSTR_LEN,
                       max_queries=max(64, cfg.n_queries))
 

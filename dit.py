@@ -8,7 +8,9 @@ NOTE (deviations from GR00T's head): a continuous time embedding (GR00T floors t
 enters only by adaLN (GR00T also feeds it to its action encoder), one head for one embodiment.
 """
 import math
+import typing
 from dataclasses import dataclass, fields
+from typing import Annotated
 
 import torch
 import torch.nn as nn
@@ -20,22 +22,22 @@ class DiTConfig:
     """Size of the flow-matching action head (FlowMatchingHead): the action chunk (T x A), the width of the
     condition tokens (cond_dim = the backbone's d_model), the optional state token and the DiT itself.
     Validated on construction."""
-    action_dim: int = 2        # A, size of one action
-    horizon: int = 8           # T, action chunk length
-    cond_dim: int = 64         # D_c, width of the condition tokens C (the VLM's hidden size)
-    state_dim: int = 0         # size of the optional proprioceptive state token (0: no state token)
-    width: int = 64            # DiT hidden size
-    depth: int = 4             # number of blocks; even blocks cross-attend to C, odd ones self-attend
-    n_heads: int = 4           # attention heads (width must be divisible by it)
-    mlp_ratio: float = 4.0     # MLP hidden size / width
-    repeats: int = 1           # R, fresh (eps, t) draws per sample in the loss (public code: 4)
-    time_scale: float = 1000.0 # the sinusoidal embedding sees t * time_scale (GR00T: 1000 buckets)
+    action_dim: Annotated[int, "A, size of one action"] = 2
+    horizon: Annotated[int, "T, action chunk length"] = 8
+    cond_dim: Annotated[int, "D_c, width of the condition tokens C (the VLM's hidden size)"] = 64
+    state_dim: Annotated[int, "size of the optional proprioceptive state token (0: no state token)"] = 0
+    width: Annotated[int, "DiT hidden size"] = 64
+    depth: Annotated[int, "number of blocks; even blocks cross-attend to C, odd ones self-attend"] = 4
+    n_heads: Annotated[int, "attention heads (width must be divisible by it)"] = 4
+    mlp_ratio: Annotated[float, "MLP hidden size / width"] = 4.0
+    repeats: Annotated[int, "R, fresh (eps, t) draws per sample in the loss (public code: 4)"] = 1
+    time_scale: Annotated[float, "the sinusoidal embedding sees t * time_scale (GR00T: 1000 buckets)"] = 1000.0
 
     def __post_init__(self):
         for f in fields(self):
             v = getattr(self, f.name)
             low = 0 if f.name == "state_dim" else 1
-            if f.type in (int, "int") and (not isinstance(v, int) or isinstance(v, bool) or v < low):
+            if typing.get_args(f.type)[0] is int and (not isinstance(v, int) or isinstance(v, bool) or v < low):
                 raise ValueError(f"DiTConfig.{f.name} must be an int >= {low}, got {v!r}")
         if self.width % self.n_heads or self.width % 2:
             raise ValueError(f"width={self.width} must be even and divisible by n_heads={self.n_heads}")

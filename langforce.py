@@ -19,6 +19,7 @@ LLR and shortcut gate are options, off by default. No demo here: `python tiny_vl
 
 import math
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn as nn
@@ -36,16 +37,19 @@ MODES = ("baseline", "queries", "vision_only", "langforce")
 class LangForceConfig:
     """The method's settings: the mode, K and the weights lambda, beta of Eq. 9, and the public code's
     optional LLR extras (off by default). Validated on construction."""
-    mode: str = "langforce"   # one of MODES
-    n_queries: int = 8        # K, the number of Latent Action Queries (paper: 64)
-    lam: float = 0.3          # lambda, weight of the prior-branch FM loss (Eq. 9)
-    beta: float = 0.1         # beta, weight of the LLR (Eq. 9)
-    hard_token_k: int = 0     # public-code extra: LLR over the k tokens of highest posterior NLL (0: all; public: 16)
-    shortcut_gate: bool = False  # public-code extra: weight each sample's LLR by how predictable l is from v
-    gate_ratio: float = 0.7   # tau = gate_ratio * EMA(mean posterior NLL)
-    gate_momentum: float = 0.99  # EMA momentum of that mean
-    gate_temp: float = 0.5    # temperature of the gate's sigmoid
-    shared_prefix: bool = True  # one pass over v for both branches (Backbone.forward_branches); False: 2 passes
+    mode: Annotated[str, "one of MODES"] = "langforce"
+    n_queries: Annotated[int, "K, the number of Latent Action Queries (paper: 64)"] = 8
+    lam: Annotated[float, "lambda, weight of the prior-branch FM loss (Eq. 9)"] = 0.3
+    beta: Annotated[float, "beta, weight of the LLR (Eq. 9)"] = 0.1
+    hard_token_k: Annotated[int, "public-code extra: LLR over the k tokens of highest posterior NLL (0: all; "
+                                 "public: 16)"] = 0
+    shortcut_gate: Annotated[bool, "public-code extra: weight each sample's LLR by how predictable l is "
+                                   "from v"] = False
+    gate_ratio: Annotated[float, "tau = gate_ratio * EMA(mean posterior NLL)"] = 0.7
+    gate_momentum: Annotated[float, "EMA momentum of that mean"] = 0.99
+    gate_temp: Annotated[float, "temperature of the gate's sigmoid"] = 0.5
+    shared_prefix: Annotated[bool, "one pass over v for both branches (Backbone.forward_branches); "
+                                   "False: 2 passes"] = True
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -74,27 +78,27 @@ def _which_samples(flags: torch.Tensor) -> str:
     return f"sample{'s' if len(idx) > 1 else ''} {names}"
 
 
-def check_obs(obs: torch.Tensor) -> None:
+def check_vision(v: torch.Tensor) -> None:
     """Raise ValueError naming the samples whose observation v (image or object rows) holds NaN or inf.
     Backbones call it before their first layer; unchecked, the error surfaced in the head as "cond
     contains NaN or inf"."""
-    bad = ~torch.isfinite(obs).flatten(1).all(1)
+    bad = ~torch.isfinite(v).flatten(1).all(1)
     if bad.any():
-        raise ValueError(f"obs (v) holds NaN or inf in {_which_samples(bad)}")
+        raise ValueError(f"v holds NaN or inf in {_which_samples(bad)}")
 
 
 PAD_ID = 0  # word id 0 is the pad in every backbone's vocabulary (tiny_vlm.TinyVLM, qwen3vl's word map)
 
 
-def check_batch(obs, instr_ids, instr_mask, state=None, actions=None, dtype=torch.float32):
+def check_batch(v, instr_ids, instr_mask, state=None, actions=None, dtype=torch.float32):
     """The inputs of `loss` and `act` refused (ValueError naming the value) where a backbone would compute on
     them silently: an empty batch (B = 0: every mean would be NaN), a state with NaN or inf (the head reads
     it as a token), a pad id under a True instr_mask (it would be scored and attended to as a word), actions
     not (B, T, A). Returns state and actions in the weights' float `dtype` (float64 ones cast, as
     images are)."""
-    B = obs.shape[0] if obs.dim() else 0
+    B = v.shape[0] if v.dim() else 0
     if B == 0:
-        raise ValueError(f"empty batch: obs has shape {tuple(obs.shape)} (B = 0); give at least one sample")
+        raise ValueError(f"empty batch: v has shape {tuple(v.shape)} (B = 0); give at least one sample")
     if instr_ids.dim() == 2 and instr_mask.shape == instr_ids.shape and (instr_mask & (instr_ids == PAD_ID)).any():
         raise ValueError(f"pad id {PAD_ID} under a True instr_mask in "
                          f"{_which_samples((instr_mask & (instr_ids == PAD_ID)).any(1))}: mark pads False in "
@@ -147,15 +151,15 @@ class Backbone(nn.Module):
     tiny_vlm.TinyVLM, a small stand-in trained from scratch on a CPU, and qwen3vl.Qwen3VLBackbone on Qwen3-VL."""
     d_model: int
 
-    def forward_branch(self, obs: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
+    def forward_branch(self, v: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
                        queries: torch.Tensor | None, order: str) -> BranchOutput:
-        """obs: the observation v as the backbone takes it, images (B, 3, H, W) floats in [0, 1] or, for the
-        stand-in's object tower, object rows (B, N_v, F) (refused with check_obs if not finite); instr_ids,
+        """v: the observation as the backbone takes it, images (B, 3, H, W) floats in [0, 1] or, for the
+        stand-in's object tower, object rows (B, N_v, F) (refused with check_vision if not finite); instr_ids,
         instr_mask (B, L) right-padded, the ids in pad slots ignored; queries (K, D) or None; order 'prior'
         [v, Q, l], 'posterior' [v, l, Q] or 'plain' [v, l]."""
         raise NotImplementedError
 
-    def forward_branches(self, obs: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
+    def forward_branches(self, v: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,
                          queries: torch.Tensor, orders: tuple[str, ...]) -> tuple[BranchOutput, ...]:
         """One BranchOutput per order, for the same batch and queries ('plain' gets none).
 
@@ -164,7 +168,7 @@ class Backbone(nn.Module):
         may compute them once. This default runs each branch in full: the reference that a shared path
         must equal (tests/test_shared_prefix.py).
         """
-        return tuple(self.forward_branch(obs, instr_ids, instr_mask, None if o == "plain" else queries, o)
+        return tuple(self.forward_branch(v, instr_ids, instr_mask, None if o == "plain" else queries, o)
                      for o in orders)
 
 
@@ -191,19 +195,19 @@ class LangForcePolicy(nn.Module):
         # EMA of the batch-mean posterior NLL for the shortcut gate; NaN until the first batch.
         self.register_buffer("gate_nll_ema", torch.tensor(float("nan")))
 
-    def branch(self, obs, instr_ids, instr_mask, order) -> BranchOutput:
+    def branch(self, v, instr_ids, instr_mask, order) -> BranchOutput:
         """One pass of the backbone over the sequence of `order`, with this policy's queries."""
         q = self.queries() if order != "plain" else None
-        return self.backbone.forward_branch(obs, instr_ids, instr_mask, q, order)
+        return self.backbone.forward_branch(v, instr_ids, instr_mask, q, order)
 
-    def branches(self, obs, instr_ids, instr_mask, orders) -> tuple[BranchOutput, ...]:
+    def branches(self, v, instr_ids, instr_mask, orders) -> tuple[BranchOutput, ...]:
         """The branches of `orders` on one batch: over the backbone's shared vision prefix, or with
         cfg.shared_prefix False each in full (Backbone's reference path, whatever the backbone)."""
         if len(orders) == 1:
-            return (self.branch(obs, instr_ids, instr_mask, orders[0]),)
+            return (self.branch(v, instr_ids, instr_mask, orders[0]),)
         run = self.backbone.forward_branches if self.cfg.shared_prefix else \
             lambda *a: Backbone.forward_branches(self.backbone, *a)
-        return run(obs, instr_ids, instr_mask, self.queries(), tuple(orders))
+        return run(v, instr_ids, instr_mask, self.queries(), tuple(orders))
 
     def _condition_from(self, out: BranchOutput) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The head's condition C and its mask, read from the acting branch of this mode."""
@@ -223,9 +227,9 @@ class LangForcePolicy(nn.Module):
         """The branch that serves pi(a | v, l): posterior with queries, plain [v, l] without."""
         return "posterior" if self.cfg.uses_queries else "plain"
 
-    def condition(self, obs, instr_ids, instr_mask) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def condition(self, v, instr_ids, instr_mask) -> tuple[torch.Tensor, torch.Tensor | None]:
         """C (B, K', D) and its mask for pi(a | v, l): one pass of the acting branch."""
-        return self._condition_from(self.branch(obs, instr_ids, instr_mask, self.acting_order))
+        return self._condition_from(self.branch(v, instr_ids, instr_mask, self.acting_order))
 
     def llr(self, prior: BranchOutput, post: BranchOutput) -> torch.Tensor:
         """Eq. 7 per sample: mean-token log p(l | v, H_Q^prior) - sg(mean-token log p(l | v)), (B,)."""
@@ -249,17 +253,17 @@ class LangForcePolicy(nn.Module):
             llr = llr * torch.sigmoid((tau - nll_post) / self.cfg.gate_temp)
         return llr
 
-    def loss(self, obs, instr_ids, instr_mask, actions, state=None) -> dict[str, torch.Tensor]:
+    def loss(self, v, instr_ids, instr_mask, actions, state=None) -> dict[str, torch.Tensor]:
         """Every term of Eq. 9 separately, plus the two instruction NLLs (nats/token) and the total.
 
         Terms a mode does not compute are NaN, so a log can never mistake 'absent' for 'zero'. Every
         sample needs a real instruction token (check_scored), in every mode: each logs the NLL of l.
         """
-        state, actions = check_batch(obs, instr_ids, instr_mask, state, actions, self.head_dtype)
+        state, actions = check_batch(v, instr_ids, instr_mask, state, actions, self.head_dtype)
         check_scored(instr_mask)
         nan = torch.tensor(float("nan"))
         langforce = self.cfg.mode == "langforce"
-        post, *prior = self.branches(obs, instr_ids, instr_mask,
+        post, *prior = self.branches(v, instr_ids, instr_mask,
                                      (self.acting_order, "prior") if langforce else (self.acting_order,))
         cond, cond_mask = self._condition_from(post)
         fm_post = self.head.loss(actions, cond, cond_mask=cond_mask, state=state)
@@ -277,7 +281,7 @@ class LangForcePolicy(nn.Module):
                     nll_post=nll_post, nll_prior=nll_prior)
 
     @torch.no_grad()
-    def act(self, obs, instr_ids, instr_mask, state=None, steps: int = 4, generator=None,
+    def act(self, v, instr_ids, instr_mask, state=None, steps: int = 4, generator=None,
             guidance: float | None = None) -> torch.Tensor:
         """Sample an action chunk (B, T, A) from the acting branch (one backbone pass).
 
@@ -287,13 +291,13 @@ class LangForcePolicy(nn.Module):
         guidance=w (langforce only) also runs the prior branch and samples with
         v = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)); w = 1 is plain posterior sampling.
         """
-        state, _ = check_batch(obs, instr_ids, instr_mask, state, dtype=self.head_dtype)
+        state, _ = check_batch(v, instr_ids, instr_mask, state, dtype=self.head_dtype)
         if guidance is None:
-            cond, cond_mask = self.condition(obs, instr_ids, instr_mask)
+            cond, cond_mask = self.condition(v, instr_ids, instr_mask)
             return self.head.sample(cond, cond_mask=cond_mask, state=state, steps=steps, generator=generator)
         if self.cfg.mode != "langforce":
             raise ValueError(f"guidance needs the prior branch of mode 'langforce', not mode {self.cfg.mode!r}")
-        post, prior = self.branches(obs, instr_ids, instr_mask, ("posterior", "prior"))
+        post, prior = self.branches(v, instr_ids, instr_mask, ("posterior", "prior"))
         return self.head.sample(post.h_q, state=state, steps=steps, generator=generator, cond_neg=prior.h_q,
                                 w=guidance)
 

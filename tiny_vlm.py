@@ -4,23 +4,24 @@
 queries.build_layout lays out, prior [v, Q, l] (Eq. 5), posterior [v, l, Q] (Eq. 6) or plain [v, l], returning the
 last-layer hidden states, H_Q and log p(l_j | what precedes l_j) (Eq. 7); `forward_branches` runs several branches
 in one pass over [v | suffix_1 | suffix_2 ..], v computed once (shared_prefix_mask).
-v comes from one of two towers (VLMConfig.vision): "pixels" cuts images (B, 3, H, W) in [0, 1] into patches, one
+v comes from one of two towers (VLMConfig.obs): "pixels" cuts images (B, 3, H, W) in [0, 1] into patches, one
 token each; "objects" embeds each object row (B, N_v, F) as a token, a perfect detector (the transformer must still
 bind the words to the objects). l: right-padded word ids, pad 0, embeddings tied to the LM head as in GPT-2.
 Positions: a learned absolute table indexed by role (queries.py). Pre-LN blocks obey the layout's (B, S, S) mask.
-NOTE: each image is standardised per channel before the patch embedding (embed_obs says why).
+NOTE: each image is standardised per channel before the patch embedding (embed_vision says why).
 NOTE: the output projection of every residual branch (attention and MLP) starts at zero, so each block starts as
 the identity (as DiT's adaLN-Zero, or the zero-init residuals of Goyal et al. 2017), not GPT-2's N(0, 0.02).
 """
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from dit import DiTConfig
-from langforce import MODES, Backbone, BranchOutput, LangForceConfig, LangForcePolicy, check_obs
+from langforce import MODES, Backbone, BranchOutput, LangForceConfig, LangForcePolicy, check_vision
 from queries import Layout, assemble, build_layout, check_instruction, gather_queries, instruction_logprobs
 
 
@@ -30,23 +31,25 @@ from queries import Layout, assemble, build_layout, check_instruction, gather_qu
 @dataclass
 class VLMConfig:
     """Size and vision tower of the stand-in VLM (TinyVLM). Validated on construction."""
-    image_size: int = 32      # H = W of the input image
-    patch_size: int = 8       # side of a square patch; N_v = (H / patch)^2 vision tokens
-    vision: str = "pixels"    # the vision tower: "pixels" (image patches) or "objects" (one token per object)
-    n_objects: int = 6        # "objects": N_v, rows per observation
-    object_dim: int = 11      # "objects": F, features per row (toy_env.object_features: kind, position, angle, colour)
-    vocab_size: int = 32      # instruction vocabulary, pad (id 0) included
-    max_instr_len: int = 16   # L, the longest instruction the position table holds
-    max_queries: int = 64     # the largest K the position table holds
-    d_model: int = 64         # D, the hidden size (the width of H_Q)
-    n_layers: int = 2         # transformer blocks
-    n_heads: int = 4          # attention heads
-    mlp_ratio: float = 4.0    # MLP width / D
-    zero_init: bool = True    # residual branches' output projections start at 0 (NOTE in the module docstring)
+    image_size: Annotated[int, "H = W of the input image"] = 32
+    patch_size: Annotated[int, "side of a square patch; N_v = (H / patch)^2 vision tokens"] = 8
+    obs: Annotated[str, "what v is, hence the vision tower: 'pixels' (image patches) or 'objects' "
+                        "(a token per object)"] = "pixels"
+    n_objects: Annotated[int, "'objects': N_v, rows per observation"] = 6
+    object_dim: Annotated[int, "'objects': F, features per row (toy_env.object_features: kind, position, angle, "
+                               "colour)"] = 11
+    vocab_size: Annotated[int, "instruction vocabulary, pad (id 0) included"] = 32
+    max_instr_len: Annotated[int, "L, the longest instruction the position table holds"] = 16
+    max_queries: Annotated[int, "the largest K the position table holds"] = 64
+    d_model: Annotated[int, "D, the hidden size (the width of H_Q)"] = 64
+    n_layers: Annotated[int, "transformer blocks"] = 2
+    n_heads: Annotated[int, "attention heads"] = 4
+    mlp_ratio: Annotated[float, "MLP width / D"] = 4.0
+    zero_init: Annotated[bool, "residual branches' output projections start at 0 (NOTE in the module docstring)"] = True
 
     def __post_init__(self):
-        if self.vision not in ("pixels", "objects"):
-            raise ValueError(f"vision must be 'pixels' or 'objects', got {self.vision!r}")
+        if self.obs not in ("pixels", "objects"):
+            raise ValueError(f"obs must be 'pixels' or 'objects', got {self.obs!r}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         if self.d_model % self.n_heads:
@@ -57,7 +60,7 @@ class VLMConfig:
 
     @property
     def n_vision(self) -> int:  # N_v
-        return self.n_objects if self.vision == "objects" else (self.image_size // self.patch_size) ** 2
+        return self.n_objects if self.obs == "objects" else (self.image_size // self.patch_size) ** 2
 
 
 # -----------------------------------------------------------------------------
@@ -111,7 +114,7 @@ class TinyVLM(Backbone):
         super().__init__()
         self.cfg, self.d_model = cfg, cfg.d_model
         D = cfg.d_model
-        if cfg.vision == "pixels":
+        if cfg.obs == "pixels":
             self.patch = nn.Conv2d(3, D, kernel_size=cfg.patch_size, stride=cfg.patch_size)
         else:
             self.objects = nn.Sequential(nn.Linear(cfg.object_dim, D), nn.GELU(), nn.Linear(D, D))
@@ -133,25 +136,25 @@ class TinyVLM(Backbone):
             if getattr(m, "bias", None) is not None:
                 nn.init.zeros_(m.bias)
 
-    def embed_obs(self, obs: torch.Tensor) -> torch.Tensor:
+    def embed_vision(self, v: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) images, or (B, N_v, F) object rows, -> (B, N_v, D) vision token embeddings."""
-        if self.cfg.vision == "objects":
+        if self.cfg.obs == "objects":
             shape = (self.cfg.n_objects, self.cfg.object_dim)
-            if obs.dim() != 3 or tuple(obs.shape[1:]) != shape or not obs.is_floating_point():
+            if v.dim() != 3 or tuple(v.shape[1:]) != shape or not v.is_floating_point():
                 raise ValueError(f"object rows must be a float tensor of shape (B, {shape[0]}, {shape[1]}), got "
-                                 f"shape {tuple(obs.shape)} dtype {obs.dtype}")
-            check_obs(obs)
-            return self.objects(obs.to(self.objects[0].weight.dtype))
+                                 f"shape {tuple(v.shape)} dtype {v.dtype}")
+            check_vision(v)
+            return self.objects(v.to(self.objects[0].weight.dtype))
         s = self.cfg.image_size
-        if obs.dim() != 4 or tuple(obs.shape[1:]) != (3, s, s) or not obs.is_floating_point():
+        if v.dim() != 4 or tuple(v.shape[1:]) != (3, s, s) or not v.is_floating_point():
             raise ValueError(f"images must be a float tensor of shape (B, 3, {s}, {s}), got shape "
-                             f"{tuple(obs.shape)} dtype {obs.dtype}")
-        check_obs(obs)
-        obs = obs.to(self.patch.weight.dtype)  # any float precision: the convolution needs the weights'
+                             f"{tuple(v.shape)} dtype {v.dtype}")
+        check_vision(v)
+        v = v.to(self.patch.weight.dtype)  # any float precision: the convolution needs the weights'
         # NOTE: each image is standardised per channel first. A uniform background fills most of every
         # patch; unnormalised, its constant colour swamped the vision tokens and the toy's policies
         # learned to ignore the image (docs/notes.md, section 8).
-        x = (obs - obs.mean((2, 3), keepdim=True)) / (obs.std((2, 3), keepdim=True) + 1e-2)
+        x = (v - v.mean((2, 3), keepdim=True)) / (v.std((2, 3), keepdim=True) + 1e-2)
         return self.patch(x).flatten(2).transpose(1, 2)
 
     def instruction(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> torch.Tensor:
@@ -186,20 +189,20 @@ class TinyVLM(Backbone):
             instr_logp=instruction_logprobs(hidden, layout, instr_ids, self.lm_head),
             instr_mask=layout.instr_mask)
 
-    def forward_branch(self, obs, instr_ids, instr_mask, queries, order) -> BranchOutput:
+    def forward_branch(self, v, instr_ids, instr_mask, queries, order) -> BranchOutput:
         instr_ids = self.instruction(instr_ids, instr_mask)
-        layout, x = self.embed(self.embed_obs(obs), instr_ids, instr_mask, queries, order)
+        layout, x = self.embed(self.embed_vision(v), instr_ids, instr_mask, queries, order)
         for block in self.blocks:
             x = block(x, layout.attn_mask)
         return self.output(x, layout, instr_ids)
 
-    def forward_branches(self, obs, instr_ids, instr_mask, queries, orders) -> tuple[BranchOutput, ...]:
+    def forward_branches(self, v, instr_ids, instr_mask, queries, orders) -> tuple[BranchOutput, ...]:
         """The branches of `orders` in one pass over one sequence, [v | Q l | l Q] for (prior, posterior):
         v once, then each branch's suffix, under shared_prefix_mask (Backbone.forward_branches says why that
         is exact). NOTE: chosen over caching v's keys and values and running the suffixes against them (the
         same FLOPs): one pass over the longer sequence launches half the small ops (timing: docs/notes.md, 8)."""
         instr_ids = self.instruction(instr_ids, instr_mask)
-        vision = self.embed_obs(obs)  # (B, N_v, D), once
+        vision = self.embed_vision(v)  # (B, N_v, D), once
         N_v = vision.shape[1]
         embedded = [self.embed(vision, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]
         layouts = [lay for lay, _ in embedded]

@@ -28,6 +28,7 @@ the cue was calibrated against the words: docs/notes.md, "The toy world".
 import functools
 import math
 from dataclasses import dataclass, replace
+from typing import Annotated
 
 import gymnasium
 import numpy as np
@@ -110,32 +111,32 @@ class EnvConfig:
     """Everything that defines the world: the tasks and the knob H(l|v), the cue, the observation and the
     episode, the geometry and the physics. Validated on construction (a bad value raises naming it)."""
     # tasks and the knob H(l|v)
-    n_blocks: int = 2               # blocks, BLOCK_NAMES[:n_blocks]; 3 need arena=320, 4 do not fit
-    n_goals: int = 2                # goal zones, GOAL_NAMES[:n_goals]; 3 need arena=320, 4 do not fit
-    regime: str = "deterministic"   # how the task depends on the cue: one of REGIMES
-    rho: float = 0.0                # graded regime only: fraction of ambiguous scenes
-    split: str = "train"            # one of SPLITS; reset(options={"split": ...}) overrides it
-    paraphrase: int = -1            # template index used for every instruction, -1 = uniform over TEMPLATES
+    n_blocks: Annotated[int, "blocks, BLOCK_NAMES[:n_blocks]; 3 need arena=320, 4 do not fit"] = 2
+    n_goals: Annotated[int, "goal zones, GOAL_NAMES[:n_goals]; 3 need arena=320, 4 do not fit"] = 2
+    regime: Annotated[str, "how the task depends on the cue: one of REGIMES"] = "deterministic"
+    rho: Annotated[float, "graded regime only: fraction of ambiguous scenes"] = 0.0
+    split: Annotated[str, "one of SPLITS; reset(options={'split': ...}) overrides it"] = "train"
+    paraphrase: Annotated[int, "template index used for every instruction, -1 = uniform over TEMPLATES"] = -1
     # the cue
-    cue_strength: float = 1.0       # blend weight of the cue colour over the floor, in [0, 1]
-    cue_radius: float = 22.0        # radius of the cue mark, world units
-    cue_kind: str = "colour"        # what the mark shows, one of CUE_KINDS (the module docstring says how)
+    cue_strength: Annotated[float, "blend weight of the cue colour over the floor, in [0, 1]"] = 1.0
+    cue_radius: Annotated[float, "radius of the cue mark, world units"] = 22.0
+    cue_kind: Annotated[str, "what the mark shows, one of CUE_KINDS (the module docstring says how)"] = "colour"
     # observation and episode
-    image_size: int = 32            # side of the observed RGB image, pixels
-    render_size: int = 256          # side of env.render() frames (figures)
-    max_steps: int = 80             # control steps before truncation (the expert needs ~13, p95 ~21)
-    terminate_on_any: bool = True   # end when any task is satisfied (False: only on success)
+    image_size: Annotated[int, "side of the observed RGB image, pixels"] = 32
+    render_size: Annotated[int, "side of env.render() frames (figures)"] = 256
+    max_steps: Annotated[int, "control steps before truncation (the expert needs ~13, p95 ~21)"] = 80
+    terminate_on_any: Annotated[bool, "end when any task is satisfied (False: only on success)"] = True
     # geometry and physics (world units, seconds)
-    arena: float = 256.0            # side of the square arena
-    agent_radius: float = 12.0      # the round agent (3 px across at 32x32)
-    block_size: float = 32.0        # side of a square block
-    goal_radius: float = 40.0       # large zones make pushing forgiving for a learned policy
-    max_step_size: float = 16.0     # displacement of an action of 1, per axis, per control step
-    action: str = "delta"           # one of ACTIONS: the action moves the target ("delta") or is the target
-    control_hz: int = 10            # actions per simulated second
-    substeps: int = 10              # physics steps per control step
-    friction: float = 0.5           # on every shape; a contact uses the product of the two
-    agent_max_force: float = 1e5    # pivot-joint force bound: pushes two blocks, squeezes none through a wall
+    arena: Annotated[float, "side of the square arena"] = 256.0
+    agent_radius: Annotated[float, "the round agent (3 px across at 32x32)"] = 12.0
+    block_size: Annotated[float, "side of a square block"] = 32.0
+    goal_radius: Annotated[float, "large zones make pushing forgiving for a learned policy"] = 40.0
+    max_step_size: Annotated[float, "displacement of an action of 1, per axis, per control step"] = 16.0
+    action: Annotated[str, "one of ACTIONS: the action moves the target ('delta') or is the target"] = "delta"
+    control_hz: Annotated[int, "actions per simulated second"] = 10
+    substeps: Annotated[int, "physics steps per control step"] = 10
+    friction: Annotated[float, "on every shape; a contact uses the product of the two"] = 0.5
+    agent_max_force: Annotated[float, "pivot-joint force bound: pushes two blocks, squeezes none through a wall"] = 1e5
 
     def __post_init__(self):
         for name, allowed in (("regime", REGIMES), ("split", SPLITS), ("action", ACTIONS), ("cue_kind", CUE_KINDS)):

@@ -27,7 +27,7 @@ Conventions
 - The queries Q are owned by the policy and written into `inputs_embeds` (their input ids are placeholder
   pads); the M-RoPE position ids come from the model's own `get_rope_index` and are passed explicitly,
   because with `inputs_embeds` alone the model silently falls back to 1-D positions (no 2-D image grid).
-- Images holding NaN or inf raise naming the samples (langforce.check_obs), before the vision tower.
+- Images holding NaN or inf raise naming the samples (langforce.check_vision), before the vision tower.
 - The LM head runs only at the positions that predict a real instruction token, in float32 (weights and
   logits, also when the model runs in bf16 on a GPU). Outputs are returned in float32.
 - `tiny_random` builds a ~0.19M-parameter Qwen3-VL from a config (no network, no files) for tests and CI;
@@ -51,7 +51,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
-from langforce import Backbone, BranchOutput, check_obs
+from langforce import Backbone, BranchOutput, check_vision
 from queries import ORDERS, LatentActionQueries, check_instruction
 
 IMAGE_MEAN, IMAGE_STD = 0.5, 0.5         # Qwen3-VL's image processor: the same for all three channels
@@ -245,7 +245,7 @@ class Qwen3VLBackbone(Backbone):
         if images.dim() != 4 or images.shape[1] != 3 or not images.is_floating_point():
             raise ValueError(f"images must be a float tensor of shape (B, 3, H, W), got shape "
                              f"{tuple(images.shape)} dtype {images.dtype}")
-        check_obs(images)
+        check_vision(images)
         if self.cfg.resize_to is not None:  # bicubic, as Qwen's image processor resizes
             size = (self.cfg.resize_to, self.cfg.resize_to)
             images = F.interpolate(images, size=size, mode="bicubic", antialias=True).clamp(0, 1)
@@ -314,23 +314,23 @@ class Qwen3VLBackbone(Backbone):
                             h_q=hidden[:, seq.query_pos] if len(seq.query_pos) else None,
                             instr_logp=instr_logp, instr_mask=instr_mask)
 
-    def forward_branch(self, obs, instr_ids, instr_mask, queries, order) -> BranchOutput:
-        seq = self.sequence(obs, instr_ids, instr_mask, queries, order)
+    def forward_branch(self, v, instr_ids, instr_mask, queries, order) -> BranchOutput:
+        seq = self.sequence(v, instr_ids, instr_mask, queries, order)
         hidden = self.model.model(inputs_embeds=seq.embeds, attention_mask=seq.valid.long(), position_ids=seq.positions,
                                   pixel_values=seq.pixels, image_grid_thw=seq.grid).last_hidden_state  # (B, S, D)
         return self.output(hidden, seq, instr_mask)
 
-    def forward_branches(self, obs, instr_ids, instr_mask, queries, orders) -> tuple[BranchOutput, ...]:
+    def forward_branches(self, v, instr_ids, instr_mask, queries, orders) -> tuple[BranchOutput, ...]:
         """The branches of `orders` over one pass of the vision block (Backbone.forward_branches says why that is
         exact): the vision tower and the decoder run over vb once, with transformers' key-value cache; the
         suffixes of all branches run side by side in one batch of n x B rows (row b of branch i at b n + i),
         each attending to the cached keys and values of its image and, causally, to itself."""
         n = len(orders)
-        seqs = [self.sequence(obs, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]
+        seqs = [self.sequence(v, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]
         # 'plain' has no queries: no common suffix length. NOTE: under gradient checkpointing transformers' decoder
         # layers drop the cache (a recomputed layer would write it twice), so there both branches run in full.
         if len({seq.embeds.shape[1] for seq in seqs}) > 1 or (self.model.is_activation_checkpointing and self.training):
-            return super().forward_branches(obs, instr_ids, instr_mask, queries, orders)
+            return super().forward_branches(v, instr_ids, instr_mask, queries, orders)
         first, P = seqs[0], seqs[0].prefix
         prefix = self.model.model(inputs_embeds=first.embeds[:, :P], attention_mask=first.valid[:, :P].long(),
                                   position_ids=first.positions[..., :P], pixel_values=first.pixels,

@@ -6,10 +6,10 @@ belongs to, with its help and default; `stored_defaults` reads a stored run as t
 """
 import argparse
 import dataclasses
-import inspect
 import json
-import re
+import typing
 import warnings
+from typing import Annotated
 
 import toy_env
 from config import FIRST_FORMAT, MIRRORED, EvalConfig, RunConfig
@@ -19,13 +19,15 @@ from machinery.folders import upgrade_stored
 NOT_FLAGS = ("mode", "seed", "split")  # --methods and --seeds give the first two; each measure sets its split
 
 
+def field_type(f: dataclasses.Field) -> type:
+    """The type of a field declared `name: Annotated[type, help] = default` (or `name: type = default`)."""
+    return typing.get_args(f.type)[0] if typing.get_origin(f.type) is Annotated else f.type
+
+
 def field_help(cls) -> dict[str, str]:
-    """{field: the comment beside its declaration} over cls and its bases; a field without one takes the
-    comment of the field it mirrors (MIRRORED)."""
-    docs = {}
-    for klass in reversed(cls.__mro__):
-        if dataclasses.is_dataclass(klass):
-            docs |= dict(re.findall(r"^ +(\w+): [^=\n]+=[^#\n]*# *(.+)$", inspect.getsource(klass), re.M))
+    """{field: its help}, declared with the field as `Annotated[type, help]`, over cls and its bases; a field
+    of RunConfig without one mirrors the field of its name in a method config (MIRRORED) and takes its help."""
+    docs = {f.name: f.type.__metadata__[0] for f in dataclasses.fields(cls) if typing.get_origin(f.type) is Annotated}
     for owner, prefix in (MIRRORED if cls is RunConfig else ()):
         for name, text in field_help(owner).items():
             docs.setdefault(prefix + name, f"{owner.__name__}.{name}: {text}")
@@ -53,7 +55,7 @@ def add_config_flags(parser: argparse.ArgumentParser) -> None:
             continue
         name = flag_group(f.name)
         group = groups.get(name) or groups.setdefault(name, parser.add_argument_group(name))
-        kind = dict(action=argparse.BooleanOptionalAction) if f.type is bool else dict(type=f.type)
+        kind = dict(action=argparse.BooleanOptionalAction) if field_type(f) is bool else dict(type=field_type(f))
         group.add_argument("--" + f.name.replace("_", "-"), default=getattr(default, f.name),
                            help=docs[f.name].replace("%", "%%"), **kind)
 

@@ -9,7 +9,7 @@ import os
 import pytest
 
 import config
-from machinery.flags import NOT_FLAGS
+from machinery.flags import NOT_FLAGS, field_type
 import toy_env
 import train
 from config import RunConfig
@@ -20,7 +20,7 @@ from tiny_vlm import VLMConfig
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # what the run derives instead of reading a field: from the world, the backbone or the measure
 DERIVED = {toy_env.EnvConfig: {"split"}, LangForceConfig: set(),
-           VLMConfig: {"vision", "n_objects", "object_dim", "vocab_size", "max_instr_len", "max_queries"},
+           VLMConfig: {"obs", "n_objects", "object_dim", "vocab_size", "max_instr_len", "max_queries"},
            DiTConfig: {"action_dim", "horizon", "cond_dim", "state_dim"}}
 PREFIX = {toy_env.EnvConfig: "", **dict(config.MIRRORED)}
 
@@ -76,7 +76,7 @@ def test_each_flag_parses_its_own_default():
         if f.name in NOT_FLAGS:
             continue
         value = getattr(base, f.name)
-        argv = [f"--{'' if value else 'no-'}{f.name.replace('_', '-')}"] if f.type is bool else \
+        argv = [f"--{'' if value else 'no-'}{f.name.replace('_', '-')}"] if field_type(f) is bool else \
             [f"--{f.name.replace('_', '-')}", str(value)] + (["--regime", base.regime] if f.name == "rho" else [])
         args = train.parse_args(argv + ["--methods", "baseline", "--seeds", "0"])
         assert args.cfgs[0] == base, f.name

@@ -275,7 +275,7 @@ def policy_and_batch():
 
 def test_loss_and_act_refuse_what_they_would_compute_silently():
     policy, images, ids, mask, actions, state = policy_and_batch()
-    with pytest.raises(ValueError, match=r"^empty batch: obs has shape \(0, 3, 16, 16\) \(B = 0\); give at least"):
+    with pytest.raises(ValueError, match=r"^empty batch: v has shape \(0, 3, 16, 16\) \(B = 0\); give at least"):
         policy.loss(images[:0], ids[:0], mask[:0], actions[:0], state=state[:0])
     with pytest.raises(ValueError, match=r"^empty batch"):
         policy.act(images[:0], ids[:0], mask[:0], state=state[:0])

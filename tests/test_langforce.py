@@ -332,9 +332,9 @@ def test_a_non_finite_observation_is_named_by_the_backbone(case, bad):
     policy = case.policy()
     images, ids, mask, actions = case.batch()
     images[1, 0, 3, 5] = bad
-    with pytest.raises(ValueError, match=r"obs \(v\) holds NaN or inf in sample 1\b"):
+    with pytest.raises(ValueError, match=r"v holds NaN or inf in sample 1\b"):
         policy.backbone.forward_branch(images, ids, mask, None, "plain")
-    with pytest.raises(ValueError, match=r"obs \(v\)"):
+    with pytest.raises(ValueError, match=r"v holds"):
         policy.act(images, ids, mask)
 
 

@@ -27,7 +27,7 @@ def test_zero_init_blocks_start_as_the_identity_and_object_rows_embed_one_token_
     from queries import assemble, build_layout
     from tiny_vlm import TinyVLM
     torch.manual_seed(0)
-    cfg = VLMConfig(vision="objects", n_objects=6, object_dim=11, vocab_size=20, max_instr_len=6, d_model=32)
+    cfg = VLMConfig(obs="objects", n_objects=6, object_dim=11, vocab_size=20, max_instr_len=6, d_model=32)
     vlm = TinyVLM(cfg)
     rows, mask = torch.rand(3, 6, 11), torch.tensor([[1, 1, 1, 0], [1, 1, 0, 0], [1, 1, 1, 1]], dtype=torch.bool)
     ids = torch.randint(1, 20, mask.shape).masked_fill(~mask, 0)
