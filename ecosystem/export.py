@@ -1,6 +1,6 @@
 """export.py: a trained policy as LeRobot's files, and acting through LeRobot's interface.
 
-    python export.py runs/ambiguous/ambiguous_rho0/baseline_s0/checkpoint.pt exported/baseline_s0
+    python -m ecosystem.export runs/ambiguous/ambiguous_rho0/baseline_s0/checkpoint.pt exported/baseline_s0
 
 Files, as a LeRobot policy folder holds them (checked against huggingface/lerobot v0.4.4, docs/lerobot.md):
 `config.json`, LeRobot's policy-config fields (`type`, `input_features`, `output_features` as PolicyFeature
@@ -211,6 +211,6 @@ class LeRobotPolicy(torch.nn.Module):
 
 if __name__ == "__main__":
     if len(sys.argv) != 3:
-        sys.exit("usage: python export.py RUN/checkpoint.pt OUT_DIR")
+        sys.exit("usage: python -m ecosystem.export RUN/checkpoint.pt OUT_DIR")
     print(f"wrote {export_checkpoint(sys.argv[1], sys.argv[2])}/{{{CONFIG},{WEIGHTS},{PREPROCESSOR}.json,"
           f"{POSTPROCESSOR}.json}} and the normalisers' statistics")

@@ -137,7 +137,7 @@ def test_the_fixed_scene_seeds_are_pairwise_disjoint_and_the_measures_use_them(m
     assert {b for s, b in used if s == "eval_seeds"} >= {scene["closed_loop"], scene["cmi_scenes"],
                                                           scene["heldout_captions"]}
     # the sets themselves: every base owns its own block of episode seeds, evaluation above all demos
-    n = toy_env._SEEDS_PER_BASE
+    n = toy_data._SEEDS_PER_BASE
     sets = {"train (largest run seed)": set(toy_data.demo_seeds(scene["heldout_demos"] - 1, 50)),
             "train (run seed 0)": set(toy_data.demo_seeds(0, 50))}
     sets |= {k: set((toy_data.demo_seeds if k == "heldout_demos" else toy_data.eval_seeds)(b, 50))

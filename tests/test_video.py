@@ -9,7 +9,7 @@ from PIL import Image, ImageSequence
 
 import evaluate
 from ecosystem import lerobot_format
-from machinery import folders, report
+from machinery import folders, report, videos
 import toy_data
 import toy_env
 import train
@@ -73,7 +73,7 @@ def test_video_writes_n_episodes_of_every_split_for_each_method():
     for m in ("baseline", "vision_only"):
         cfg = dataclasses.replace(CFG, mode=m)
         train.train_policy(cfg, folders.run_folder(cfg, out))
-    train.write_videos(CFG, ["baseline", "vision_only"], 0, out, 1)
+    videos.write_videos(CFG, ["baseline", "vision_only"], 0, out, 1, train.load_policy)
     import glob
     got = sorted(glob.glob(f"{out}/videos/*.gif"))
     assert got == sorted(f"{out}/videos/{m}_s0_{s}_0.gif" for m in ("baseline", "vision_only") for s in toy_env.SPLITS)
