@@ -20,10 +20,10 @@ sampling noise, so that the same seed gives the same number:
      d_t = mean_(k, i) (a^_ki - a*_t,ki)^2,
      words = mean over scenes and tasks t' != task, where |a*_task - a*_t'|^2 > min_gap, of 1[d_task < d_t'],
      scene = the same over the pair (cue task, instructed task) only: 1[d_cue < d_task].
-   Chance 1/2 (pairwise; a policy that sets out on a task drawn at random). `words_score` = mean(choice_ood_nocue_words, choice_cf_both_words): the task
-   choice with no cue and against a contradicting cue, chance 1/2. NOTE: not in the paper; closed-loop
-   success of these small policies stays near the floor at a CPU budget, where the task choice still
-   shows which signal a policy acts on.
+   Chance 1/2 (pairwise; a policy that sets out on a task drawn at random).
+   `words_score` = mean(choice_ood_nocue_words, choice_cf_both_words): the task choice with no cue and
+   against a contradicting cue, chance 1/2. NOTE: not in the paper; it shows which signal a policy acts on
+   where closed-loop success is still near the floor.
 4. Instruction NLLs (`instruction_nll`) on held-out demonstrations, from the acting branch (post: [v, l]
    or [v, l, Q], the LM sees v only) and, for langforce, the prior branch [v, Q, l]:
      nll_<branch>_token = -sum_b sum_j log p(l_bj | v_b, (H_Q^prior), l_b<j) / sum_b n_b   (nats/token)
@@ -303,7 +303,8 @@ def all_measures(policy, cfg: EvalConfig) -> dict:
         m.update(conditional_mi(policy, cfg, cfg.cmi_scenes))
     if policy.cfg.mode == "langforce" and cfg.guidance:
         for w in (0.0, 1.0, 2.0, 3.0):
-            m[f"guided_w{w:g}_ood_nocue"] = rate(closed_loop(policy, cfg, "ood_nocue", guidance=w), lambda e: e["success"])
+            m[f"guided_w{w:g}_ood_nocue"] = rate(closed_loop(policy, cfg, "ood_nocue", guidance=w),
+                                                  lambda e: e["success"])
             m[f"guided_w{w:g}_cf_both_words"] = rate(closed_loop(policy, cfg, "cf_both", guidance=w),
                                                      lambda e: e["completed"] == e["task"])
     m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength, obs=cfg.obs)

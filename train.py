@@ -372,8 +372,8 @@ def parse_args(argv=None):
         p.error(f"--video must be an integer >= 0, got {args.video}")
     args.data_dir = args.data_dir or toy_data.data_dir()
     try:
-        folders.check_folders([(c.saved(), folders.run_folder(c, args.out)) for c in args.cfgs], args.out, args.data_dir,
-                           args.resume, args.overwrite)
+        jobs = [(c.saved(), folders.run_folder(c, args.out)) for c in args.cfgs]
+        folders.check_folders(jobs, args.out, args.data_dir, args.resume, args.overwrite)
     except ValueError as e:
         p.error(str(e))
     return args

@@ -81,7 +81,8 @@ def num(x: float, digits: int = 2) -> str:
 
 TABLE = [("choice_train_words", "ID choice"), ("choice_cf_both_words", "CF choice: words"),
          ("choice_cf_both_scene", "CF choice: scene"), ("choice_ood_nocue_words", "no-cue choice"),
-         ("choice_ood_novel_words", "novel-cue choice"), ("id_success", "ID success"), ("ood_nocue_success", "no-cue success"),
+         ("choice_ood_novel_words", "novel-cue choice"), ("id_success", "ID success"),
+         ("ood_nocue_success", "no-cue success"),
          ("blank_success", "blank-l success"), ("fm_post_final", "final FM"), ("nll_post_token", "NLL l|v"),
          ("cmi_frac", "I(l;a|v)/log n")]
 
@@ -297,10 +298,10 @@ def report(results: list[dict], run_dirs: list[str], out_dir: str, title: str, w
     text = (f"# {title}\n\n{world}, exact H(l|v) = {num(results[0]['H_l_given_v'], 3)} nats; {budget}; "
             f"wall time {wall:.0f} s ({time_breakdown(results, run_dirs)}).\n\n{table}\n\n"
             f"Mean ± 95% interval over the seeds that did not diverge ('diverged': runs whose I(l;a|v)/log n fell "
-            f"below {CMI_FLOOR:g} or whose final FM loss exceeds {FM_GROWTH:g}x its first logged value, left out). 'choice' columns: open-loop "
-            f"task choice of the first chunk (evaluate.task_choice), pairwise, chance 0.5: ID = instructed task in "
-            f"distribution; CF = counterfactual scenes whose cue contradicts both block and goal of the words "
-            f"(words: the instructed task chosen; scene: the cue's task chosen); no-cue / novel-cue = out of "
+            f"below {CMI_FLOOR:g} or whose final FM loss exceeds {FM_GROWTH:g}x its first logged value, left out). "
+            f"'choice' columns: open-loop task choice of the first chunk (evaluate.task_choice), pairwise, "
+            f"chance 0.5: ID = instructed task in distribution; CF = counterfactual scenes whose cue contradicts "
+            f"both block and goal of the words (words: the instructed task chosen; scene: the cue's task chosen); no-cue / novel-cue = out of "
             f"distribution, only the words tell the task. 'success' columns: closed loop. NLL l|v: nats/token.\n\n"
             + "\n".join(f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in plots) + "\n")
     atomic_write(os.path.join(out_dir, "results.md"), lambda p: open(p, "w").write(text))

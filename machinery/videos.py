@@ -34,7 +34,8 @@ def write_videos(base, methods: list[str], seed: int, out: str, n: int, load_pol
             if lerobot_format.video_available():  # and as LeRobot's evaluation names its videos (PyAV, optional)
                 mp4 = os.path.join(out, "videos", f"{m}_s{seed}_{split}", f"eval_episode_{i}.mp4")
                 lerobot_format.write_mp4(ep["frames"], mp4, toy_env.PushEnv.metadata["render_fps"])
-    gifs_only = "" if lerobot_format.video_available() else f" (GIFs only; mp4s too after {lerobot_format.VIDEO_INSTALL})"
+    gifs_only = "" if lerobot_format.video_available() else \
+        f" (GIFs only; mp4s too after {lerobot_format.VIDEO_INSTALL})"
     print(f"wrote {n} episode(s) of each split of each method to {out}/videos{gifs_only}", flush=True)
 
 
