@@ -111,6 +111,21 @@ def test_quick_sets_its_budgets_only_where_no_flag_was_given():
     assert (q.base.steps, q.base.n_demos) == (60, 7) and runs(q) == [("vision_only", 0)]
 
 
+def test_default_folders_differ_wherever_the_settings_differ():
+    """Two commands of the README must not share a results folder (the second would be refused): the default
+    --out names every setting in which the runs differ from the defaults, and nothing else."""
+    out = lambda *argv: train.parse_args(list(argv)).out
+    assert out("--quick") == os.path.join("runs", "deterministic_quick")
+    assert out("--ambiguous") == os.path.join("runs", "ambiguous")
+    qwen = out("--backbone", "qwen3vl-tiny", "--obs", "pixels", "--quick")
+    assert qwen == os.path.join("runs", "deterministic_backbone-qwen3vl-tiny_obs-pixels_quick")
+    assert out("--quick", "--steps", "61") != out("--quick") != out("--quick", "--lr", "0.002")
+    assert out("--methods", "baseline") == out("--seeds", "3") == os.path.join("runs", "deterministic")
+    long = out(*[a for k in ("lr", "n-layers", "head-depth", "n-demos", "eval-episodes", "n-action-steps")
+                 for a in (f"--{k}", "3")])
+    assert len(os.path.basename(long)) == len("deterministic_") + 10  # a hash of the long tail
+
+
 def test_help_states_what_quick_sets_and_how_long_it_takes(capsys):
     with pytest.raises(SystemExit) as e:
         train.parse_args(["--help"])
