@@ -46,7 +46,9 @@ class EvalConfig(toy_env.EnvConfig):
     horizon: Annotated[int, "T, action chunk length"] = 8
     n_action_steps: Annotated[int, "actions executed per chunk in closed loop"] = 4
     eval_episodes: Annotated[int, "episodes (scenes) per evaluation split"] = 100
-    guidance: Annotated[bool, "langforce: also evaluate guided sampling, w in {0, 1, 2, 3}"] = True
+    guidance: Annotated[bool, "langforce (or p_null > 0): also evaluate guided sampling, w in {0, 1, 2, 3}"] = True
+    guided_full: Annotated[bool, "guided sampling also on the ID scenes and cf_both's scene rate (the claims "
+                                 "study's verdicts read them)"] = False
     cmi_scenes: Annotated[int, "ambiguous scenes for I(l; a | v) (0: skip; each costs ~1 s of exact likelihoods)"] = 8
     device: Annotated[str, "torch device ('cuda' for a real Qwen3-VL)"] = "cpu"
 
@@ -97,6 +99,10 @@ class RunConfig(EvalConfig):
     gate_momentum: float = LangForceConfig.gate_momentum
     gate_temp: float = LangForceConfig.gate_temp
     shared_prefix: bool = LangForceConfig.shared_prefix
+    llr_reaches: str = LangForceConfig.llr_reaches
+    p_null: float = LangForceConfig.p_null
+    cf_weight: float = LangForceConfig.cf_weight
+    cf_tau: float = LangForceConfig.cf_tau
     # the stand-in VLM of backbone 'tiny': tiny_vlm.VLMConfig (image_size is the world's)
     d_model: int = VLMConfig.d_model
     n_layers: int = VLMConfig.n_layers

@@ -35,9 +35,11 @@ sampling noise, so that the same seed gives the same number:
      I(l; a | v) = E_v E_l E_(a ~ pi(. | v, l)) [log pi(a | v, l) - log (1/n) sum_l' pi(a | v, l')]
    (one sample a per (v, l)). It lies in [0, log n]; `cmi_frac` = I / log n. A policy that ignores the
    words: 0 (and 0 is where a policy at chance reads too).
-6. Guided sampling (langforce only, `guided_w<w>_*`): with the prior branch as the negative condition,
+6. Guided sampling (langforce, `guided_w<w>_*`): with the prior branch as the negative condition,
      v_w = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)),   w in {0, 1, 2, 3}   (w = 1: plain sampling),
-   success with no cue and the words rate on cf_both. Chance as in 1 and 2.
+   success with no cue and the words rate on cf_both (with guided_full also ID success and cf_both's scene
+   rate). A baseline trained with a null instruction (p_null > 0, NOTE: beyond the paper) is guided the same
+   way with the null as the negative. Chance as in 1 and 2.
 7. Caption NLL (`caption_nll`): the NLL per token of true held-out captions in the plain branch [v, l]:
    how much of its (stand-in) pretrained language the backbone kept (claim C8). Chance log |V|.
 
@@ -301,11 +303,15 @@ def all_measures(policy, cfg: EvalConfig) -> dict:
     m["H_l_given_v"] = toy_env.task_entropy(cfg.env_config())
     if cfg.cmi_scenes:
         m.update(conditional_mi(policy, cfg, cfg.cmi_scenes))
-    if policy.cfg.mode == "langforce" and cfg.guidance:
+    if (policy.cfg.mode == "langforce" or policy.cfg.p_null) and cfg.guidance:  # the prior, or the null, as negative
         for w in (0.0, 1.0, 2.0, 3.0):
             m[f"guided_w{w:g}_ood_nocue"] = rate(closed_loop(policy, cfg, "ood_nocue", guidance=w), lambda e: e["success"])
-            m[f"guided_w{w:g}_cf_both_words"] = rate(closed_loop(policy, cfg, "cf_both", guidance=w),
-                                                     lambda e: e["completed"] == e["task"])
+            cf = closed_loop(policy, cfg, "cf_both", guidance=w)
+            m[f"guided_w{w:g}_cf_both_words"] = rate(cf, lambda e: e["completed"] == e["task"])
+            if cfg.guided_full:
+                m[f"guided_w{w:g}_cf_both_scene"] = rate(cf, lambda e: e["completed"] == e["cue_task"])
+                m[f"guided_w{w:g}_id_success"] = rate(closed_loop(policy, cfg, "train", guidance=w),
+                                                      lambda e: e["success"])
     m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength, obs=cfg.obs)
     return m
 

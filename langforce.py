@@ -14,7 +14,12 @@ plus a constant) the backbone and the queries only (the tests check both to the 
 NOTE (deviations): Q is a parameter written into the input embeddings, not K new vocabulary rows (equivalent);
 vision_only reads the states of v from a [v, l] pass (under the causal mask, those of [v] alone); an instruction
 without a real token raises in `loss` and `llr` (check_scored) instead of scoring 0; the public code's hard-token
-LLR and shortcut gate are options, off by default. No demo here: `python tiny_vlm.py` trains every mode.
+LLR and shortcut gate are options, off by default. Three more options, off by default, are not in the paper (each
+marked NOTE: where it acts): `llr_reaches` ("queries_and_head": the LLR's gradient reaches only the queries and the
+LM head, a probe of the mechanism by which the LLR teaches the shared blocks the scene's cue); `p_null`
+(classifier-free guidance against a learned null instruction, mode baseline); `cf_weight` (a counterfactual
+contrast of the demonstrated chunk's FM loss over the scene's instructions). No demo here: `python tiny_vlm.py`
+trains every mode.
 """
 
 import math
@@ -23,11 +28,13 @@ from typing import Annotated
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
-from dit import DiTConfig, FlowMatchingHead
+from dit import DiTConfig, FlowMatchingHead, sample_time
 from queries import LatentActionQueries, mean_token
 
 MODES = ("baseline", "queries", "vision_only", "langforce")
+LLR_REACHES = ("all", "queries_and_head")
 
 
 # -----------------------------------------------------------------------------
@@ -50,6 +57,14 @@ class LangForceConfig:
     gate_temp: Annotated[float, "temperature of the gate's sigmoid"] = 0.5
     shared_prefix: Annotated[bool, "one pass over v for both branches (Backbone.forward_branches); "
                                    "False: 2 passes"] = True
+    # beyond the paper (NOTE:), each off by default
+    llr_reaches: Annotated[str, "what -beta LLR trains, one of LLR_REACHES: 'all' (the paper) or "
+                                "'queries_and_head' (not the shared blocks)"] = "all"
+    p_null: Annotated[float, "mode baseline: fraction of the training samples whose words a learned null "
+                             "instruction replaces (0: off; guided acting then v_null + w (v_l - v_null))"] = 0.0
+    cf_weight: Annotated[float, "weight of the counterfactual contrast of the FM loss over the scene's "
+                                "instructions (0: off)"] = 0.0
+    cf_tau: Annotated[float, "tau, temperature of that contrast's softmax over -FM / tau"] = 0.1
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -62,6 +77,18 @@ class LangForceConfig:
             raise ValueError(f"beta must be finite and >= 0, got {self.beta}")
         if self.hard_token_k < 0:
             raise ValueError(f"hard_token_k must be >= 0, got {self.hard_token_k}")
+        if self.llr_reaches not in LLR_REACHES:
+            raise ValueError(f"llr_reaches must be one of {LLR_REACHES}, got {self.llr_reaches!r}")
+        if self.llr_reaches != "all" and self.mode != "langforce":
+            raise ValueError(f"llr_reaches {self.llr_reaches!r} needs mode 'langforce' (the LLR), got {self.mode!r}")
+        if not 0.0 <= self.p_null <= 1.0:
+            raise ValueError(f"p_null must lie in [0, 1], got {self.p_null}")
+        if self.p_null and self.mode != "baseline":
+            raise ValueError(f"p_null {self.p_null} needs mode 'baseline' (its condition is [v, l]), got {self.mode!r}")
+        if self.cf_weight < 0 or not math.isfinite(self.cf_weight):
+            raise ValueError(f"cf_weight must be finite and >= 0, got {self.cf_weight}")
+        if not (self.cf_tau > 0 and math.isfinite(self.cf_tau)):
+            raise ValueError(f"cf_tau must be finite and > 0, got {self.cf_tau}")
 
     @property
     def uses_queries(self) -> bool:
@@ -192,6 +219,9 @@ class LangForcePolicy(nn.Module):
         self.cfg, self.backbone = cfg, backbone
         self.queries = LatentActionQueries(cfg.n_queries, backbone.d_model) if cfg.uses_queries else None
         self.head = FlowMatchingHead(head_cfg)
+        # NOTE: beyond the paper: the learned null instruction n of classifier-free guidance, one input token
+        # (made after the head, so that the head's initialisation is the baseline's of the same seed)
+        self.null = LatentActionQueries(1, backbone.d_model) if cfg.p_null else None
         # EMA of the batch-mean posterior NLL for the shortcut gate; NaN until the first batch.
         self.register_buffer("gate_nll_ema", torch.tensor(float("nan")))
 
@@ -253,32 +283,91 @@ class LangForcePolicy(nn.Module):
             llr = llr * torch.sigmoid((tau - nll_post) / self.cfg.gate_temp)
         return llr
 
-    def loss(self, v, instr_ids, instr_mask, actions, state=None) -> dict[str, torch.Tensor]:
+    def prior_for_llr(self, v, instr_ids, instr_mask) -> BranchOutput:
+        """The prior branch for llr_reaches 'queries_and_head' (NOTE: beyond the paper). Every backbone
+        parameter enters as a constant except the LM head's, so -beta LLR's gradient reaches the queries (an
+        input, through the frozen blocks) and the LM head, and no shared block. "The LM head" is the module
+        `backbone.lm_head`; where it is tied to the word embeddings (the stand-in VLM), the shared matrix gets
+        the gradient of its output role only, not that of embedding the words of [v, Q, l]."""
+        lm_head = getattr(self.backbone, "lm_head", None)
+        if not isinstance(lm_head, nn.Module):
+            raise ValueError(f"llr_reaches 'queries_and_head' needs a backbone with an `lm_head` module; "
+                             f"{type(self.backbone).__name__} has none")
+        heads = {f"{name}.{p}".lstrip(".") for name, m in self.backbone.named_modules(remove_duplicate=False)
+                 if m is lm_head for p, _ in m.named_parameters()}
+        params = {f"backbone.{n}": p if n in heads else p.detach()
+                  for n, p in self.backbone.named_parameters(remove_duplicate=False)}
+        return torch.func.functional_call(_PriorBranch(self.backbone), params,
+                                          (v, instr_ids, instr_mask, self.queries()), tie_weights=False, strict=False)
+
+    def null_condition(self, v, instr_ids, instr_mask) -> tuple[torch.Tensor, torch.Tensor]:
+        """C and its mask for the learned null instruction (p_null, NOTE: beyond the paper): the sequence
+        [v, pads, n], the words' slots all pads (masked), n the learned token; (B, N_v + L + 1, D)."""
+        out = self.backbone.forward_branch(v, instr_ids, torch.zeros_like(instr_mask), self.null(), "posterior")
+        return out.hidden, out.valid
+
+    def contrast(self, v, actions, state, cond, cond_mask, other_ids) -> torch.Tensor:
+        """The counterfactual contrast at the action level (cf_weight, NOTE: beyond the paper): the
+        demonstrated chunk a scored by the head's FM loss under the true words (cond) and under each of the M
+        other instructions of its scene (other_ids (B, M, L), pads PAD_ID), one (eps, t) per sample shared by
+        all M + 1; the cross-entropy of the true words over softmax_i(-FM_i / tau), through the acting branch."""
+        B, M, L = other_ids.shape
+        rep = lambda x: None if x is None else x.repeat_interleave(M + 1, dim=0)    # noqa: E731
+        alt, alt_mask = self.condition(v.repeat_interleave(M, dim=0), other_ids.flatten(0, 1),
+                                       other_ids.flatten(0, 1) != PAD_ID)           # (B * M, S', D)
+        both = lambda c, a: torch.cat([c[:, None], a.view(B, M, *a.shape[1:])], 1).flatten(0, 1)  # noqa: E731
+        conds = both(cond, alt)                                                     # (B * (M + 1), S', D)
+        masks = None if cond_mask is None else both(cond_mask, alt_mask)
+        eps = torch.randn(actions.shape, device=actions.device, dtype=actions.dtype)
+        t = sample_time(B, device=actions.device, dtype=actions.dtype)
+        x_t = (1 - t)[:, None, None] * eps + t[:, None, None] * actions             # (B, T, A)
+        vel = self.head.velocity(rep(x_t), rep(t), conds, masks, rep(state))
+        fm = ((vel - rep(actions - eps)) ** 2).mean((1, 2)).view(B, M + 1)          # (B, M + 1)
+        return F.cross_entropy(-fm / self.cfg.cf_tau, torch.zeros(B, dtype=torch.long, device=fm.device))
+
+    def loss(self, v, instr_ids, instr_mask, actions, state=None, other_ids=None) -> dict[str, torch.Tensor]:
         """Every term of Eq. 9 separately, plus the two instruction NLLs (nats/token) and the total.
 
         Terms a mode does not compute are NaN, so a log can never mistake 'absent' for 'zero'. Every
         sample needs a real instruction token (check_scored), in every mode: each logs the NLL of l.
+        other_ids (B, M, L): the scene's other instructions, which cf_weight > 0 needs (`contrast`).
         """
         state, actions = check_batch(v, instr_ids, instr_mask, state, actions, self.head_dtype)
         check_scored(instr_mask)
+        if self.cfg.cf_weight and (other_ids is None or other_ids.dim() != 3 or
+                                   other_ids.shape[::2] != instr_ids.shape):
+            raise ValueError(f"cf_weight {self.cfg.cf_weight} needs other_ids (B, M, L) = ({instr_ids.shape[0]}, M, "
+                             f"{instr_ids.shape[1]}), got {None if other_ids is None else tuple(other_ids.shape)}")
         nan = torch.tensor(float("nan"))
         langforce = self.cfg.mode == "langforce"
+        separate = langforce and self.cfg.llr_reaches != "all"  # the prior then needs its own pass
         post, *prior = self.branches(v, instr_ids, instr_mask,
-                                     (self.acting_order, "prior") if langforce else (self.acting_order,))
+                                     (self.acting_order, "prior") if langforce and not separate else
+                                     (self.acting_order,))
         cond, cond_mask = self._condition_from(post)
+        words_cond, words_mask = cond, cond_mask
+        if self.cfg.p_null:  # NOTE: beyond the paper: a fraction p_null of the samples sees the null instruction
+            drop = torch.rand(cond.shape[0], device=cond.device) < self.cfg.p_null
+            null, null_mask = self.null_condition(v, instr_ids, instr_mask)
+            cond = torch.where(drop[:, None, None], null, torch.cat([cond, torch.zeros_like(null[:, :1])], 1))
+            cond_mask = torch.where(drop[:, None], null_mask, torch.cat([cond_mask, cond_mask.new_zeros(len(cond_mask), 1)], 1))
         fm_post = self.head.loss(actions, cond, cond_mask=cond_mask, state=state)
         nll_post = -mean_token(post.instr_logp, instr_mask).mean().detach()
+        extra = {}
+        if self.cfg.cf_weight:
+            ce = self.contrast(v, actions, state, words_cond, words_mask, other_ids)
+            fm_post, extra = fm_post + self.cfg.cf_weight * ce, dict(cf_ce=ce.detach())
         if not langforce:
             return dict(total=fm_post, fm_post=fm_post.detach(), fm_prior=nan, llr=nan, nll_post=nll_post,
-                        nll_prior=nan)
-        prior, = prior
+                        nll_prior=nan, **extra)
+        prior = self.prior_for_llr(v, instr_ids, instr_mask) if separate else prior[0]
         fm_prior = self.head.loss(actions, prior.h_q.detach(), state=state)   # sg(H_Q^prior): head only
         llr = self.llr(prior, post).mean()
         lam, beta = self.cfg.lam, self.cfg.beta
         total = (1 - lam) * fm_post + lam * fm_prior - beta * llr
         nll_prior = -mean_token(prior.instr_logp, instr_mask).mean().detach()
         return dict(total=total, fm_post=fm_post.detach(), fm_prior=fm_prior.detach(), llr=llr.detach(),
-                    nll_post=nll_post, nll_prior=nll_prior)
+                    nll_post=nll_post, nll_prior=nll_prior, **extra)
 
     @torch.no_grad()
     def act(self, v, instr_ids, instr_mask, state=None, steps: int = 4, generator=None,
@@ -289,15 +378,30 @@ class LangForcePolicy(nn.Module):
         when it executes it (a real robot needs its own limits).
 
         guidance=w (langforce only) also runs the prior branch and samples with
-        v = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)); w = 1 is plain posterior sampling.
+        v = v(H_Q^prior) + w (v(H_Q^post) - v(H_Q^prior)); w = 1 is plain posterior sampling. With p_null
+        (NOTE: beyond the paper) the negative is the learned null instruction: v = v_null + w (v_l - v_null).
         """
         state, _ = check_batch(v, instr_ids, instr_mask, state, dtype=self.head_dtype)
-        if guidance is None:
+        if guidance is None or self.cfg.p_null:
             cond, cond_mask = self.condition(v, instr_ids, instr_mask)
-            return self.head.sample(cond, cond_mask=cond_mask, state=state, steps=steps, generator=generator)
+            null, null_mask = (None, None) if guidance is None else self.null_condition(v, instr_ids, instr_mask)
+            return self.head.sample(cond, cond_mask=cond_mask, state=state, steps=steps, generator=generator,
+                                    cond_neg=null, cond_neg_mask=null_mask, w=1.0 if guidance is None else guidance)
         if self.cfg.mode != "langforce":
-            raise ValueError(f"guidance needs the prior branch of mode 'langforce', not mode {self.cfg.mode!r}")
+            raise ValueError(f"guidance needs the prior branch of mode 'langforce' or the null instruction of "
+                             f"p_null > 0, not mode {self.cfg.mode!r}")
         post, prior = self.branches(v, instr_ids, instr_mask, ("posterior", "prior"))
         return self.head.sample(post.h_q, state=state, steps=steps, generator=generator, cond_neg=prior.h_q,
                                 w=guidance)
 
+
+class _PriorBranch(nn.Module):
+    """The backbone's prior branch as a module's forward, so that torch.func.functional_call can run it with
+    parameters of our choosing (LangForcePolicy.prior_for_llr)."""
+
+    def __init__(self, backbone: Backbone):
+        super().__init__()
+        self.backbone = backbone
+
+    def forward(self, v, instr_ids, instr_mask, queries) -> BranchOutput:
+        return self.backbone.forward_branch(v, instr_ids, instr_mask, queries, "prior")

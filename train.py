@@ -107,6 +107,22 @@ def training_data(cfg: RunConfig) -> dict:
     return data
 
 
+def other_instructions(instr: np.ndarray, cfg: RunConfig) -> np.ndarray:
+    """(N, M, L): for each instruction (N, L), the scene's M = n_tasks - 1 other instructions, its own
+    words with the block and goal names of every other task (the counterfactual contrast, cf_weight)."""
+    names = toy_env.task_names(cfg)
+    word = {w: i for i, w in enumerate(toy_env.VOCAB)}
+    out = np.repeat(instr[:, None], len(names) - 1, axis=1)                          # (N, M, L)
+    for n, ids in enumerate(instr):
+        task = toy_env.parse_instruction(ids, cfg)
+        if task < 0:
+            raise ValueError(f"instruction {n} ({toy_env.detokenize(ids)!r}) names no single task")
+        for m, (block, goal) in enumerate(t for i, t in enumerate(names) if i != task):
+            out[n, m][ids == word[names[task][0]]] = word[block]
+            out[n, m][ids == word[names[task][1]]] = word[goal]
+    return out
+
+
 def lr_at(step: int, cfg: RunConfig, peak: float) -> float:
     """The rate of a parameter group of peak rate `peak` at `step`."""
     warmup = min(100, cfg.steps // 10)
@@ -186,6 +202,7 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
     if resume and os.path.exists(ckpt_path):
         resume_from(state, ckpt_path, device)
     N, t0 = len(data["task"]), time.time()
+    others = other_instructions(data["instruction"], cfg) if cfg.cf_weight else None  # the contrast's words
     policy.train()
     while state.step < min(cfg.steps, stop_after or cfg.steps):
         if pool.stop_requested():  # Ctrl-C: keep every step done so far
@@ -198,7 +215,8 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
         for g in state.opt.param_groups:
             g["lr"] = lr_at(state.step, cfg, g["peak"])
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            losses = model(x, ids, mask, actions, state=agent)
+            losses = model(x, ids, mask, actions, state=agent, **{} if others is None else
+                           dict(other_ids=torch.as_tensor(others[idx], device=cfg.device)))
         # the logged terms: means over the whole global batch, the same on every rank (so is the check below)
         means = distributed.mean_over_ranks(torch.stack([v.detach().float().to(device) for v in losses.values()]))
         terms = dict(zip(losses, means.unbind()))

@@ -353,3 +353,128 @@ def test_nll_terms_are_nan_where_a_mode_does_not_compute_them():
     images, ids, mask, actions = TINY.batch()
     terms = TINY.policy("queries").loss(images, ids, mask, actions)
     assert math.isnan(terms["llr"]) and math.isnan(terms["fm_prior"]) and math.isfinite(terms["nll_post"])
+
+
+# --- beyond the paper: what the LLR reaches, the null instruction, the counterfactual contrast -------
+
+def test_llr_reaching_queries_and_head_trains_no_shared_block():
+    """llr_reaches 'queries_and_head': the total's gradient is the FM terms' everywhere, plus -beta LLR's on
+    the queries (through the blocks, as in the paper) and on the LM head in its output role, written out as
+    the closed form d/dW log softmax(h W^T)_y = (onehot(y) - softmax(h W^T))^T h at the prior's predictors."""
+    lam, beta = 0.3, 0.5
+    policy = TINY.policy(lam=lam, beta=beta, llr_reaches="queries_and_head")
+    images, ids, mask, actions = TINY.batch()
+    torch.manual_seed(3)
+    terms = policy.loss(images, ids, mask, actions)
+    terms["total"].backward()
+    got = {n: p.grad.clone() for n, p in policy.named_parameters()}
+    policy.zero_grad(set_to_none=True)
+    torch.manual_seed(3)  # the FM terms alone, drawing the same noise in the same order
+    out_post = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "posterior")
+    out_prior = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "prior")
+    fm = (1 - lam) * policy.head.loss(actions, out_post.h_q) + lam * policy.head.loss(actions, out_prior.h_q.detach())
+    fm.backward()
+    want = {n: p.grad.clone() if p.grad is not None else torch.zeros_like(p) for n, p in policy.named_parameters()}
+    policy.zero_grad(set_to_none=True)
+    (beta * prior_cross_entropy(TINY, policy, images, ids, mask)).backward()  # the paper's LLR, on the queries
+    want["queries.embedding"] += policy.queries.embedding.grad
+    W, B = policy.backbone.words.weight.detach(), ids.shape[0]
+    first = TINY.first_instr_pos(mask, "prior")
+    for b in range(B):
+        n = int(mask[b].sum())
+        h = out_prior.hidden[b, first[b] - 1: first[b] - 1 + n].detach()             # (n, D) the predictors
+        p = torch.softmax(h @ W.T, -1)
+        dlogp = (F.one_hot(ids[b, :n], W.shape[0]).float() - p).T @ h                  # (V, D) sum_j dlogp_j/dW
+        want["backbone.words.weight"] += -beta * dlogp / n / B
+    assert terms["llr"].abs() > 1e-4
+    for name in got:
+        # 1e-5: the policy's prior pass differs from the separate one by float rounding only
+        assert torch.allclose(got[name], want[name], atol=1e-6, rtol=1e-5), name
+
+
+def test_llr_reaching_queries_and_head_changes_nothing_of_the_paper_s_llr_value():
+    images, ids, mask, actions = TINY.batch()
+    torch.manual_seed(1)
+    paper = TINY.policy().loss(images, ids, mask, actions)
+    torch.manual_seed(1)
+    probe = TINY.policy(llr_reaches="queries_and_head").loss(images, ids, mask, actions)
+    for name in paper:
+        assert torch.allclose(paper[name], probe[name], atol=1e-6), name
+
+
+def test_null_instruction_replaces_the_words_of_a_p_null_fraction():
+    """p_null = 1: every sample is conditioned on [v, n] (n the learned null token), which equals the
+    posterior branch over an empty instruction (L = 0), built here without the pads the policy masks."""
+    policy = TINY.policy("baseline", p_null=1.0)
+    images, ids, mask, actions = TINY.batch()
+    torch.manual_seed(2)
+    got = policy.loss(images, ids, mask, actions)["fm_post"]
+    torch.manual_seed(2)
+    torch.rand(ids.shape[0])  # the draw of which samples lose their words
+    out = policy.backbone.forward_branch(images, ids[:, :0], mask[:, :0], policy.null(), "posterior")
+    want = policy.head.loss(actions, out.hidden)
+    assert torch.allclose(got, want, atol=1e-5)  # masked pads against no pads: float rounding
+
+
+def test_null_guidance_is_v_null_plus_w_times_the_words_contrast():
+    """act(guidance=w) with p_null against Euler written out here on v_null + w (v_l - v_null)."""
+    policy = TINY.policy("baseline", p_null=0.15).eval()
+    with torch.no_grad():  # the head's zero-initialised output would make every velocity 0
+        for p in policy.head.parameters():
+            p.normal_(0, 0.2, generator=torch.Generator().manual_seed(p.numel()))
+    images, ids, mask, _ = TINY.batch()
+    words, words_mask = policy.condition(images, ids, mask)
+    null, null_mask = policy.null_condition(images, ids, mask)
+    for w in (0.0, 1.0, 3.0):
+        got = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(4), guidance=w)
+        x = torch.randn(got.shape, generator=torch.Generator().manual_seed(4))
+        with torch.no_grad():
+            for k in range(4):  # act's 4 Euler steps from t = 0
+                t = torch.full((len(x),), k / 4)
+                v_null, v_l = policy.head.velocity(x, t, null, null_mask), policy.head.velocity(x, t, words, words_mask)
+                x = x + (v_null + w * (v_l - v_null)) / 4
+        assert torch.allclose(got, x, atol=1e-5), w
+    plain = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(4))
+    assert not torch.allclose(plain, policy.act(images, ids, mask, generator=torch.Generator().manual_seed(4),
+                                                guidance=3.0), atol=1e-3)  # the null is not the words
+
+
+@pytest.mark.parametrize("mode", ["baseline", "langforce"])
+def test_counterfactual_contrast_is_a_cross_entropy_over_the_scene_s_instructions(mode):
+    """cf_ce recomputed sample by sample: each instruction's condition from its own pass, the FM loss of the
+    demonstrated chunk with the same (eps, t), then -log softmax(-FM / tau) of the true words."""
+    tau = 0.3
+    policy = TINY.policy(mode, cf_weight=0.5, cf_tau=tau)
+    images, ids, mask, actions = TINY.batch()
+    other = torch.stack([(ids + k).clamp(max=TINY.vocab_size - 1).masked_fill(~mask, 0) for k in (1, 2)], 1)
+    torch.manual_seed(6)
+    terms = policy.loss(images, ids, mask, actions, other_ids=other)
+    torch.manual_seed(6)  # the draws before the contrast's: the FM loss's (and the prior's)
+    cond, cond_mask = policy.condition(images, ids, mask)
+    policy.head.loss(actions, cond, cond_mask=cond_mask)
+    if mode == "langforce":
+        policy.head.loss(actions, cond)
+    eps = torch.randn(actions.shape)
+    t = __import__("dit").sample_time(ids.shape[0])
+    ce = []
+    for b in range(ids.shape[0]):
+        fm = []
+        for words in [ids[b]] + list(other[b]):
+            c, cm = policy.condition(images[b:b + 1], words[None], (words != 0)[None])
+            x_t = (1 - t[b]) * eps[b:b + 1] + t[b] * actions[b:b + 1]
+            v = policy.head.velocity(x_t, t[b:b + 1], c, cm)
+            fm.append(((v - (actions[b:b + 1] - eps[b:b + 1])) ** 2).mean())
+        logits = -torch.stack(fm) / tau
+        ce.append(torch.logsumexp(logits, 0) - logits[0])
+    assert torch.allclose(terms["cf_ce"], torch.stack(ce).mean(), atol=1e-5)  # padded batch vs one row: rounding
+    with pytest.raises(ValueError, match="needs other_ids"):
+        policy.loss(images, ids, mask, actions)
+
+
+def test_new_options_refuse_bad_values_naming_them():
+    for kw, match in ((dict(llr_reaches="blocks"), "llr_reaches"), (dict(mode="baseline", llr_reaches="queries_and_head"),
+                      "needs mode 'langforce'"), (dict(p_null=0.1), "p_null 0.1 needs mode 'baseline'"),
+                      (dict(mode="baseline", p_null=1.5), "p_null must lie"), (dict(cf_weight=-1.0), "cf_weight"),
+                      (dict(cf_tau=0.0), "cf_tau")):
+        with pytest.raises(ValueError, match=match):
+            LangForceConfig(**kw)
