@@ -1,43 +1,37 @@
-"""claims.py: the claims study, and the calibration of the cue against the words that comes before it.
+"""claims.py: the shortcut study on the goal_block world (issue 27), and the cue calibration before it.
 
-    python claims.py                 every claim of the paper, with a verdict (calibrates first if needed)
-    python claims.py --calibrate     the cue against the words only (docs/notes.md section 6)
+    python claims.py                       every run of the study not yet in docs/results/study/, then the report
+    python claims.py --arms baseline,langforce --rho 0 --seeds 0-7    a subset (the headline)
+    python claims.py --report              docs/results/claims.md from the result files there, no training
+    python claims.py --calibrate           the cue against the words (docs/notes.md section 6), on goal_block
 
-For every claim of the paper: the toy's number (mean and 95% interval over seeds), the paper's figure, and a
-verdict by a rule that is written here, before any run. The rules compare paired per-seed differences
-(same seed, same data, same evaluation scenes and noise) through their 95% t-interval [lo, hi]:
+The question: over many seeds, how often does the goal-driven baseline take the vision shortcut, and does
+LangForce, or a fix beyond the paper, make a competent policy follow the words instead. Which route a seed
+takes is decided by chance at this budget (docs/notes.md section 10), so every figure is a distribution over
+seeds. The rules below are those of docs/results/preregistration.md, committed before the first run:
 
-    "A > B"   reproduced if lo > 0; not reproduced if the mean difference is <= 0; else inconclusive.
-    "A ~ B"   reproduced if [lo, hi] lies inside +-EQUIV; not reproduced if it lies outside; else inconclusive.
+- the competence gate, per seed: ID success >= COMPETENCE; a seed below it is reported and left out of the
+  gated verdict; an arm with fewer than COMPETENT_SHARE of its seeds competent is "not decidable: below
+  competence";
+- a seed takes the shortcut if ood_nocue_success <= id_success - 0.3 or cf_both_words <= id_success / 2;
+- a fix passes if, over >= MIN_SEEDS seeds per arm (MORE_SEEDS where the interval straddles 0), its mean
+  cf_both words rate is >= GAIN above the baseline's with the 95% Welch interval of the difference above 0,
+  and its mean ID success is at most ID_KEPT below the baseline's; shortcut fractions are compared the same
+  way; every verdict is computed on the competent seeds and on all seeds.
 
-The competence gate, applied before any rule: a comparison between policies that cannot do the task says
-nothing about which signal they act on. So a claim is decided only where every arm it compares reaches a
-mean closed-loop in-distribution success of at least COMPETENCE on the data it was trained on (C2's
-vision-only arm is the exception the claim is about: it is gated on goal-driven data, where the scene
-tells it the task); elsewhere the verdict is "not decidable: below competence", naming the arms and their
-success. C4's cells are gated one by one.
-
-Measures. The verdicts use the open-loop task choice of evaluate.task_choice: which task's expert chunk the
-policy's first sampled chunk is nearer to, pairwise (chance 1/2); the closed-loop numbers are reported
-beside them, and the competence gate above decides whether a verdict is drawn at all (the README gives
-the steps a competent policy needs). The "words score" is the mean of the task-choice accuracy with no
-cue (ood_nocue) and the rate of choosing the instructed task when block and goal both contradict the cue
-(cf_both).
-
-The grid: the ambiguous fraction rho in RHOS x pretraining {off, on} x {baseline, langforce} x SEEDS, plus
-vision-only on goal-driven and ambiguous data, plus the ablations (beta = 0, lambda = 0, K) at one cell.
-The budgets (steps, demos, episodes) are fixed in GRID_BUDGET and STUDY_MINUTES caps the wall time; they
-were set from the timing of one run, not from any result, and at GRID_BUDGET's steps the policies are
-below the competence gate (README, "The claims study"), so a study at these budgets decides nothing. A
-study that decides needs 4000 steps a run and the five values of rho of docs/notes.md section 6: by the
-README's timing about 4 hours on 2 cores for the rho sweep, 5.5 for the whole study.
+Each finished run writes its metrics, small, to docs/results/study/<arm>_rho<r>_s<seed>.json (`--commit`
+commits it at once); a run whose file is there is skipped, so the study resumes where it stopped. Arms read
+from another arm's runs ("langforce_w2": the langforce runs acting with prior-negative guidance w = 2) train
+nothing. NOTE: mode, budget and backbone of every arm are fixed in ARMS, BUDGET and WORLD, set before any run.
 """
 
 import argparse
 import dataclasses
+import glob
 import json
 import math
 import os
+import subprocess
 import sys
 import time
 
@@ -45,220 +39,409 @@ import numpy as np
 import torch
 
 import evaluate
-from machinery import report
-from machinery import folders
+import pretrain
 import train
-from langforce import LangForceConfig
+from machinery import folders, pool, report
 from train import RunConfig
 
-RHOS = (0.0, 0.1, 0.3)  # NOTE: docs/notes.md section 6 sweeps 0, 0.05, 0.1, 0.2, 0.3; three fit STUDY_MINUTES at
-                        # GRID_BUDGET (a deciding study needs all five at 4000 steps: README, "The claims study")
-SEEDS = (0, 1, 2)
-ABLATION_CELL = dict(rho=0.1, pretrain=True)
-EQUIV = 0.15            # "about equal" band for success rates
-COMPETENCE = 0.8        # the gate: mean closed-loop ID success every compared arm must reach
-GRID_BUDGET = dict(steps=1000, eval_episodes=40, cmi_scenes=0, guidance=False)  # and RunConfig.n_demos
-STUDY_MINUTES = 45      # no run is waited for past this; claims without their runs are reported "not run"
+WORLD = dict(cue_kind="goal_block", pretrain=True)  # the grounded backbone: whatever pretrain.py gives `pretrain`
+BUDGET = dict(steps=1500, eval_episodes=100, cmi_scenes=0, guidance=True, guided_full=True)  # issue 27's table
+RHOS = (0.0, 0.1, 0.3)       # graded data, rho 0 first
+SEEDS = tuple(range(8))      # MIN_SEEDS; where a verdict's interval straddles 0, seeds 8-15 follow
+ARMS = {                     # the trained arms, in the run order of the pre-registration
+    "baseline": dict(mode="baseline"),
+    "langforce": dict(mode="langforce"),                                    # paper settings: lam 0.3, beta 0.1
+    "beta0": dict(mode="langforce", beta=0.0),                              # mechanism: the LLR off
+    "lam0": dict(mode="langforce", lam=0.0),                                # mechanism: no prior FM
+    "llr_qh": dict(mode="langforce", llr_reaches="queries_and_head"),       # mechanism: LLR spares the blocks
+    "cfg_null": dict(mode="baseline", p_null=0.15),                         # beyond the paper
+    "cf_contrast": dict(mode="langforce", cf_weight=0.1, cf_tau=0.1),       # beyond the paper
+    "vision_only": dict(mode="vision_only"),                                # C1's comparison arm
+}
+SWEEP_ARMS = ("baseline", "langforce")  # at rho > 0 (claim C4), unless --arms says otherwise
+GUIDED = {f"{arm}_w{w}": (arm, w) for arm in ("langforce", "cfg_null") for w in (1, 2, 3)}  # evaluation only
+FIXES = ("langforce", *[a for a in GUIDED if a.startswith("langforce")], "llr_qh", "cfg_null",
+         *[a for a in GUIDED if a.startswith("cfg_null")], "cf_contrast")
+COMPETENCE = 0.8             # per seed, ID success
+COMPETENT_SHARE = 2 / 3      # of an arm's seeds, for a gated verdict
+MIN_SEEDS, MORE_SEEDS = 8, 16
+GAIN = 0.15                  # cf_both words rate above the baseline's
+ID_KEPT = 0.05               # ID success at most this far below the baseline's
+EQUIV = 0.15                 # "about equal" band (C1)
+STUDY_DIR = "docs/results/study"
+RUN_SECONDS = "not yet measured"  # a run at BUDGET on one thread; README and preregistration give the command
+MEASURES = ("id_success", "cf_both_words", "cf_both_scene", "cf_block_words", "cf_block_scene", "cf_goal_words",
+            "cf_goal_scene", "ood_nocue_success", "choice_train_words", "choice_cf_both_words",
+            "choice_cf_both_scene", "choice_ood_nocue_words", "nll_post_token")
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
 CALIBRATION_THRESHOLD = 0.7   # open-loop pairwise task-choice accuracy that counts as "solved" (chance 0.5)
 
 
 # -----------------------------------------------------------------------------
-# rules
+# intervals
 
 def paired(a: list[float], b: list[float]) -> tuple[float, float, float]:
-    """Mean and 95% interval of the per-seed differences a - b (NaN unless both have the same seeds)."""
+    """Mean and 95% t-interval of the per-seed differences a - b (NaN unless both have the same seeds)."""
     if len(a) != len(b) or not a:
         return float("nan"), float("nan"), float("nan")
-    d = np.asarray(a, float) - np.asarray(b, float)
-    mean, ci = report.mean_ci(d)
+    mean, ci = report.mean_ci(np.asarray(a, float) - np.asarray(b, float))
     ci = 0.0 if math.isnan(ci) else ci
     return mean, mean - ci, mean + ci
 
 
-def greater(a, b) -> tuple[str, str]:
-    mean, lo, hi = paired(a, b)
-    verdict = "reproduced" if lo > 0 else "not reproduced" if mean <= 0 else "inconclusive"
-    return verdict, f"diff {mean:+.3f} [{lo:+.3f}, {hi:+.3f}]"
-
-
-def about_equal(a, b, band=EQUIV) -> tuple[str, str]:
-    mean, lo, hi = paired(a, b)
-    verdict = "reproduced" if -band <= lo and hi <= band else \
-        "not reproduced" if lo > band or hi < -band else "inconclusive"
-    return verdict, f"diff {mean:+.3f} [{lo:+.3f}, {hi:+.3f}] (band ±{band})"
-
-
-def both(*verdicts) -> str:
-    vs = [v for v, _ in verdicts]
-    return "reproduced" if all(v == "reproduced" for v in vs) else \
-        "not reproduced" if any(v == "not reproduced" for v in vs) else "inconclusive"
+def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
+    """Mean(a) - mean(b) and its 95% Welch interval: se^2 = s_a^2 / n_a + s_b^2 / n_b, t quantile at the
+    Welch-Satterthwaite df = se^4 / ((s_a^2 / n_a)^2 / (n_a - 1) + (s_b^2 / n_b)^2 / (n_b - 1)). NaN with
+    fewer than 2 values on a side; where both sides have no spread (se = 0) the interval is the point."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 2 or len(b) < 2:
+        return float("nan"), float("nan"), float("nan")
+    d = float(a.mean() - b.mean())
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    if va + vb == 0:
+        return d, d, d
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    half = report.t_quantile(0.975, df) * math.sqrt(va + vb)
+    return d, d - half, d + half
 
 
 # -----------------------------------------------------------------------------
-# the grid
+# the runs and their files
 
-def grid(cue_strength: float) -> list[RunConfig]:
-    """Every run of the study, most informative first, so that a deadline cuts the least."""
-    base = RunConfig(cue_strength=cue_strength, **GRID_BUDGET)
-    runs = lambda **kw: [dataclasses.replace(base, seed=s, **kw) for s in SEEDS]
-    graded = lambda rho: dict(regime="deterministic" if rho == 0 else "graded", rho=rho)
-    cfgs = []
-    for regime in ("deterministic", "ambiguous"):          # C1, C2, C3
-        cfgs += runs(mode="baseline", regime=regime) + runs(mode="vision_only", regime=regime)
-    cell = dict(mode="langforce", regime="graded", **ABLATION_CELL)  # C4-C8 at one cell, with its ablations
-    cfgs += runs(mode="baseline", regime="graded", **ABLATION_CELL) + runs(**cell)
-    for change in (dict(beta=0.0), dict(lam=0.0), dict(n_queries=2), dict(n_queries=32)):
-        cfgs += runs(**cell, **change)
-    for rho in RHOS:                                       # C4 over rho, C9 at rho = 0
-        for pretrain in (False, True):
-            cfgs += [c for mode in ("baseline", "langforce")
-                     for c in runs(mode=mode, pretrain=pretrain, **graded(rho)) if c not in cfgs]
-    return cfgs
+def rho_dict(rho: float) -> dict:
+    return dict(regime="deterministic" if rho == 0 else "graded", rho=rho)
 
 
-def select(results, **want) -> list[dict]:
-    """Results whose config matches `want`, sorted by seed (so lists pair up by seed)."""
-    defaults = {k: getattr(LangForceConfig, k) for k in ("lam", "beta", "n_queries")}
-    keep = [r for r in results if all(r["config"].get(k) == v for k, v in {**defaults, **want}.items())]
-    return sorted(keep, key=lambda r: r["config"]["seed"])
+def run_config(arm: str, rho: float, seed: int) -> RunConfig:
+    if arm not in ARMS:
+        raise ValueError(f"arm {arm!r} is not a trained arm; one of {', '.join(ARMS)}")
+    return RunConfig(seed=seed, **WORLD, **BUDGET, **rho_dict(rho), **ARMS[arm])
 
 
-def values(results, metric, **want) -> list[float]:
-    return [r[metric] for r in select(results, **want)]
+def result_path(arm: str, rho: float, seed: int, results: str = STUDY_DIR) -> str:
+    return os.path.join(results, f"{arm}_rho{rho:g}_s{seed}.json")
 
 
-def judge(results: list[dict]) -> list[dict]:
-    """Apply the rules. Every claim: id, statement, the paper's figure, the toy's numbers, verdict."""
-    det = dict(regime="deterministic", rho=0.0, pretrain=False)
-    amb = dict(regime="ambiguous", rho=0.0, pretrain=False)
-    pre = dict(regime="graded", **ABLATION_CELL)
-    fmt = lambda xs: " ± ".join(map(report.num, report.mean_ci(xs)))
-    out = []
+def plan(arms=None, rhos=None, seeds=None) -> list[tuple[str, float, int]]:
+    """(arm, rho, seed) of every run asked for, in the pre-registered order: rho 0 first, the arms in ARMS'
+    order (at rho > 0 SWEEP_ARMS unless `arms` is given), seeds ascending."""
+    return [(arm, rho, seed) for rho in (RHOS if rhos is None else rhos)
+            for arm in (arms or (ARMS if rho == 0 else SWEEP_ARMS)) for seed in (SEEDS if seeds is None else seeds)]
 
-    def get(metric, mode, **want):
-        return values(results, metric, mode=mode, **want)
 
-    def claim(cid, text, paper, toy, verdict, detail, needs=(), arms=()):
-        """arms: (label, mode, selector) of every policy the claim compares, for the competence gate."""
-        if any(len(x) == 0 for x in needs):
-            verdict, toy = "not run", "the study's deadline came before its runs"
-        elif (low := below_competence(arms)):
-            verdict = f"not decidable: below competence ({low})"
-        out.append(dict(id=cid, claim=text, paper=paper, toy=toy, verdict=verdict, rule=detail))
+def pending(runs, results: str = STUDY_DIR) -> list[tuple[str, float, int]]:
+    """The runs whose result file is not there yet. A file there made with other settings is refused
+    (ValueError naming it): the study's settings are fixed, so it is a result of another study."""
+    todo = []
+    for arm, rho, seed in runs:
+        path = result_path(arm, rho, seed, results)
+        if not os.path.exists(path):
+            todo.append((arm, rho, seed))
+            continue
+        stored, want = json.load(open(path))["config"], run_config(arm, rho, seed).saved()
+        if stored != want:
+            raise ValueError(f"{path} holds a run of other settings ({folders.config_diff(stored, want)}): move it "
+                             f"aside, or give this study's arms, rhos and seeds")
+    return todo
 
-    def below_competence(arms) -> str:
-        """'' if every arm's mean ID success reaches COMPETENCE, else the arms that do not, with theirs."""
-        low = [(label, np.mean(s)) for label, mode, want in arms
-               if (s := [r["id_success"] for r in select(results, mode=mode, **want)])
-               and np.mean(s) < COMPETENCE]
-        return ", ".join(f"{label} {m:.2f} < {COMPETENCE}" for label, m in low)
 
-    v, b = get("choice_train_words", "vision_only", **det), get("choice_train_words", "baseline", **det)
-    fv, fb = get("fm_post_final", "vision_only", **det), get("fm_post_final", "baseline", **det)
-    sv, sb = get("id_success", "vision_only", **det), get("id_success", "baseline", **det)
-    verdict, detail = about_equal(v, b)
-    claim("C1", "vision-only ~ baseline on goal-driven data", "RoboCasa 44.6 vs 47.8; action loss 0.13 vs 0.08",
-          f"task choice {fmt(v)} vs {fmt(b)}; final FM loss {fmt(fv)} vs {fmt(fb)}; success {fmt(sv)} vs {fmt(sb)}",
-          verdict, "task choice: " + detail, needs=(v, b),
-          arms=(("vision-only", "vision_only", det), ("baseline", "baseline", det)))
+def result_record(arm: str, rho: float, seed: int, metrics: dict, seconds: dict | None = None) -> dict:
+    """What a result file holds: the run's config and every scalar measure, the ID success curve, its times."""
+    curve = [(e["step"], e["id_success"]) for e in metrics.get("log", []) if e.get("id_success") is not None]
+    scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    return dict(arm=arm, rho=rho, seed=seed, config=metrics["config"], measures=scalars, curve=curve,
+                seconds=seconds)
 
-    v, b = get("choice_train_words", "vision_only", **amb), get("choice_train_words", "baseline", **amb)
-    sv, sb = get("id_success", "vision_only", **amb), get("id_success", "baseline", **amb)
-    g = greater(b, v)
-    at_chance = ("reproduced" if v and report.mean_ci(v)[0] <= 0.5 + 0.1 else "not reproduced", "")
-    claim("C2", "vision-only falls to chance on ambiguous data, the baseline succeeds", "LIBERO-Goal 9.8 vs 97.4",
-          f"task choice {fmt(v)} vs {fmt(b)} (chance 0.5); success {fmt(sv)} vs {fmt(sb)}", both(g, at_chance),
-          "baseline > vision-only: " + g[1] + "; vision-only <= chance + 0.1", needs=(v, b),
-          arms=(("baseline (ambiguous)", "baseline", amb), ("vision-only (goal-driven)", "vision_only", det)))
 
-    scene, words = get("choice_cf_both_scene", "baseline", **det), get("choice_cf_both_words", "baseline", **det)
-    ood, idd = get("choice_ood_nocue_words", "baseline", **det), get("choice_train_words", "baseline", **det)
-    g1, g2 = greater(scene, words), greater(idd, ood)
-    claim("C3", "goal-driven baseline follows the scene on counterfactuals and fails without the cue", "Sec. 2, Exp. 1-3",
-          f"CF: scene {fmt(scene)} vs words {fmt(words)}; task choice ID {fmt(idd)} vs no cue {fmt(ood)}; success "
-          f"ID {fmt(get('id_success', 'baseline', **det))} vs no cue {fmt(get('ood_nocue_success', 'baseline', **det))}",
-          both(g1, g2), f"scene > words: {g1[1]}; ID > no cue: {g2[1]}", needs=(scene, words),
-          arms=(("baseline", "baseline", det),))
+def _study_job(job) -> str:
+    """One run in its own folder (train.run_one, resumable), then its result file (and its commit)."""
+    arm, rho, seed, runs_dir, results, pretrained, commit = job
+    torch.set_num_threads(1)
+    cfg, run_dir = run_config(arm, rho, seed), os.path.join(runs_dir, f"{arm}_rho{rho:g}_s{seed}")
+    try:
+        metrics = train.run_one((cfg, run_dir, True, pretrained))
+    except FloatingPointError as e:  # reported, no file: the run is not a result (a lower lr may train)
+        print(f"  {arm} rho {rho:g} seed {seed} DIVERGED: {e}", flush=True)
+        return ""
+    seconds_path = os.path.join(run_dir, "seconds.json")
+    seconds = json.load(open(seconds_path)) if os.path.exists(seconds_path) else None
+    path = result_path(arm, rho, seed, results)
+    folders.save_json(result_record(arm, rho, seed, metrics, seconds), path)
+    if commit:
+        commit_file(path, f"study: {arm} rho {rho:g} seed {seed}: ID {metrics['id_success']:.2f}, cf_both words "
+                          f"{metrics['cf_both_words']:.2f}, no cue {metrics['ood_nocue_success']:.2f} "
+                          f"(python claims.py, {sum((seconds or {}).values()):.0f} s)")
+    return path
 
-    cells, band = [], []
-    for pretrain in (False, True):
-        for rho in RHOS:
-            want = dict(regime="deterministic" if rho == 0 else "graded", rho=rho, pretrain=pretrain)
-            lw, bw = get("words_score", "langforce", **want), get("words_score", "baseline", **want)
-            li, bi = get("choice_train_words", "langforce", **want), get("choice_train_words", "baseline", **want)
-            if not lw or not bw:
-                continue
-            g = greater(lw, bw)
-            kept = paired(li, bi)[1] >= -0.1  # in-distribution task choice kept: lo(langforce - baseline) >= -0.1
-            in_band = 0.6 < np.mean(bw) < 0.9
-            verdict = g[0] if kept or g[0] != "reproduced" else "not reproduced"
-            if (low := below_competence((("langforce", "langforce", want), ("baseline", "baseline", want)))):
-                verdict, in_band = f"not decidable: below competence ({low})", False
-            cells.append(dict(pretrain=pretrain, rho=rho, langforce=fmt(lw), baseline=fmt(bw), verdict=verdict,
-                              in_band=bool(in_band), kept=bool(kept), rule=g[1]))
-            if in_band:
-                band.append(verdict)
-    n_rep = sum(v == "reproduced" for v in band)
-    verdict = "not reproduced" if not n_rep else "reproduced" if n_rep * 2 >= len(band) else "inconclusive"
-    claim("C4", "LangForce follows the words more than the baseline (OOD, counterfactual), ID kept",
-          "SimplerEnv +11.3", "; ".join(f"{'pre' if c['pretrain'] else 'scratch'} rho {c['rho']}: {c['langforce']} vs "
-                                        f"{c['baseline']} ({c['verdict']}{'' if c['in_band'] else ', out of band'})"
-                                        for c in cells), verdict,
-          f"words score per cell (langforce vs baseline); reproduced in {n_rep} of the {len(band)} cells where the "
-          f"baseline is in the band (0.6, 0.9) between the floor (chance 0.5) and the ceiling", needs=(cells,))
 
-    ln, bn = get("nll_post_token", "langforce", **pre), get("nll_post_token", "baseline", **pre)
-    verdict, detail = greater(ln, bn)
-    claim("C5", "LangForce keeps the instruction less predictable from vision", "NLL 9.47 vs 8.51 nats/token",
-          f"NLL(l|v) {fmt(ln)} vs {fmt(bn)} nats/token (pretrained, rho {ABLATION_CELL['rho']})", verdict, detail,
-          needs=(ln, bn), arms=(("langforce", "langforce", pre), ("baseline", "baseline", pre)))
+def commit_file(path: str, message: str, tries: int = 20) -> None:
+    """git add + commit of one file; another worker's commit holding the index lock is waited for."""
+    for _ in range(tries):
+        add = subprocess.run(["git", "add", path], capture_output=True, text=True)
+        done = add.returncode == 0 and subprocess.run(["git", "commit", "-q", "-m", message, "--", path],
+                                                       capture_output=True, text=True).returncode == 0
+        if done:
+            return
+        time.sleep(3)
+    print(f"could not commit {path}: commit it by hand", file=sys.stderr, flush=True)
 
-    bw = get("words_score", "baseline", **pre)
-    b0 = [r["words_score"] for r in select(results, mode="langforce", beta=0.0, **pre)]
-    l0 = [r["words_score"] for r in select(results, mode="langforce", lam=0.0, **pre)]
-    g1, g2 = greater(b0, bw), greater(l0, bw)
-    claim("C6", "the dual branch alone (beta = 0) and the LLR alone (lambda = 0) each help", "61.3 and 63.3 vs 55.2",
-          f"words score: beta=0 {fmt(b0)}, lambda=0 {fmt(l0)} vs baseline {fmt(bw)}", both(g1, g2),
-          f"beta=0: {g1[1]}; lambda=0: {g2[1]}", needs=(b0, l0, bw),
-          arms=(("beta=0", "langforce", dict(pre, beta=0.0)), ("lambda=0", "langforce", dict(pre, lam=0.0)),
-                ("baseline", "baseline", pre)))
 
-    ks = {k: [r["words_score"] for r in select(results, mode="langforce", n_queries=k, **pre)] for k in (2, 8, 32)}
-    g = greater(ks[8], ks[2])
-    flat = bool(ks[32] and ks[8] and paired(ks[32], ks[8])[0] <= 0.05)
-    claim("C7", "more queries help up to a point", "K 16: 49.7 ... 64: 57.5, 128: 57.5",
-          "words score " + ", ".join(f"K={k} {fmt(v)}" for k, v in ks.items()),
-          both(g, ("reproduced" if flat else "not reproduced", "")), g[1] + f" (K=8 > K=2); K=32 - K=8 <= 0.05: {flat}",
-          needs=tuple(ks.values()), arms=tuple((f"K={k}", "langforce", dict(pre, n_queries=k)) for k in ks))
+def run_study(runs, workers: int = 2, runs_dir: str = "runs/study", results: str = STUDY_DIR,
+              commit: bool = False) -> list[str]:
+    """Every run of `runs` without its result file, in parallel one-thread processes; the files written."""
+    todo = pending(runs, results)
+    print(f"{len(runs) - len(todo)} of {len(runs)} runs already in {results}; {len(todo)} to run "
+          f"(each {RUN_SECONDS})", flush=True)
+    if not todo:
+        return []
+    pretrained = pretrain.pretrain_backbone(run_config(*todo[0])) if WORLD["pretrain"] else None
+    jobs = [(arm, rho, seed, runs_dir, results, pretrained, commit) for arm, rho, seed in todo]
+    return [p for p in pool.run_parallel(_study_job, jobs, workers) if p]
 
-    lc, bc = get("caption_nll", "langforce", **pre), get("caption_nll", "baseline", **pre)
-    verdict, detail = greater(bc, lc)
-    claim("C8", "with pretraining, LangForce keeps the captioning ability better", "text ability preserved",
-          f"held-out caption NLL {fmt(lc)} vs baseline {fmt(bc)} nats/token", verdict, detail + " (baseline - langforce)",
-          needs=(lc, bc), arms=(("langforce", "langforce", pre), ("baseline", "baseline", pre)))
 
-    parts, zeros = [], []
-    for pretrain in (False, True):
-        zero = dict(regime="deterministic", rho=0.0, pretrain=pretrain)
-        zeros += [get("words_score", "langforce", **zero), get("words_score", "baseline", **zero)]
-        mean, lo, hi = paired(*zeros[-2:])
-        parts.append(("reproduced" if hi < 0.1 else "not reproduced" if lo > 0 else "inconclusive",
-                      f"{'pre' if pretrain else 'scratch'}: diff {mean:+.3f} [{lo:+.3f}, {hi:+.3f}]"))
-    claim("C9", "with rho = 0 there is no headroom: no gain", "(theory, docs/notes.md section 4)",
-          "; ".join(p[1] for p in parts), both(*parts), "reproduced if the gain's upper bound < 0.1 in both arms",
-          needs=zeros, arms=tuple((f"{m} {'pre' if p else 'scratch'}", m, dict(regime="deterministic", rho=0.0, pretrain=p))
-                                  for p in (False, True) for m in ("langforce", "baseline")))
+def load_results(results: str = STUDY_DIR) -> list[dict]:
+    return [json.load(open(p)) for p in sorted(glob.glob(os.path.join(results, "*_rho*_s*.json")))]
+
+
+# -----------------------------------------------------------------------------
+# per seed: the measures, the gate, the shortcut
+
+def seed_measures(record: dict, w: int | None = None) -> dict:
+    """The measures of one seed; with w, those of the same run acting with guidance w (the open-loop choice
+    and the block-only and goal-only counterfactuals are not measured under guidance: NaN)."""
+    m = record["measures"]
+    if w is None:
+        out = {k: m.get(k, float("nan")) for k in MEASURES}
+    else:
+        guided = dict(id_success="id_success", cf_both_words="cf_both_words", cf_both_scene="cf_both_scene",
+                      ood_nocue_success="ood_nocue")
+        out = {k: m.get(f"guided_w{w}_{guided[k]}", float("nan")) if k in guided else float("nan")
+               for k in MEASURES}
+    out["seed"] = record["seed"]
+    out["competent"] = bool(out["id_success"] >= COMPETENCE)
+    out["shortcut"] = takes_shortcut(out)
     return out
 
 
-def claims_markdown(claims: list[dict], wall: float, n_runs: int) -> str:
-    lines = ["| claim | statement | paper | toy (mean ± 95% CI over seeds) | verdict |", "|---|---|---|---|---|"]
-    lines += [f"| {c['id']} | {c['claim']} | {c['paper']} | {c['toy']} | **{c['verdict']}** |" for c in claims]
-    rules = "\n".join(f"- {c['id']}: {c['rule']}" for c in claims)
-    return (f"# Claims study\n\n{n_runs} runs, {len(SEEDS)} seeds, budgets {GRID_BUDGET}; wall time {wall / 60:.1f} min "
-            f"on 2 cores.\n\n" + "\n".join(lines) + f"\n\nRules applied (paired differences over seeds):\n{rules}\n")
+def takes_shortcut(m: dict) -> bool:
+    """The pre-registered rule: no-cue success >= 0.3 below ID success, or cf_both words <= half ID success."""
+    return bool(m["ood_nocue_success"] <= m["id_success"] - 0.3 or m["cf_both_words"] <= m["id_success"] / 2)
 
+
+def arm_seeds(records: list[dict], arm: str, rho: float) -> list[dict]:
+    """The per-seed measures of `arm` at `rho`, by seed (a guided arm read from its trained arm's runs)."""
+    trained, w = GUIDED.get(arm, (arm, None))
+    rows = [seed_measures(r, w) for r in records if r["arm"] == trained and r["rho"] == rho]
+    return sorted([m for m in rows if not math.isnan(m["id_success"])], key=lambda m: m["seed"])  # measured
+
+
+def chosen(rows: list[dict], gate: bool) -> list[dict]:
+    return [r for r in rows if r["competent"]] if gate else rows
+
+
+def below_competence(rows: list[dict]) -> bool:
+    return sum(r["competent"] for r in rows) < COMPETENT_SHARE * len(rows)
+
+
+# -----------------------------------------------------------------------------
+# the pre-registered verdicts
+
+def compare(fix: list[dict], base: list[dict], gate: bool, key: str = "cf_both_words", sign: float = 1.0,
+            keep_id: bool = True) -> tuple[str, str]:
+    """A fix against the baseline (same rho): (verdict, the numbers). sign -1 compares a rate that should
+    fall (the shortcut fraction: baseline's minus the fix's)."""
+    if gate and (below_competence(fix) or below_competence(base)):
+        low = [f"{name} {sum(r['competent'] for r in rows)}/{len(rows)} seeds competent"
+               for name, rows in (("fix", fix), ("baseline", base)) if below_competence(rows)]
+        return "not decidable: below competence", "; ".join(low)
+    f, b = chosen(fix, gate), chosen(base, gate)
+    if min(len(f), len(b)) < MIN_SEEDS:
+        return "not decidable: too few seeds", f"{len(f)} and {len(b)} seeds < {MIN_SEEDS}"
+    value = lambda rows: [float(r[key]) for r in rows]  # noqa: E731
+    d, lo, hi = welch(value(f), value(b)) if sign > 0 else welch(value(b), value(f))
+    id_drop = float(np.mean(value_of(b, "id_success")) - np.mean(value_of(f, "id_success")))
+    detail = f"{key} diff {d:+.3f} [{lo:+.3f}, {hi:+.3f}] (Welch, n {len(f)} vs {len(b)})"
+    detail += f"; ID success {-id_drop:+.3f}" if keep_id else ""
+    if lo > 0 and d >= GAIN and (not keep_id or id_drop <= ID_KEPT):
+        return "passes", detail
+    if lo <= 0 <= hi and lo < hi and min(len(f), len(b)) < MORE_SEEDS:
+        return f"undecided: the interval straddles 0; run seeds to {MORE_SEEDS}", detail
+    why = "interval not above 0" if lo <= 0 else f"gain < {GAIN}" if d < GAIN else f"ID success drops > {ID_KEPT}"
+    return f"fails ({why})", detail
+
+
+def value_of(rows, key):
+    return [float(r[key]) for r in rows]
+
+
+def dropped(rows: list[dict]) -> str:
+    """The seeds the gate leaves out, each with its route."""
+    out = [f"s{r['seed']} (ID {r['id_success']:.2f}, {'shortcut' if r['shortcut'] else 'words'})"
+           for r in rows if not r["competent"]]
+    return ", ".join(out) or "none"
+
+
+def verdicts(records: list[dict]) -> list[dict]:
+    """Every fix at every rho against the baseline: words and shortcut fraction, gated and on all seeds."""
+    out = []
+    for rho in sorted({r["rho"] for r in records}):
+        base = arm_seeds(records, "baseline", rho)
+        for arm in FIXES:
+            fix = arm_seeds(records, arm, rho)
+            if not fix or not base:
+                continue
+            row = dict(arm=arm, rho=rho)
+            for gate in (True, False):
+                tag = "competent" if gate else "all"
+                row[f"words_{tag}"] = compare(fix, base, gate)
+                row[f"shortcut_{tag}"] = compare([dict(r, shortcut=float(r["shortcut"])) for r in fix],
+                                                 [dict(r, shortcut=float(r["shortcut"])) for r in base], gate,
+                                                 key="shortcut", sign=-1.0, keep_id=False)
+            row["differ"] = row["words_competent"][0] != row["words_all"][0]
+            row["dropped"] = f"baseline: {dropped(base)}; {arm}: {dropped(fix)}"
+            out.append(row)
+    return out
+
+
+def claims(records: list[dict], gate: bool = True) -> list[dict]:
+    """The paper's claims these runs read (docs/results/preregistration.md): C1, C3, C6 at rho 0, C4 over rho."""
+    base0 = arm_seeds(records, "baseline", 0.0)
+    out = []
+
+    vo = arm_seeds(records, "vision_only", 0.0)
+    if gate and vo and base0 and (below_competence(vo) or below_competence(base0)):
+        out.append(("C1", "vision-only ~ baseline on goal-driven data", "not decidable: below competence", ""))
+    elif len(chosen(vo, gate)) >= 2 and len(chosen(base0, gate)) >= 2:
+        d, lo, hi = welch(value_of(chosen(vo, gate), "id_success"), value_of(chosen(base0, gate), "id_success"))
+        v = "reproduced" if -EQUIV <= lo and hi <= EQUIV else "not reproduced" if lo > EQUIV or hi < -EQUIV \
+            else "inconclusive"
+        out.append(("C1", "vision-only ~ baseline on goal-driven data", v,
+                    f"ID success diff {d:+.3f} [{lo:+.3f}, {hi:+.3f}] (Welch; band ±{EQUIV})"))
+    else:
+        out.append(("C1", "vision-only ~ baseline on goal-driven data", "not run", ""))
+
+    out.append(("C2", "vision-only falls to chance on ambiguous data", "not read",
+                "the study trains no ambiguous data"))
+
+    b = chosen(base0, gate)
+    if gate and base0 and below_competence(base0):
+        out.append(("C3", "the goal-driven baseline follows the scene", "not decidable: below competence", ""))
+    elif len(b) >= 2:
+        s1 = paired(value_of(b, "cf_both_scene"), value_of(b, "cf_both_words"))
+        s2 = paired(value_of(b, "id_success"), value_of(b, "ood_nocue_success"))
+        v = "reproduced" if s1[1] > 0 and s2[1] > 0 else "not reproduced" if s1[0] <= 0 or s2[0] <= 0 \
+            else "inconclusive"
+        out.append(("C3", "the goal-driven baseline follows the scene on counterfactuals and fails without the cue",
+                     v, f"cf_both scene - words {s1[0]:+.3f} [{s1[1]:+.3f}, {s1[2]:+.3f}]; ID - no cue {s2[0]:+.3f} "
+                        f"[{s2[1]:+.3f}, {s2[2]:+.3f}] (paired t over seeds); shortcut in "
+                        f"{sum(r['shortcut'] for r in b)} of {len(b)} seeds"))
+    else:
+        out.append(("C3", "the goal-driven baseline follows the scene", "not run", ""))
+
+    for cid, text, arms, rhos in (("C6", "the dual branch alone (beta = 0) and lambda = 0 each help",
+                                   ("beta0", "lam0"), (0.0,)),
+                                  ("C4", "LangForce follows the words more than the baseline, ID kept",
+                                   ("langforce",), RHOS)):
+        cells = [(arm, rho, compare(arm_seeds(records, arm, rho), arm_seeds(records, "baseline", rho), gate))
+                 for arm in arms for rho in rhos
+                 if arm_seeds(records, arm, rho) and arm_seeds(records, "baseline", rho)]
+        need = len(arms) if cid == "C6" else 2  # C6: both arms; C4: a majority of the three values of rho
+        n_pass = sum(v.startswith("passes") for *_, (v, _) in cells)
+        n_fail = sum(v.startswith("fails") for *_, (v, _) in cells)
+        v = "not run" if not cells else "reproduced" if n_pass >= need else \
+            "not reproduced" if n_fail > (len(arms) if cid == "C6" else 3) - need else "inconclusive"
+        out.append((cid, text, v, "; ".join(f"{a} rho {r:g}: {vv} ({d})" for a, r, (vv, d) in cells)))
+    return [dict(id=c, claim=t, verdict=v, detail=d) for c, t, v, d in out]
+
+
+# -----------------------------------------------------------------------------
+# the report: docs/results/claims.md from whatever result files exist
+
+def fmt_ci(values) -> str:
+    values = [v for v in values if not math.isnan(v)]
+    if not values:
+        return "–"
+    mean, ci = report.mean_ci(values)
+    return report.num(mean) + ("" if math.isnan(ci) else f" ± {report.num(ci)}")
+
+
+def report_markdown(records: list[dict], figure: str | None = None) -> str:
+    cells = sorted({(r["rho"], a) for r in records for a in [r["arm"]] + [g for g, (t, _) in GUIDED.items()
+                                                                        if t == r["arm"]]},
+                   key=lambda c: (c[0], list(ARMS).index(GUIDED.get(c[1], (c[1],))[0]), c[1]))
+    cols = ("id_success", "cf_both_words", "cf_both_scene", "cf_block_words", "cf_goal_words", "ood_nocue_success",
+            "choice_cf_both_words", "choice_ood_nocue_words")
+    lines = ["# The shortcut study on goal_block (issue 27)", "",
+             f"{len(records)} runs in `{STUDY_DIR}/`; world {WORLD}, budget {BUDGET}; rules: "
+             "[preregistration.md](preregistration.md). Generated by `python claims.py --report`.", "",
+             "## Arms: means (95% t-interval over seeds), the gate, the shortcut", "",
+             "| rho | arm | seeds | competent | shortcut (all; competent) | " + " | ".join(cols) + " |",
+             "|" + "---|" * (5 + len(cols))]
+    cells = [(rho, arm) for rho, arm in cells if arm_seeds(records, arm, rho)]  # guided arms measured
+    for rho, arm in cells:
+        rows = arm_seeds(records, arm, rho)
+        comp = [r for r in rows if r["competent"]]
+        gate = " (below competence)" if below_competence(rows) else ""
+        short = f"{sum(r['shortcut'] for r in rows)}/{len(rows)}; {sum(r['shortcut'] for r in comp)}/{len(comp)}"
+        lines.append(f"| {rho:g} | {arm} | {len(rows)} | {len(comp)}{gate} | {short} | "
+                     + " | ".join(fmt_ci(value_of(rows, c)) for c in cols) + " |")
+    lines += ["", "## Verdicts of the fixes (each against the baseline at the same rho)", "",
+              "| rho | arm | words, competent seeds | words, all seeds | shortcut fraction (baseline's minus the "
+              "fix's), competent | the same, all seeds | gate left out |", "|---|---|---|---|---|---|---|"]
+    for v in verdicts(records):
+        cell = lambda key: f"**{v[key][0]}**: {v[key][1]}"  # noqa: E731
+        lines.append(f"| {v['rho']:g} | {v['arm']} | {cell('words_competent')} | {cell('words_all')} | "
+                     f"{cell('shortcut_competent')} | {cell('shortcut_all')} | {v['dropped']} |")
+    differ = [v for v in verdicts(records) if v["differ"]]
+    lines += ["", "Where the two verdicts on the words differ: " + ("; ".join(
+        f"{v['arm']} rho {v['rho']:g} (left out: {v['dropped']})" for v in differ) or "nowhere") + ".", "",
+        "## The paper's claims", "", "| claim | statement | competent seeds | all seeds |", "|---|---|---|---|"]
+    for c, a in zip(claims(records, gate=True), claims(records, gate=False)):
+        lines.append(f"| {c['id']} | {c['claim']} | **{c['verdict']}** {c['detail']} | **{a['verdict']}** "
+                     f"{a['detail']} |")
+    if figure:
+        lines += ["", f"![cf_both words rate per seed per arm]({os.path.basename(figure)})", ""]
+    lines += ["## Per seed", "", "| rho | arm | seed | " + " | ".join(cols) + " | competent | shortcut |",
+              "|" + "---|" * (5 + len(cols))]
+    for rho, arm in cells:
+        for r in arm_seeds(records, arm, rho):
+            lines.append(f"| {rho:g} | {arm} | {r['seed']} | " + " | ".join(
+                "–" if math.isnan(r[c]) else report.num(r[c]) for c in cols)
+                + f" | {'yes' if r['competent'] else 'no'} | {'yes' if r['shortcut'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_words(records: list[dict], path: str) -> str:
+    """cf_both words rate per seed per arm, one panel per rho; hollow markers: seeds below the gate."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rhos = sorted({r["rho"] for r in records})
+    fig, axes = plt.subplots(1, len(rhos), figsize=(4 + 3 * len(rhos), 3.6), squeeze=False)
+    for ax, rho in zip(axes[0], rhos):
+        arms = [a for a in [*ARMS, *GUIDED] if arm_seeds(records, a, rho)]
+        for i, arm in enumerate(arms):
+            rows = arm_seeds(records, arm, rho)
+            x = i + np.linspace(-0.2, 0.2, len(rows))
+            for xi, r in zip(x, rows):
+                ax.plot(xi, r["cf_both_words"], "o", color=report.PALETTE[i % len(report.PALETTE)],
+                        fillstyle="full" if r["competent"] else "none")
+        ax.set_xticks(range(len(arms)), arms, rotation=60, ha="right", fontsize=8)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_title(f"rho {rho:g}")
+        ax.set_ylabel("cf_both words rate")
+    fig.tight_layout()
+    folders.atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
+    plt.close(fig)
+    return path
+
+
+def write_report(results: str = STUDY_DIR, out: str = "docs/results/claims.md") -> str:
+    records = load_results(results)
+    figure = plot_words(records, os.path.join(os.path.dirname(out), "study_cf_both_words.png")) if records else None
+    text = report_markdown(records, figure)
+    folders.atomic_write(out, lambda p: open(p, "w").write(text))
+    return text
 
 # -----------------------------------------------------------------------------
 # calibration of the cue against the words
@@ -281,12 +464,14 @@ def _calibration_job(job):
     return steps_to_solve(cfg, out_dir, every)
 
 
-def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], n_demos: int = RunConfig.n_demos,
-              workers: int = 2) -> dict:
+def calibrate(out: str = "runs/calibration", steps: int = 1000, n_demos: int = RunConfig.n_demos,
+              workers: int = 2, cue_kind: str = WORLD["cue_kind"]) -> dict:
     """Steps a vision-only policy needs to solve goal-driven data by reading the cue, per cue strength,
-    against the steps the baseline needs when the cue is removed and only the words tell the task."""
+    against the steps the baseline needs when the cue is removed and only the words tell the task.
+    NOTE: on goal_block, cue_strength dims the mark's colour only, not its place (docs/notes.md section 10)."""
     import multiprocessing as mp
-    base = RunConfig(regime="deterministic", steps=steps, n_demos=n_demos, eval_episodes=40, cmi_scenes=0)
+    base = RunConfig(regime="deterministic", steps=steps, n_demos=n_demos, eval_episodes=40, cmi_scenes=0,
+                     cue_kind=cue_kind)
     every = max(50, steps // 6)
     jobs = [(dataclasses.replace(base, mode="vision_only", cue_strength=s), f"{out}/cue_{s:g}", every)
             for s in CALIBRATION_STRENGTHS]
@@ -299,7 +484,7 @@ def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], 
     cap = base.steps * 2
     dist = {s: abs((r["steps"] or cap) - (words_steps or cap)) for s, r in rows.items()}
     chosen = float(min(dist, key=lambda s: (dist[s], -float(s))))
-    result = dict(threshold=CALIBRATION_THRESHOLD, vision_only_by_strength=rows,
+    result = dict(threshold=CALIBRATION_THRESHOLD, cue_kind=cue_kind, vision_only_by_strength=rows,
                   words_only=dict(steps=words_steps, curve=res[-1][1]), chosen_cue_strength=chosen,
                   wall_s=time.time() - t0)
     folders.save_json(result, f"{out}/calibration.json")
@@ -307,51 +492,60 @@ def calibrate(out: str = "runs/calibration", steps: int = GRID_BUDGET["steps"], 
     return result
 
 
-# -----------------------------------------------------------------------------
-# the study
-
-def study(out: str = "runs/claims", workers: int = 2) -> list[dict]:
-    t0 = time.time()
-    cal_path = "runs/calibration/calibration.json"
-    if not os.path.exists(cal_path):  # the cue is calibrated against the words before the study
-        calibrate(workers=workers)
-    cue = json.load(open(cal_path))["chosen_cue_strength"]
-    cfgs = grid(cue)
-    results = [r for r in train.run_all(cfgs, out, resume=True, workers=workers, deadline=t0 + STUDY_MINUTES * 60)
-               if r is not None]  # None: a run that diverged (train.run_guarded reported it)
-    claims = judge(results)
-    wall = time.time() - t0
-    # the paper's pilot figure (vision-only vs full on goal-driven data) and the method comparison
-    for name, want in (("pilot_goal_driven", dict(regime="deterministic", rho=0.0, pretrain=False)),
-                       ("pilot_ambiguous", dict(regime="ambiguous", rho=0.0, pretrain=False)),
-                       ("langforce_vs_baseline_pretrained_rho0.1", dict(regime="graded", **ABLATION_CELL))):
-        rs = [r for m in ("baseline", "vision_only", "langforce") for r in select(results, mode=m, **want)]
-        os.makedirs(f"{out}/{name}", exist_ok=True)
-        report.plot_results(rs, f"{out}/{name}")
-    folders.save_json(dict(claims=claims, cue_strength=cue, budget=GRID_BUDGET, wall_s=wall,
-                         runs=[{k: v for k, v in r.items() if k != "log"} for r in results]), f"{out}/claims.json")
-    text = claims_markdown(claims, wall, len(results))
-    folders.atomic_write(f"{out}/claims.md", lambda p: open(p, "w").write(text))
-    print(text)
-    return claims
-
 
 # -----------------------------------------------------------------------------
 # command line
 
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """'0-7' or '0,3,5' (or both, comma-separated) -> the seeds, refused naming a bad part."""
+    seeds = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        if not (lo.isdigit() and (not hi or hi.isdigit())) or (hi and int(hi) < int(lo)):
+            raise ValueError(f"seeds: {part!r} is not a seed or a range lo-hi")
+        seeds += range(int(lo), int(hi or lo) + 1)
+    return tuple(seeds)
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="claims.py", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="claims.py", description=__doc__.split("\n\n")[0],
+                                epilog=f"One run at the study's budget ({BUDGET['steps']} steps, "
+                                       f"{BUDGET['eval_episodes']} episodes per split), one thread: {RUN_SECONDS}.")
+    p.add_argument("--arms", default=None, help=f"comma-separated trained arms of {', '.join(ARMS)} (default: all at "
+                                                f"rho 0, {', '.join(SWEEP_ARMS)} at rho > 0)")
+    p.add_argument("--rho", default=None, help=f"comma-separated values of rho (default {', '.join(map(str, RHOS))})")
+    p.add_argument("--seeds", default=None, help=f"seeds, e.g. 0-7 or 0,2 (default {SEEDS[0]}-{SEEDS[-1]})")
+    p.add_argument("--report", action="store_true", help="only write docs/results/claims.md from the result files")
+    p.add_argument("--dry-run", action="store_true", help="list the runs asked for, done or to run, and stop")
+    p.add_argument("--commit", action="store_true", help="git-commit each result file as its run finishes")
     p.add_argument("--calibrate", action="store_true", help="only calibrate the cue against the words")
-    p.add_argument("--out", default=None, help="output directory (default runs/claims, or runs/calibration)")
+    p.add_argument("--cue-kind", default=WORLD["cue_kind"], help="the world of --calibrate")
+    p.add_argument("--out", default=None, help="--calibrate's output directory (default runs/calibration)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="parallel one-thread processes, at most the machine's cores (default: 2 where there are 2)")
     args = p.parse_args(argv)
     train.check_workers(p, args.workers)
+    try:
+        arms = args.arms.split(",") if args.arms else None
+        for arm in arms or ():
+            run_config(arm, 0.0, 0)
+        rhos = tuple(float(r) for r in args.rho.split(",")) if args.rho else None
+        for rho in rhos or ():
+            run_config("baseline", rho, 0)  # refused here if rho is not a fraction
+        runs = plan(arms, rhos, parse_seeds(args.seeds) if args.seeds else None)
+        todo = pending(runs)
+    except ValueError as e:
+        p.error(str(e))
     torch.set_num_threads(1)
     if args.calibrate:
-        calibrate(out=args.out or "runs/calibration", workers=args.workers)
+        calibrate(out=args.out or "runs/calibration", workers=args.workers, cue_kind=args.cue_kind)
+    elif args.dry_run:
+        for run in runs:
+            print(f"{'to run' if run in todo else 'done  '} {result_path(*run)}")
     else:
-        study(out=args.out or "runs/claims", workers=args.workers)
+        if not args.report:
+            run_study(runs, workers=args.workers, commit=args.commit)
+        print(write_report())
 
 
 if __name__ == "__main__":

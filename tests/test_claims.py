@@ -1,10 +1,13 @@
-"""claims.py: its entry point parses and names a bad flag; the rules give the verdicts they state."""
+"""claims.py: the intervals against hand computations, the pre-registered rules on synthetic seeds, the study's
+skip-and-resume on synthetic result files (no training, but the slow smoke run), the report they give."""
+import json
 import math
 import os
 
 import pytest
 
 import claims
+from machinery import report
 
 
 def test_workers_are_capped_at_the_machines_cores(capsys, monkeypatch):
@@ -16,34 +19,144 @@ def test_workers_are_capped_at_the_machines_cores(capsys, monkeypatch):
         "claims.py: error: --workers must be between 1 and 3 (the cores of this machine), got 4"
 
 
-def test_rules_on_paired_differences():
+def test_paired_interval_by_hand():
     a, b = [0.7, 0.8, 0.75], [0.5, 0.5, 0.5]   # differences 0.2, 0.3, 0.25: sd 0.05
-    half = 4.302653 * 0.05 / math.sqrt(3)      # t(0.975, 2 dof) sd / sqrt(n) = 0.124 (t tabulated to 7 digits)
-    mean, lo, hi = claims.paired(a, b)
-    assert (mean, lo, hi) == pytest.approx((0.25, 0.25 - half, 0.25 + half))
-    assert claims.greater(a, b)[0] == "reproduced"          # lo > 0
-    assert claims.greater(b, a)[0] == "not reproduced"      # mean <= 0
-    assert claims.about_equal(a, b)[0] == "inconclusive"    # [0.126, 0.374] neither inside nor outside +-0.15
-    assert claims.about_equal(a, b, band=0.1)[0] == "not reproduced"
-    assert claims.about_equal(a, a)[0] == "reproduced"
-    assert claims.both(("reproduced", ""), ("inconclusive", "")) == "inconclusive"
+    half = 4.302653 * 0.05 / math.sqrt(3)      # t(0.975, 2 dof) sd / sqrt(n), t tabulated to 7 digits
+    assert claims.paired(a, b) == pytest.approx((0.25, 0.25 - half, 0.25 + half))
 
 
-def fake_run(mode, seed, success, regime="deterministic", **metrics):
-    """A result as run_one returns it, with every measure judge() reads set to 0.6 unless given."""
-    names = ("choice_train_words", "fm_post_final", "choice_cf_both_scene", "choice_cf_both_words",
-             "choice_ood_nocue_words", "ood_nocue_success", "words_score", "nll_post_token", "caption_nll")
-    config = dict(mode=mode, seed=seed, regime=regime, rho=0.0, pretrain=False, lam=0.3, beta=0.1, n_queries=8)
-    return dict(config=config, id_success=success, **{n: 0.6 for n in names}, **metrics)
+def test_welch_interval_by_hand():
+    # equal n and variances: se^2 = 0.01/3 + 0.01/3, Welch's df = 2 (n - 1) = 4, t(0.975, 4) = 2.776445 (table)
+    d, lo, hi = claims.welch([0.7, 0.8, 0.9], [0.4, 0.5, 0.6])
+    half = 2.776445 * math.sqrt(0.02 / 3)
+    assert (d, lo, hi) == pytest.approx((0.3, 0.3 - half, 0.3 + half), abs=1e-6)
+    # unequal: s_a^2 / n_a = (1/3) / 4, s_b^2 / n_b = (1/2) / 2, df = (1/3)^2 / ((1/12)^2 / 3 + (1/4)^2 / 1)
+    d, lo, hi = claims.welch([0, 0, 1, 1], [0, 1])
+    df = (1 / 3) ** 2 / ((1 / 12) ** 2 / 3 + (1 / 4) ** 2)
+    assert df == pytest.approx(1.7142857, abs=1e-6)
+    assert d == 0 and hi == pytest.approx(report.t_quantile(0.975, df) * math.sqrt(1 / 3), abs=1e-9)
+    assert claims.welch([1, 1], [0, 0]) == (1.0, 1.0, 1.0)   # no spread on either side: the point
+    assert all(math.isnan(x) for x in claims.welch([1.0], [0.0, 1.0]))
 
 
-def test_competence_gate_decides_only_between_competent_arms():
-    """C1 compares vision-only with the baseline on goal-driven data: with identical task choices it is
-    'reproduced' (the difference lies in the band) when both arms succeed >= 0.8, and not decidable,
-    naming the arm and its success, when one does not."""
-    competent = [fake_run(m, s, 0.9) for m in ("baseline", "vision_only") for s in (0, 1, 2)]
-    c1 = next(c for c in claims.judge(competent) if c["id"] == "C1")
-    assert c1["verdict"] == "reproduced"
-    weak = [fake_run("baseline", s, 0.9) for s in (0, 1, 2)] + [fake_run("vision_only", s, 0.5) for s in (0, 1, 2)]
-    c1 = next(c for c in claims.judge(weak) if c["id"] == "C1")
-    assert c1["verdict"] == f"not decidable: below competence (vision-only 0.50 < {claims.COMPETENCE})"
+def seed(s, id_success, words, nocue, scene=0.0):
+    return dict(seed=s, id_success=id_success, cf_both_words=words, cf_both_scene=scene, ood_nocue_success=nocue)
+
+
+def test_the_shortcut_rule():
+    assert claims.takes_shortcut(seed(0, 0.9, 0.8, 0.55))       # no cue 0.35 below ID
+    assert not claims.takes_shortcut(seed(0, 0.9, 0.8, 0.65))   # 0.25 below, and words above half
+    assert claims.takes_shortcut(seed(0, 0.9, 0.45, 0.9))       # words = half ID
+    assert not claims.takes_shortcut(seed(0, 0.9, 0.46, 0.9))
+
+
+def record(arm, rho, s, id_success, words, nocue, **more):
+    """A result file's content, its config the study's own for that run."""
+    measures = {k: 0.5 for k in claims.MEASURES} | dict(id_success=id_success, cf_both_words=words,
+                                                        ood_nocue_success=nocue) | more
+    return dict(arm=arm, rho=rho, seed=s, config=claims.run_config(claims.GUIDED.get(arm, (arm,))[0], rho, s).saved(),
+                measures=measures, curve=[], seconds=None)
+
+
+def rows(arm, values, rho=0.0):
+    return claims.arm_seeds([record(arm, rho, s, *v) for s, v in enumerate(values)], arm, rho)
+
+
+def test_a_fix_passes_fails_or_asks_for_more_seeds_by_the_preregistered_rule():
+    base = rows("baseline", [(0.9, 0.2 + 0.02 * s, 0.5) for s in range(8)])
+    good = rows("langforce", [(0.88, 0.6 + 0.02 * s, 0.8) for s in range(8)])   # +0.4, ID -0.02
+    assert claims.compare(good, base, gate=True)[0] == "passes"
+    costly = rows("langforce", [(0.82, 0.6 + 0.02 * s, 0.8) for s in range(8)])  # ID -0.08 > 0.05
+    assert claims.compare(costly, base, gate=True)[0] == "fails (ID success drops > 0.05)"
+    small = rows("langforce", [(0.9, 0.3 + 0.02 * s, 0.8) for s in range(8)])    # +0.1 < 0.15, interval > 0
+    assert claims.compare(small, base, gate=True)[0] == "fails (gain < 0.15)"
+    noisy = rows("langforce", [(0.9, [0.0, 1.0][s % 2], 0.8) for s in range(8)])  # +0.43 but straddles 0?
+    verdict, detail = claims.compare(noisy, base, gate=True)
+    d, lo, hi = claims.welch([[0.0, 1.0][s % 2] for s in range(8)], [0.2 + 0.02 * s for s in range(8)])
+    assert lo < 0 < hi and verdict == "undecided: the interval straddles 0; run seeds to 16"
+    assert claims.compare(good[:7], base, gate=True)[0] == "not decidable: too few seeds"
+
+
+def test_the_competence_gate_per_seed_and_per_arm():
+    base = rows("baseline", [(0.9, 0.2, 0.5)] * 8)
+    weak = rows("langforce", [(0.9, 0.8, 0.8)] * 5 + [(0.5, 0.8, 0.8)] * 3)   # 5 of 8 < 2/3 competent
+    assert claims.compare(weak, base, gate=True)[0] == "not decidable: below competence"
+    assert claims.compare(weak, base, gate=False)[0] != "not decidable: below competence"
+    ok = rows("langforce", [(0.9, 0.8, 0.8)] * 6 + [(0.5, 0.0, 0.1)] * 2)     # 6 of 8: decidable, on 6 seeds
+    assert claims.compare(ok, base, gate=True) == ("not decidable: too few seeds", "6 and 8 seeds < 8")
+    assert claims.dropped(ok) == "s6 (ID 0.50, shortcut), s7 (ID 0.50, shortcut)"
+
+
+def test_guided_arms_read_the_guided_measures_of_their_trained_arm():
+    r = record("langforce", 0.0, 3, 0.9, 0.1, 0.9, guided_w2_id_success=0.7, guided_w2_cf_both_words=0.6,
+               guided_w2_cf_both_scene=0.1, guided_w2_ood_nocue=0.65)
+    m, = claims.arm_seeds([r], "langforce_w2", 0.0)
+    assert (m["seed"], m["id_success"], m["cf_both_words"], m["cf_both_scene"], m["ood_nocue_success"]) == \
+        (3, 0.7, 0.6, 0.1, 0.65)
+    assert not m["competent"] and math.isnan(m["choice_cf_both_words"])
+
+
+def write(results, rec):
+    os.makedirs(results, exist_ok=True)
+    with open(claims.result_path(rec["arm"], rec["rho"], rec["seed"], results), "w") as f:
+        json.dump(rec, f)
+
+
+def test_the_plan_is_in_the_preregistered_order():
+    runs = claims.plan(seeds=(0, 1))
+    assert runs[:4] == [("baseline", 0.0, 0), ("baseline", 0.0, 1), ("langforce", 0.0, 0), ("langforce", 0.0, 1)]
+    assert [r for r in runs if r[1] > 0] == [(a, rho, s) for rho in (0.1, 0.3) for a in claims.SWEEP_ARMS
+                                             for s in (0, 1)]
+    assert claims.plan(["cfg_null"], (0.3,), (5,)) == [("cfg_null", 0.3, 5)]
+    assert claims.parse_seeds("0-2,7") == (0, 1, 2, 7)
+    with pytest.raises(ValueError, match="'3-1'"):
+        claims.parse_seeds("3-1")
+
+
+def test_the_study_skips_what_is_there_and_runs_the_rest(tmp_path, monkeypatch):
+    results = str(tmp_path / "study")
+    write(results, record("baseline", 0.0, 0, 0.9, 0.5, 0.8))
+    ran = []
+
+    def fake_run_one(job):  # what train.run_one returns, without training
+        cfg, run_dir, resume, pretrained = job
+        ran.append((cfg.mode, cfg.seed, cfg.cue_kind, cfg.steps, resume, pretrained))
+        return dict(config=cfg.saved(), log=[dict(step=1000, id_success=0.4)], id_success=0.85, cf_both_words=0.3,
+                    ood_nocue_success=0.7)
+    monkeypatch.setattr(claims.train, "run_one", fake_run_one)
+    monkeypatch.setattr(claims.pretrain, "pretrain_backbone", lambda cfg: "grounded.pt")
+    runs = claims.plan(["baseline"], (0.0,), (0, 1, 2))
+    written = claims.run_study(runs, workers=1, runs_dir=str(tmp_path / "runs"), results=results)
+    assert ran == [("baseline", s, "goal_block", claims.BUDGET["steps"], True, "grounded.pt") for s in (1, 2)]
+    assert written == [claims.result_path("baseline", 0.0, s, results) for s in (1, 2)]
+    stored = json.load(open(written[0]))
+    assert stored["measures"]["cf_both_words"] == 0.3 and stored["curve"] == [[1000, 0.4]]
+    ran.clear()
+    assert claims.run_study(runs, workers=1, runs_dir=str(tmp_path / "runs"), results=results) == [] and not ran
+    other = record("baseline", 0.0, 1, 0.9, 0.5, 0.8)
+    other["config"] = dict(other["config"], steps=99)
+    write(results, other)
+    with pytest.raises(ValueError, match="baseline_rho0_s1.json holds a run of other settings"):
+        claims.pending(runs, results)
+
+
+def test_the_report_from_synthetic_files(tmp_path):
+    results, out = str(tmp_path / "study"), str(tmp_path / "claims.md")
+    for s in range(8):
+        write(results, record("baseline", 0.0, s, 0.9, 0.1 + 0.02 * s, 0.5))          # every seed a shortcut
+        write(results, record("langforce", 0.0, s, 0.9 if s < 6 else 0.6, 0.7 + 0.02 * s, 0.85,
+                              guided_w2_id_success=0.9, guided_w2_cf_both_words=0.2, guided_w2_cf_both_scene=0.5,
+                              guided_w2_ood_nocue=0.9))
+    text = claims.write_report(results, out)
+    assert open(out).read() == text and os.path.getsize(str(tmp_path / "study_cf_both_words.png")) > 0
+    assert "| 0 | baseline | 8 | 8 | 8/8; 8/8 |" in text
+    assert "| 0 | langforce | 8 | 6 |" in text                       # two seeds below the gate, reported
+    assert "| 0 | langforce | 7 | 0.60 | 0.84 |" in text              # ... and their figures
+    line = next(l for l in text.splitlines() if l.startswith("| 0 | langforce | **"))
+    words_gated, words_all, short_gated, short_all = line.split(" | ")[2:6]
+    assert words_gated == "**not decidable: too few seeds**: 6 and 8 seeds < 8"          # 6 competent seeds
+    assert words_all.startswith("**fails (ID success drops > 0.05)**: cf_both_words diff +0.600")  # ID 0.825
+    assert short_all.startswith("**passes**: shortcut diff +1.000 [+1.000, +1.000]")   # 8/8 against 0/8
+    assert "langforce_w1" not in text                                  # guidance w = 1 not measured here
+    assert "Where the two verdicts on the words differ: langforce rho 0" in text
+    assert "| C4 |" in text and "| C2 | vision-only falls to chance on ambiguous data | **not read**" in text
