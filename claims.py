@@ -69,7 +69,10 @@ GAIN = 0.15                  # cf_both words rate above the baseline's
 ID_KEPT = 0.05               # ID success at most this far below the baseline's
 EQUIV = 0.15                 # "about equal" band (C1)
 STUDY_DIR = "docs/results/study"
-RUN_SECONDS = "not yet measured"  # a run at BUDGET on one thread; README and preregistration give the command
+# a baseline run at BUDGET, one thread, the machine shared with other jobs: `python train.py --cue-kind goal_block
+# --pretrain --steps 1500 --eval-episodes 100 --cmi-scenes 0 --guided-full --methods baseline --seeds 0 --workers 1`
+RUN_SECONDS = ("about 380 s for a baseline (measured once, machine shared: 275 s of training, the rest data and evaluation; "
+               "LangForce arms not measured, about twice the training)")
 MEASURES = ("id_success", "cf_both_words", "cf_both_scene", "cf_block_words", "cf_block_scene", "cf_goal_words",
             "cf_goal_scene", "ood_nocue_success", "choice_train_words", "choice_cf_both_words",
             "choice_cf_both_scene", "choice_ood_nocue_words", "nll_post_token")
@@ -452,7 +455,8 @@ def steps_to_solve(cfg: RunConfig, out_dir: str, every: int) -> tuple[int | None
     curve = []
     for stop in range(every, cfg.steps + 1, every):
         policy = train.train_policy(cfg, out_dir, resume=True, stop_after=stop)
-        curve.append((stop, evaluate.task_choice(evaluate.policy_fn(policy, seed=2), cfg, "train")["choice_train_words"]))
+        choice = evaluate.task_choice(evaluate.policy_fn(policy, seed=2), cfg, "train")
+        curve.append((stop, choice["choice_train_words"]))
         if curve[-1][1] >= CALIBRATION_THRESHOLD:
             return stop, curve
     return None, curve

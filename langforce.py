@@ -350,7 +350,8 @@ class LangForcePolicy(nn.Module):
             drop = torch.rand(cond.shape[0], device=cond.device) < self.cfg.p_null
             null, null_mask = self.null_condition(v, instr_ids, instr_mask)
             cond = torch.where(drop[:, None, None], null, torch.cat([cond, torch.zeros_like(null[:, :1])], 1))
-            cond_mask = torch.where(drop[:, None], null_mask, torch.cat([cond_mask, cond_mask.new_zeros(len(cond_mask), 1)], 1))
+            words_mask_1 = torch.cat([cond_mask, cond_mask.new_zeros(len(cond_mask), 1)], 1)  # (B, S + 1)
+            cond_mask = torch.where(drop[:, None], null_mask, words_mask_1)
         fm_post = self.head.loss(actions, cond, cond_mask=cond_mask, state=state)
         nll_post = -mean_token(post.instr_logp, instr_mask).mean().detach()
         extra = {}

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from backbones import BOTH, TINY
-from dit import DiTConfig
+from dit import DiTConfig, sample_time
 from langforce import MODES, LangForceConfig, LangForcePolicy
 
 HEAD = TINY.head
@@ -455,7 +455,7 @@ def test_counterfactual_contrast_is_a_cross_entropy_over_the_scene_s_instruction
     if mode == "langforce":
         policy.head.loss(actions, cond)
     eps = torch.randn(actions.shape)
-    t = __import__("dit").sample_time(ids.shape[0])
+    t = sample_time(ids.shape[0])
     ce = []
     for b in range(ids.shape[0]):
         fm = []
@@ -472,8 +472,9 @@ def test_counterfactual_contrast_is_a_cross_entropy_over_the_scene_s_instruction
 
 
 def test_new_options_refuse_bad_values_naming_them():
-    for kw, match in ((dict(llr_reaches="blocks"), "llr_reaches"), (dict(mode="baseline", llr_reaches="queries_and_head"),
-                      "needs mode 'langforce'"), (dict(p_null=0.1), "p_null 0.1 needs mode 'baseline'"),
+    for kw, match in ((dict(llr_reaches="blocks"), "llr_reaches"),
+                      (dict(mode="baseline", llr_reaches="queries_and_head"), "needs mode 'langforce'"),
+                      (dict(p_null=0.1), "p_null 0.1 needs mode 'baseline'"),
                       (dict(mode="baseline", p_null=1.5), "p_null must lie"), (dict(cf_weight=-1.0), "cf_weight"),
                       (dict(cf_tau=0.0), "cf_tau")):
         with pytest.raises(ValueError, match=match):
