@@ -71,8 +71,8 @@ EQUIV = 0.15                 # "about equal" band (C1)
 STUDY_DIR = "docs/results/study"
 # a baseline run at BUDGET, one thread, the machine shared with other jobs: `python train.py --cue-kind goal_block
 # --pretrain --steps 1500 --eval-episodes 100 --cmi-scenes 0 --guided-full --methods baseline --seeds 0 --workers 1`
-RUN_SECONDS = ("about 380 s for a baseline (measured once, machine shared: 275 s of training, the rest data and evaluation; "
-               "LangForce arms not measured, about twice the training)")
+RUN_SECONDS = ("about 380 s for a baseline (measured once, machine shared: 275 s of training, the rest data and "
+               "evaluation; LangForce arms not measured, about twice the training)")
 MEASURES = ("id_success", "cf_both_words", "cf_both_scene", "cf_block_words", "cf_block_scene", "cf_goal_words",
             "cf_goal_scene", "ood_nocue_success", "choice_train_words", "choice_cf_both_words",
             "choice_cf_both_scene", "choice_ood_nocue_words", "nll_post_token")
