@@ -91,10 +91,9 @@ def test_install_md_says_where_to_stand():
 def test_the_readme_quotes_the_claims_studys_constants():
     import claims
     text = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
-    assert f"`GRID_BUDGET`: {claims.GRID_BUDGET['steps']} steps a run" in text
+    assert f"`BUDGET`: {claims.BUDGET['steps']} steps a run" in text
     assert f"`RHOS` = {', '.join(f'{r:g}' for r in claims.RHOS)}," in text
-    assert f"`STUDY_MINUTES` = {claims.STUDY_MINUTES})" in text
-    assert "the hour" not in claims.__file__ and "fit the hour" not in open(claims.__file__).read()
+    assert f"`SEEDS` = {len(claims.SEEDS)} seeds to start with" in text
 
 
 def test_ci_runs_every_tier_of_the_tests():
