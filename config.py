@@ -47,7 +47,8 @@ class RunConfig(EvalConfig):
     # the run
     mode: str = LangForceConfig.mode  # one of langforce.MODES (the command line takes --methods)
     seed: int = 0               # seeds data order, initialisation, noise (the command line takes --seeds)
-    pretrain: bool = False      # start from the captioning-pretrained backbone
+    pretrain: bool = True       # backbone 'tiny' starts pretrained (pretrain.py); a Qwen3-VL arrives pretrained
+    pretrain_steps: int = 1000  # steps of that pretraining (pretrain.PretrainConfig), shared by every method
     steps: int = 4000           # optimizer steps of post-training (closed-loop learning curves: README)
     batch_size: int = 64        # B (under torchrun: the global batch)
     lr: float = 1e-3            # peak AdamW learning rate (linear warm-up, cosine decay to 10%)
@@ -97,9 +98,7 @@ class RunConfig(EvalConfig):
             raise ValueError("backbone 'qwen3vl' needs --model-id (a Hugging Face id or a local directory)")
         if self.backbone != "tiny" and self.obs != "pixels":
             raise ValueError(f"backbone {self.backbone!r} sees images: it needs obs 'pixels', got {self.obs!r}")
-        if self.pretrain and self.backbone != "tiny":
-            raise ValueError(f"pretraining is the stand-in for a pretrained VLM; backbone {self.backbone!r} is one")
-        for name in ("steps", "batch_size", "n_demos"):
+        for name in ("steps", "batch_size", "n_demos", "pretrain_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.seed < toy_env.SEEDS["heldout_demos"]:  # that base holds the held-out demonstrations

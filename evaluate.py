@@ -47,6 +47,7 @@ the world's envs in lockstep, driven by a batched policy callable (`policy_fn`).
 method's interface and the world, never train.py.
 """
 
+import copy
 import dataclasses
 import math
 import os
@@ -57,6 +58,7 @@ import torch
 
 import toy_env
 from langforce import LangForcePolicy
+from tiny_vlm import TinyVLM
 
 
 # -----------------------------------------------------------------------------
@@ -355,10 +357,129 @@ def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0, obs: s
 
 
 # -----------------------------------------------------------------------------
+# grounding and the instruction language: what pretrain.py teaches, and what post-training keeps of it
+
+XY = slice(len(toy_env.OBJECT_KINDS), len(toy_env.OBJECT_KINDS) + 2)  # the (x, y) columns of an object row
+
+
+def grounding_scenes(env_cfg, n_scenes: int, seed: int, obs: str, moved: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Scenes of env_cfg on eval_seeds(seed, n_scenes): their `obs` view and their object rows (n, N_obj, F).
+    In a fraction `moved` of them the agent and the blocks are moved anywhere in the arena (angles drawn
+    anew; overlaps allowed: nothing is simulated), so that the rows, not the layout's statistics (blocks in
+    the middle, goals at the sides), tell where each object is."""
+    env, rng = toy_env.PushEnv(env_cfg), np.random.default_rng(seed)
+    A, m, r = env_cfg.arena, env_cfg.block_size / 2 * math.sqrt(2), env_cfg.agent_radius
+    views, rows = [], []
+    for s in toy_env.eval_seeds(seed, n_scenes):
+        env.reset(seed=s)
+        st = env.get_state()
+        if rng.random() < moved:
+            st.agent = rng.uniform(r, A - r, 2)
+            st.blocks = np.column_stack([rng.uniform(m, A - m, (env_cfg.n_blocks, 2)),
+                                         rng.uniform(0, math.pi / 2, env_cfg.n_blocks)])
+        f = toy_env.object_features(st, env_cfg)
+        views.append(f if obs == "objects" else toy_env.render(st, env_cfg, env_cfg.image_size))
+        rows.append(f)
+    return np.stack(views), np.stack(rows)
+
+
+def free_instructions(env_cfg, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, L) ids of instructions whose task and template are uniform and independent of any scene."""
+    names = toy_env.task_names(env_cfg)
+    table = np.stack([[toy_env.encode_instruction(toy_env.instruction_text(t, p)) for p in range(len(toy_env.TEMPLATES))]
+                      for t in names])                                             # (n_tasks, templates, L)
+    return table[rng.integers(env_cfg.n_tasks, size=n), rng.integers(len(toy_env.TEMPLATES), size=n)]
+
+
+def grounding_targets(rows: np.ndarray, ids: np.ndarray, n_blocks: int) -> dict:
+    """Where the words of each instruction point. `at` (B, 3): the slots of its colour word, its place word
+    and its last word; `target` (B, 8): the (x, y) of the block row the colour word names, of the goal row
+    the place word names, and, for the last word, both (the task's block, then its goal)."""
+    kind = np.full(len(toy_env.VOCAB), -1)
+    kind[[toy_env.VOCAB.index(w) for w in toy_env.BLOCK_NAMES]] = np.arange(len(toy_env.BLOCK_NAMES))
+    place = np.full(len(toy_env.VOCAB), -1)
+    place[[toy_env.VOCAB.index(w) for w in toy_env.GOAL_NAMES]] = np.arange(len(toy_env.GOAL_NAMES))
+    B = len(ids)
+    colour_at, place_at = (kind[ids] >= 0).argmax(1), (place[ids] >= 0).argmax(1)
+    last_at = (ids != toy_env.PAD_ID).sum(1) - 1
+    block, goal = kind[ids[np.arange(B), colour_at]], place[ids[np.arange(B), place_at]]
+    if (block < 0).any() or (goal < 0).any():
+        raise ValueError("every instruction must name a block and a goal")
+    b_xy, g_xy = rows[np.arange(B), 1 + block, XY], rows[np.arange(B), 1 + n_blocks + goal, XY]
+    return dict(at=np.stack([colour_at, place_at, last_at], 1),
+                target=np.concatenate([b_xy, g_xy, b_xy, g_xy], 1).astype(np.float32))
+
+
+def word_states(out, at: np.ndarray) -> torch.Tensor:
+    """The last-layer states (B, 3, D) at the slots `at` (B, 3) of the plain branch [v, l], word j at N_v + j."""
+    D = out.hidden.shape[-1]
+    pos = out.vision.shape[1] + torch.as_tensor(at, device=out.hidden.device)     # (B, 3)
+    return out.hidden.gather(1, pos[..., None].expand(-1, -1, D))
+
+
+def _ridge(x: torch.Tensor, y: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """The least-squares linear readout with a bias, (N, D), (N, k) -> (D + 1, k), ridge eps for rank safety."""
+    x1 = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype)], 1).double()
+    return torch.linalg.solve(x1.T @ x1 + eps * torch.eye(x1.shape[1], dtype=x1.dtype), x1.T @ y.double())
+
+
+@torch.no_grad()
+def kept_measures(backbone, cfg: EvalConfig, prefix: str = "", n_scenes: int | None = None) -> dict:
+    """What a stand-in VLM holds of its pretraining, on held-out ambiguous scenes (half with the agent and
+    blocks moved anywhere) whose words are independent of the scene:
+      grounding_mse     a linear readout fitted (least squares) on n_scenes scenes (default 5 per
+                        closed-loop episode, at least 128), from the states of the colour word, the place
+                        word and the last word to their objects' (x, y) as in pretraining, then its mean
+                        squared error on n_scenes others; grounding_chance: the error of predicting the
+                        fitted scenes' mean target ([-1, 1] arena coordinates);
+      lm_nll_token      -sum log p(l | v) / tokens in the plain branch [v, l]; lm_nll_floor: the same under
+                        the language's own distribution, log(templates x tasks) nats per instruction.
+    NOTE: a readout refitted on the backbone as it is, not the pretraining's kept frozen (those are
+    discarded): post-training may rotate the states freely without losing where the objects are; this asks
+    whether a linear readout can still find them, which is what the policy's head needs."""
+    env_cfg = dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0)
+    device = next(backbone.parameters()).device
+    n_scenes = n_scenes or max(128, 5 * cfg.eval_episodes)  # 128: twice the readout's D + 1 unknowns
+    feats = {}
+    for name in ("probe_fit", "probe_test"):
+        views, rows = grounding_scenes(env_cfg, n_scenes, toy_env.SEEDS[name], cfg.obs)
+        instr = free_instructions(env_cfg, n_scenes, np.random.default_rng(toy_env.SEEDS[name]))
+        g = grounding_targets(rows, instr, env_cfg.n_blocks)
+        x, ids, mask, _ = to_model_inputs(views, instr, device=device)
+        out = backbone.forward_branch(x, ids, mask, None, "plain")
+        h = word_states(out, g["at"]).float().cpu()                                    # (n, 3, D)
+        feats[name] = (h, torch.as_tensor(g["target"]), out.instr_logp.cpu(), mask.cpu())
+    (h, y, _, _), (ht, yt, logp, mask) = feats["probe_fit"], feats["probe_test"]
+    word = _ridge(h[:, :2].flatten(0, 1), y[:, :4].reshape(-1, 2))                   # colour and place words
+    task = _ridge(h[:, 2], y[:, 4:])                                                  # the last word
+    apply = lambda w, x: torch.cat([x, torch.ones(len(x), 1)], 1).double() @ w
+    pred = torch.cat([apply(word, ht[:, :2].flatten(0, 1)).view(-1, 4), apply(task, ht[:, 2])], 1)
+    n_instr = env_cfg.n_tasks * len(toy_env.TEMPLATES)
+    return {prefix + "grounding_mse": float(((pred - yt.double()) ** 2).mean()),
+            prefix + "grounding_chance": float(((yt - y.mean(0)) ** 2).mean()),
+            prefix + "lm_nll_token": float(-(logp.sum() / mask.sum())),
+            prefix + "lm_nll_floor": len(mask) * math.log(n_instr) / int(mask.sum())}
+
+
+def backbone_kept(policy, cfg: EvalConfig, pretrained: str | None = None) -> dict:
+    """kept_measures of a stand-in VLM's backbone after post-training and, given the checkpoint it started
+    from, before (pre_*). Empty for a Qwen3-VL backbone (its word slots are not [v, l]'s)."""
+    if not isinstance(policy.backbone, TinyVLM):
+        return {}
+    m = kept_measures(policy.backbone, cfg)
+    if pretrained:
+        before = copy.deepcopy(policy.backbone)
+        before.load_state_dict(torch.load(pretrained, weights_only=True, map_location=cfg.device))
+        m.update(kept_measures(before, cfg, prefix="pre_"))
+    return m
+
+
+# -----------------------------------------------------------------------------
 # all of them
 
-def all_measures(policy, cfg: EvalConfig) -> dict:
-    """Every behavioural and information metric of one trained policy."""
+def all_measures(policy, cfg: EvalConfig, pretrained: str | None = None) -> dict:
+    """Every behavioural and information metric of one trained policy; `pretrained`, the checkpoint its
+    backbone started from (pretrain.py), adds kept_measures before post-training (pre_*) beside after."""
     m = {}
     ep = {s: closed_loop(policy, cfg, s) for s in toy_env.SPLITS}
     m["id_success"] = rate(ep["train"], lambda e: e["success"])
@@ -383,7 +504,9 @@ def all_measures(policy, cfg: EvalConfig) -> dict:
             m[f"guided_w{w:g}_cf_both_words"] = rate(closed_loop(policy, cfg, "cf_both", guidance=w),
                                                      lambda e: e["completed"] == e["task"])
     m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength, obs=cfg.obs)
+    m.update(backbone_kept(policy, cfg, pretrained))
     return m
+
 
 
 if __name__ == "__main__":

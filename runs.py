@@ -231,8 +231,8 @@ class Lock:
 
 
 def run_folder(cfg, out_dir: str) -> str:
-    """One run's folder: it names the regime, rho, pretraining and cfg.name; --resume compares the rest."""
-    return os.path.join(out_dir, ("pre_" if cfg.pretrain else "") + f"{cfg.regime}_rho{cfg.rho:g}", cfg.name)
+    """One run's folder: it names the regime, rho, a from-scratch backbone and cfg.name; --resume compares the rest."""
+    return os.path.join(out_dir, ("" if cfg.pretrain else "scratch_") + f"{cfg.regime}_rho{cfg.rho:g}", cfg.name)
 
 
 # -----------------------------------------------------------------------------

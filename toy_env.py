@@ -121,6 +121,9 @@ SEEDS = dict(
     gym_loop_check=500,    # eval_seeds: benchmarks/check_gym_loop.py, scenes no measure uses
     captions=777,          # eval_seeds: the pretraining captions (pretrain.pretrain_backbone)
     heldout_captions=778,  # eval_seeds: evaluate.caption_nll
+    grounding=779,         # eval_seeds: the pretraining scenes (pretrain.pretrain_backbone)
+    probe_fit=780,         # eval_seeds: the scenes evaluate.kept_measures fits its grounding readout on
+    probe_test=781,        # eval_seeds: the scenes it measures that readout and the LM's NLL on
     # noise, not scenes (torch generators)
     closed_loop_noise=1,   # the policy's sampling in closed loop (added to the scene base)
     intent_noise=2,        # the policy's sampling of the first chunks (evaluate.intent)

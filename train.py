@@ -9,8 +9,8 @@
 
 (The claims study and the cue calibration sit on top of this file: `python claims.py [--calibrate]`.)
 
-Stages: expert data (toy_env.py, or a LeRobot folder: lerobot.py); optionally the stand-in for VLM
-pretraining (pretrain.py); post-training in one of the four modes of langforce.py (`train_policy`); every
+Stages: expert data (toy_env.py, or a LeRobot folder: lerobot.py); the stand-in VLM's pretraining, one
+backbone for every method (pretrain.py; --no-pretrain starts from scratch); post-training in one of the four modes of langforce.py (`train_policy`); every
 measure of evaluate.py (`run_one`). Runs go to parallel one-thread processes (runs.py); report.py gives
 each measure's mean and 95% interval over seeds. Every setting is a field of config.RunConfig and a flag,
 its help the field's comment. Under torchrun `--batch-size` is the global batch, split over the ranks;
@@ -237,6 +237,11 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
 # -----------------------------------------------------------------------------
 # one run, and all the runs of a command
 
+def pretrains(cfg: RunConfig) -> bool:
+    """Whether the run starts from pretrain.py's backbone: the stand-in VLM's; a Qwen3-VL arrives pretrained."""
+    return cfg.pretrain and cfg.backbone == "tiny"
+
+
 def run_one(job: tuple) -> dict | None:
     """Train (or resume) and evaluate one config in its own directory; returns its metrics."""
     cfg, out_dir, resume, pretrained = job
@@ -248,13 +253,14 @@ def run_one(job: tuple) -> dict | None:
     with distributed.main_first():  # rank 0 fills the data cache, the others read it
         training_data(cfg)  # generated (or read from the cache) here, to time it apart
     t_data = time.time()
-    policy = train_policy(cfg, out_dir, resume=resume, pretrained=pretrained if cfg.pretrain else None)
+    pretrained = pretrained if pretrains(cfg) else None
+    policy = train_policy(cfg, out_dir, resume=resume, pretrained=pretrained)
     t_train = time.time()
     if policy is None:  # a rank other than 0 under torchrun: rank 0 evaluates and writes, whatever the world size
         distributed.barrier()
         return None
     log = torch.load(os.path.join(out_dir, "checkpoint.pt"), weights_only=True)["log"]
-    metrics = dict(config=cfg.saved(), log=log, **evaluate.all_measures(policy, cfg),
+    metrics = dict(config=cfg.saved(), log=log, **evaluate.all_measures(policy, cfg, pretrained),
                    fm_post_final=float(np.mean([e["fm_post"] for e in log[-4:]])))
     runs.save_json(metrics, metrics_path)
     # wall times apart from the metrics, which stay bit-identical for the same seed
@@ -277,7 +283,7 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
     other; rank 0 gets the results, the others Nones. A run that diverged is None in the results (it was
     reported); after Ctrl-C, runs.Interrupted says what each run saved."""
     with distributed.main_first():  # rank 0 pretrains (or finds the cache), the others read its checkpoint
-        pretrained = pretrain.pretrain_backbone(cfgs[0]) if any(c.pretrain for c in cfgs) else None
+        pretrained = pretrain.pretrain_backbone(cfgs[0]) if any(pretrains(c) for c in cfgs) else None
     d = distributed.current()
     if d.main:
         print(f"{len(cfgs)} runs on {workers} worker(s)" + (f" x {d.world} ranks" if d.world > 1 else ""), flush=True)
@@ -291,7 +297,7 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
 # What --quick sets, where a flag does not say otherwise; QUICK_SECONDS: its wall time, measured with
 # `time python train.py --quick --out /tmp/x` (2 workers; --workers 1 took 225-241 s) on the 2-core machine
 # while three other jobs shared it (README).
-QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce")
+QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce", pretrain_steps=100)
 QUICK_SECONDS = "about 5 minutes"  # two runs, of the goal-driven regime: every success 0.00 at this budget
 
 
