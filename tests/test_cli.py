@@ -102,7 +102,7 @@ def test_workers_are_capped_at_the_machines_cores(monkeypatch, capsys):
 def test_quick_sets_its_budgets_only_where_no_flag_was_given():
     runs = lambda args: [(c.mode, c.seed) for c in args.cfgs]
     q = train.parse_args(["--quick"])
-    assert (q.base.steps, q.base.n_demos, q.base.eval_episodes) == (60, 40, 8)
+    assert (q.base.steps, q.base.n_demos, q.base.eval_episodes, q.base.pretrain_steps) == (60, 40, 8, 100)
     assert runs(q) == [("baseline", 0), ("langforce", 0)]
     q = train.parse_args(["--quick", "--steps", "5", "--seeds", "3,4", "--eval-episodes", "3"])
     assert (q.base.steps, q.base.n_demos, q.base.eval_episodes) == (5, 40, 3)
@@ -116,8 +116,8 @@ def test_help_states_what_quick_sets_and_how_long_it_takes(capsys):
         train.parse_args(["--help"])
     assert e.value.code == 0
     text = " ".join(capsys.readouterr().out.split()).replace("- ", "-")  # argparse wraps the lines, at hyphens too
-    assert ("sets --steps 60, --n-demos 40, --eval-episodes 8, --seeds 0, --methods baseline,langforce, except "
-            "the flags given explicitly; takes") in text
+    assert ("sets --steps 60, --n-demos 40, --eval-episodes 8, --seeds 0, --methods baseline,langforce, "
+            "--pretrain-steps 100, except the flags given explicitly; takes") in text
     assert (f"takes {train.QUICK_SECONDS} on a busy 2-core machine; goal-driven data unless --ambiguous, every "
             f"success 0.00 at these budgets (it checks the path, not the policy)") in text
     readme = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
