@@ -80,7 +80,8 @@ class RunConfig(EvalConfig):
     # the run
     mode: Annotated[str, "one of langforce.MODES (the command line takes --methods)"] = LangForceConfig.mode
     seed: Annotated[int, "seeds data order, initialisation, noise (the command line takes --seeds)"] = 0
-    pretrain: Annotated[bool, "start from the captioning-pretrained backbone"] = False
+    pretrain: Annotated[bool, "backbone 'tiny' starts pretrained (pretrain.py); a Qwen3-VL arrives pretrained"] = True
+    pretrain_steps: Annotated[int, "steps of that pretraining (pretrain.PretrainConfig), shared by every method"] = 1000
     steps: Annotated[int, "optimizer steps of post-training (closed-loop learning curves: README)"] = 4000
     batch_size: Annotated[int, "B (under torchrun: the global batch)"] = 64
     lr: Annotated[float, "peak AdamW learning rate (linear warm-up, cosine decay to 10%)"] = 1e-3
@@ -136,9 +137,7 @@ class RunConfig(EvalConfig):
             raise ValueError("backbone 'qwen3vl' needs --model-id (a Hugging Face id or a local directory)")
         if self.backbone != "tiny" and self.obs != "pixels":
             raise ValueError(f"backbone {self.backbone!r} sees images: it needs obs 'pixels', got {self.obs!r}")
-        if self.pretrain and self.backbone != "tiny":
-            raise ValueError(f"pretraining is the stand-in for a pretrained VLM; backbone {self.backbone!r} is one")
-        for name in ("steps", "batch_size", "n_demos"):
+        for name in ("steps", "batch_size", "n_demos", "pretrain_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.seed < toy_data.SEEDS["heldout_demos"]:  # that base holds the held-out demonstrations

@@ -21,8 +21,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from toy_env import (ACTION_DIM, AGENT_DIM, GOAL_NAMES, MAX_INSTR_LEN, OBJECT_DIM, PAD_ID, REGIMES, EnvConfig,
-                     PushEnv, detokenize, encode_instruction, segment_distance, task_names)
+from toy_env import (ACTION_DIM, AGENT_DIM, BLOCK_NAMES, GOAL_NAMES, MAX_INSTR_LEN, OBJECT_DIM, OBJECT_KINDS, PAD_ID,
+                     REGIMES, TEMPLATES, VOCAB, EnvConfig, PushEnv, detokenize, encode_instruction, instruction_text,
+                     object_features, render, segment_distance, task_names)
 
 # -----------------------------------------------------------------------------
 # the fixed seeds
@@ -39,6 +40,9 @@ SEEDS = dict(
     gym_loop_check=500,    # eval_seeds: benchmarks/check_gym_loop.py, scenes no measure uses
     captions=777,          # eval_seeds: the pretraining captions (pretrain.pretrain_backbone)
     heldout_captions=778,  # eval_seeds: evaluate.caption_nll
+    grounding=779,         # eval_seeds: the pretraining scenes (pretrain.pretrain_backbone)
+    probe_fit=780,         # eval_seeds: the scenes evaluate.kept_measures fits its grounding readout on
+    probe_test=781,        # eval_seeds: the scenes it measures that readout and the LM's NLL on
     # noise, not scenes (torch generators)
     closed_loop_noise=1,   # the policy's sampling in closed loop (added to the scene base)
     choice_noise=2,        # the policy's sampling of the first chunks (evaluate.task_choice)
@@ -233,6 +237,59 @@ def caption_dataset(env_cfg, n_scenes: int, seed: int, obs: str = "objects") -> 
         images.append(o[obs])
         captions.append(encode_instruction(" ".join(words)))
     return np.stack(images), np.stack(captions)
+
+
+# grounding scenes and scene-free instructions: what pretrain.py teaches and evaluate.kept_measures reads
+
+XY = slice(len(OBJECT_KINDS), len(OBJECT_KINDS) + 2)  # the (x, y) columns of an object row
+
+
+def grounding_scenes(env_cfg, n_scenes: int, seed: int, obs: str, moved: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Scenes of env_cfg on eval_seeds(seed, n_scenes): their `obs` view and their object rows (n, N_obj, F).
+    In a fraction `moved` of them the agent and the blocks are moved anywhere in the arena (angles drawn
+    anew; overlaps allowed: nothing is simulated), so that the rows, not the layout's statistics (blocks in
+    the middle, goals at the sides), tell where each object is."""
+    env, rng = PushEnv(env_cfg), np.random.default_rng(seed)
+    A, m, r = env_cfg.arena, env_cfg.block_size / 2 * math.sqrt(2), env_cfg.agent_radius
+    views, rows = [], []
+    for s in eval_seeds(seed, n_scenes):
+        env.reset(seed=s)
+        st = env.get_state()
+        if rng.random() < moved:
+            st.agent = rng.uniform(r, A - r, 2)
+            st.blocks = np.column_stack([rng.uniform(m, A - m, (env_cfg.n_blocks, 2)),
+                                         rng.uniform(0, math.pi / 2, env_cfg.n_blocks)])
+        f = object_features(st, env_cfg)
+        views.append(f if obs == "objects" else render(st, env_cfg, env_cfg.image_size))
+        rows.append(f)
+    return np.stack(views), np.stack(rows)
+
+
+def free_instructions(env_cfg, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, L) ids of instructions whose task and template are uniform and independent of any scene."""
+    names = task_names(env_cfg)
+    table = np.stack([[encode_instruction(instruction_text(t, p)) for p in range(len(TEMPLATES))]
+                      for t in names])                                             # (n_tasks, templates, L)
+    return table[rng.integers(env_cfg.n_tasks, size=n), rng.integers(len(TEMPLATES), size=n)]
+
+
+def grounding_targets(rows: np.ndarray, ids: np.ndarray, n_blocks: int) -> dict:
+    """Where the words of each instruction point. `at` (B, 3): the slots of its colour word, its place word
+    and its last word; `target` (B, 8): the (x, y) of the block row the colour word names, of the goal row
+    the place word names, and, for the last word, both (the task's block, then its goal)."""
+    kind = np.full(len(VOCAB), -1)
+    kind[[VOCAB.index(w) for w in BLOCK_NAMES]] = np.arange(len(BLOCK_NAMES))
+    place = np.full(len(VOCAB), -1)
+    place[[VOCAB.index(w) for w in GOAL_NAMES]] = np.arange(len(GOAL_NAMES))
+    B = len(ids)
+    colour_at, place_at = (kind[ids] >= 0).argmax(1), (place[ids] >= 0).argmax(1)
+    last_at = (ids != PAD_ID).sum(1) - 1
+    block, goal = kind[ids[np.arange(B), colour_at]], place[ids[np.arange(B), place_at]]
+    if (block < 0).any() or (goal < 0).any():
+        raise ValueError("every instruction must name a block and a goal")
+    b_xy, g_xy = rows[np.arange(B), 1 + block, XY], rows[np.arange(B), 1 + n_blocks + goal, XY]
+    return dict(at=np.stack([colour_at, place_at, last_at], 1),
+                target=np.concatenate([b_xy, g_xy, b_xy, g_xy], 1).astype(np.float32))
 
 
 def to_model_inputs(vision: np.ndarray, instr: np.ndarray, agent: np.ndarray | None = None, device="cpu"):

@@ -17,7 +17,7 @@ import train
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the smallest budget that runs the whole path; lr and cue strength given, as the resume test changes them
 TINY = ["--steps", "2", "--n-demos", "2", "--eval-episodes", "2", "--methods", "baseline", "--seeds", "0",
-        "--workers", "1", "--lr", "0.001", "--cue-strength", "1.0"]
+        "--workers", "1", "--lr", "0.001", "--cue-strength", "1.0", "--no-pretrain"]
 
 
 @pytest.fixture(autouse=True)
@@ -102,7 +102,7 @@ def test_workers_are_capped_at_the_machines_cores(monkeypatch, capsys):
 def test_quick_sets_its_budgets_only_where_no_flag_was_given():
     runs = lambda args: [(c.mode, c.seed) for c in args.cfgs]
     q = train.parse_args(["--quick"])
-    assert (q.base.steps, q.base.n_demos, q.base.eval_episodes) == (60, 40, 8)
+    assert (q.base.steps, q.base.n_demos, q.base.eval_episodes, q.base.pretrain_steps) == (60, 40, 8, 100)
     assert runs(q) == [("baseline", 0), ("langforce", 0)]
     q = train.parse_args(["--quick", "--steps", "5", "--seeds", "3,4", "--eval-episodes", "3"])
     assert (q.base.steps, q.base.n_demos, q.base.eval_episodes) == (5, 40, 3)
@@ -131,8 +131,8 @@ def test_help_states_what_quick_sets_and_how_long_it_takes(capsys):
         train.parse_args(["--help"])
     assert e.value.code == 0
     text = " ".join(capsys.readouterr().out.split()).replace("- ", "-")  # argparse wraps the lines, at hyphens too
-    assert ("sets --steps 60, --n-demos 40, --eval-episodes 8, --seeds 0, --methods baseline,langforce, except "
-            "the flags given explicitly; takes") in text
+    assert ("sets --steps 60, --n-demos 40, --eval-episodes 8, --seeds 0, --methods baseline,langforce, "
+            "--pretrain-steps 100, except the flags given explicitly; takes") in text
     assert (f"takes {train.QUICK_SECONDS} on a busy 2-core machine; goal-driven data unless --ambiguous, every "
             f"success 0.00 at these budgets (it checks the path, not the policy)") in text
     readme = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
@@ -152,7 +152,7 @@ def test_resume_refuses_stored_runs_made_with_other_settings(capsys):
     table = lambda out: [line for line in out.splitlines() if line.startswith("|")]
     assert table(capsys.readouterr().out) == table(first)
 
-    run = "x/deterministic_rho0/baseline_s0"
+    run = "x/scratch_deterministic_rho0/baseline_s0"
     assert usage_error(TINY + ["--out", "x", "--resume", "--lr", "0.5", "--cue-strength", "0.5"], capsys) == (
         f"train.py: error: --resume: {run}/metrics.json was made with other settings: cue_strength 1.0 there, "
         "0.5 now; lr 0.001 there, 0.5 now. Give another --out, or run without --resume to redo it")

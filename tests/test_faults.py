@@ -17,8 +17,8 @@ from machinery import folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--steps", "2", "--n-demos", "2", "--eval-episodes", "2", "--methods", "baseline", "--seeds", "0",
-        "--workers", "1", "--lr", "0.001", "--cue-strength", "1.0"]
-RUN = "x/deterministic_rho0/baseline_s0"
+        "--workers", "1", "--lr", "0.001", "--cue-strength", "1.0", "--no-pretrain"]
+RUN = "x/scratch_deterministic_rho0/baseline_s0"
 
 
 @pytest.fixture(autouse=True)
@@ -130,10 +130,10 @@ def test_ctrl_c_checkpoints_the_runs_in_flight_and_prints_the_resume_line():
     import signal
     import time
     argv = ["--steps", "100000", "--batch-size", "2", "--n-demos", "2", "--eval-episodes", "2", "--methods",
-            "baseline", "--seeds", "0,1", "--workers", "2", "--out", "x"]
+            "baseline", "--seeds", "0,1", "--workers", "2", "--out", "x", "--no-pretrain"]
     p = subprocess.Popen([sys.executable, os.path.join(ROOT, "train.py"), *argv], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, start_new_session=True)
-    ckpts = [f"x/deterministic_rho0/baseline_s{s}/checkpoint.pt" for s in (0, 1)]
+    ckpts = [f"x/scratch_deterministic_rho0/baseline_s{s}/checkpoint.pt" for s in (0, 1)]
     while not all(os.path.exists(c) for c in ckpts) and p.poll() is None:
         time.sleep(0.2)
     os.killpg(p.pid, signal.SIGINT)
