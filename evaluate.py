@@ -40,6 +40,10 @@ sampling noise, so that the same seed gives the same number:
    success with no cue and the words rate on cf_both. Chance as in 1 and 2.
 7. Caption NLL (`caption_nll`): the NLL per token of true held-out captions in the plain branch [v, l]:
    how much of its (stand-in) pretrained language the backbone kept (claim C8). Chance log |V|.
+8. What the backbone keeps of pretrain.py's pretraining (`kept_measures`, `pre_*` before post-training):
+   `grounding_mse`, a refitted linear readout's error from the word states to the named objects' (x, y)
+   (chance `grounding_chance`), and `lm_nll_token`, the LM's NLL of words independent of the scene
+   (floor `lm_nll_floor`, the language's own entropy).
 
 `EvalConfig` holds what the measures need: the world, the chunk length and the evaluation budget;
 train.RunConfig extends it with the model and the training budget. The closed loop itself is `rollout`:
