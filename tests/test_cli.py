@@ -117,7 +117,7 @@ def test_help_states_what_quick_sets_and_how_long_it_takes(capsys):
     assert e.value.code == 0
     text = " ".join(capsys.readouterr().out.split()).replace("- ", "-")  # argparse wraps the lines, at hyphens too
     assert ("sets --steps 60, --n-demos 40, --eval-episodes 8, --seeds 0, --methods baseline,langforce, "
-            "--pretrain-steps 100, except the flags given explicitly; takes") in text
+            "--pretrain-steps 100, --max-steps 20, except the flags given explicitly; takes") in text
     assert (f"takes {train.QUICK_SECONDS} on a busy 2-core machine; goal-driven data unless --ambiguous, every "
             f"success 0.00 at these budgets (it checks the path, not the policy)") in text
     readme = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
