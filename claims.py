@@ -45,7 +45,8 @@ from machinery import folders, pool, report
 from train import RunConfig
 
 WORLD = dict(cue_kind="goal_block", pretrain=True)  # the grounded backbone: whatever pretrain.py gives `pretrain`
-BUDGET = dict(steps=1500, cmi_scenes=0, guidance=True, guided_full=True)  # issue 27's table; 100 episodes
+# issue 27's budget (100 episodes, the default) and issue 26's post-training recipe on the grounded backbone
+BUDGET = dict(steps=1500, lr=2e-3, backbone_lr=3e-4, cmi_scenes=0, guidance=True, guided_full=True)
 RHOS = (0.0, 0.1, 0.3)       # graded data, rho 0 first
 SEEDS = tuple(range(8))      # MIN_SEEDS; where a verdict's interval straddles 0, seeds 8-15 follow
 ARMS = {                     # the trained arms, in the run order of the pre-registration
