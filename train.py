@@ -8,8 +8,8 @@
     torchrun --nproc_per_node N train.py ...   each run as one policy across N processes
 
 Stages: expert data (toy_data.py, or a LeRobot folder); the stand-in VLM's pretraining, one backbone for
-every method (pretrain.py; --no-pretrain starts from scratch); post-training in one of the modes of langforce.py (`train_policy`); every measure of
-evaluate.py (`run_one`). Every setting is a field of config.RunConfig and a flag (machinery/flags.py).
+every method (pretrain.py; --no-pretrain starts from scratch); post-training in one of the modes of
+langforce.py (`train_policy`); every measure of evaluate.py (`run_one`). Every setting is a field of config.RunConfig and a flag (machinery/flags.py).
 Under torchrun `--batch-size` is the global batch, split over the ranks; rank 0 alone writes and evaluates.
 """
 
