@@ -302,7 +302,8 @@ def report(results: list[dict], run_dirs: list[str], out_dir: str, title: str, w
             f"'choice' columns: open-loop task choice of the first chunk (evaluate.task_choice), pairwise, "
             f"chance 0.5: ID = instructed task in distribution; CF = counterfactual scenes whose cue contradicts "
             f"both block and goal of the words (words: the instructed task chosen; scene: the cue's task chosen); "
-            f"no-cue / novel-cue = out of distribution, only the words tell the task. 'success' columns: closed loop. NLL l|v: nats/token.\n\n"
+            f"no-cue / novel-cue = out of distribution, only the words tell the task. 'success' columns: closed "
+            f"loop. NLL l|v: nats/token.\n\n"
             + "\n".join(f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in plots) + "\n")
     atomic_write(os.path.join(out_dir, "results.md"), lambda p: open(p, "w").write(text))
     return table
