@@ -38,6 +38,7 @@ import time
 import numpy as np
 import torch
 
+import config
 import evaluate
 import pretrain
 import train
@@ -142,10 +143,12 @@ def pending(runs, results: str = STUDY_DIR) -> list[tuple[str, float, int]]:
         if not os.path.exists(path):
             todo.append((arm, rho, seed))
             continue
-        stored, want = json.load(open(path))["config"], run_config(arm, rho, seed).saved()
-        if stored != want:
-            raise ValueError(f"{path} holds a run of other settings ({folders.config_diff(stored, want)}): move it "
-                             f"aside, or give this study's arms, rhos and seeds")
+        stored, want = json.load(open(path))["config"], run_config(arm, rho, seed)
+        # compared as configs, value by value: a default that changes later leaves a stored run the same run
+        if config.from_stored(stored, path) != want:
+            diff = folders.config_diff(dataclasses.asdict(config.from_stored(stored, path)), dataclasses.asdict(want))
+            raise ValueError(f"{path} holds a run of other settings ({diff}): move it aside, or give this study's "
+                             f"arms, rhos and seeds")
     return todo
 
 

@@ -136,8 +136,12 @@ def test_the_study_skips_what_is_there_and_runs_the_rest(tmp_path, monkeypatch):
     other = record("baseline", 0.0, 1, 0.9, 0.5, 0.8)
     other["config"] = dict(other["config"], steps=99)
     write(results, other)
-    with pytest.raises(ValueError, match="baseline_rho0_s1.json holds a run of other settings"):
+    with pytest.raises(ValueError, match=r"baseline_rho0_s1.json holds a run of other settings \(steps 99 there, "):
         claims.pending(runs, results)
+    same = record("baseline", 0.0, 1, 0.9, 0.5, 0.8)  # the same run stored with a field at its default spelt out
+    same["config"] = dict(same["config"], ema=0.0)
+    write(results, same)
+    assert claims.pending(runs, results) == []  # every seed there, s1 read as the same run
 
 
 def test_the_report_from_synthetic_files(tmp_path):
