@@ -390,9 +390,10 @@ def grounding_scenes(env_cfg, n_scenes: int, seed: int, obs: str, moved: float =
 def free_instructions(env_cfg, n: int, rng: np.random.Generator) -> np.ndarray:
     """(n, L) ids of instructions whose task and template are uniform and independent of any scene."""
     names = toy_env.task_names(env_cfg)
-    table = np.stack([[toy_env.encode_instruction(toy_env.instruction_text(t, p)) for p in range(len(toy_env.TEMPLATES))]
+    n_p = len(toy_env.TEMPLATES)
+    table = np.stack([[toy_env.encode_instruction(toy_env.instruction_text(t, p)) for p in range(n_p)]
                       for t in names])                                             # (n_tasks, templates, L)
-    return table[rng.integers(env_cfg.n_tasks, size=n), rng.integers(len(toy_env.TEMPLATES), size=n)]
+    return table[rng.integers(env_cfg.n_tasks, size=n), rng.integers(n_p, size=n)]
 
 
 def grounding_targets(rows: np.ndarray, ids: np.ndarray, n_blocks: int) -> dict:

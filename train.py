@@ -10,11 +10,12 @@
 (The claims study and the cue calibration sit on top of this file: `python claims.py [--calibrate]`.)
 
 Stages: expert data (toy_env.py, or a LeRobot folder: lerobot.py); the stand-in VLM's pretraining, one
-backbone for every method (pretrain.py; --no-pretrain starts from scratch); post-training in one of the four modes of langforce.py (`train_policy`); every
-measure of evaluate.py (`run_one`). Runs go to parallel one-thread processes (runs.py); report.py gives
-each measure's mean and 95% interval over seeds. Every setting is a field of config.RunConfig and a flag,
-its help the field's comment. Under torchrun `--batch-size` is the global batch, split over the ranks;
-rank 0 alone writes and evaluates (README, "More than one GPU").
+backbone for every method (pretrain.py; --no-pretrain starts from scratch); post-training in one of the four
+modes of langforce.py (`train_policy`); every measure of evaluate.py (`run_one`). Runs go to parallel
+one-thread processes (runs.py); report.py gives each measure's mean and 95% interval over seeds. Every
+setting is a field of config.RunConfig and a flag, its help the field's comment. Under torchrun
+`--batch-size` is the global batch, split over the ranks; rank 0 alone writes and evaluates (README, "More
+than one GPU").
 """
 
 import argparse
