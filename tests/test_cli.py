@@ -136,7 +136,7 @@ def test_help_states_what_quick_sets_and_how_long_it_takes(capsys):
     assert (f"takes {train.QUICK_SECONDS} on a busy 2-core machine; goal-driven data unless --ambiguous, every "
             f"success 0.00 at these budgets (it checks the path, not the policy)") in text
     readme = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
-    assert "`python train.py --quick` 291 s as written (its default 2 workers)" in readme
+    assert f"`python train.py --quick` {train.QUICK_SECONDS}" in readme
     assert "every success it prints is 0.00, as expected at that budget" in readme
 
 
