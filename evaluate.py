@@ -40,12 +40,11 @@ sampling noise, so that the same seed gives the same number:
    success with no cue and the words rate on cf_both (with guided_full also ID success and cf_both's scene
    rate). A baseline trained with a null instruction (p_null > 0, NOTE: beyond the paper) is guided the same
    way with the null as the negative. Chance as in 1 and 2.
-7. Caption NLL (`caption_nll`): the NLL per token of true held-out captions in the plain branch [v, l]:
-   how much of its (stand-in) pretrained language the backbone kept (claim C8). Chance log |V|.
-8. What the backbone keeps of pretrain.py's pretraining (`kept_measures`, `pre_*` before post-training):
+7. What the backbone keeps of pretrain.py's pretraining (`kept_measures`, `pre_*` before post-training):
    `grounding_mse`, a refitted linear readout's error from the word states to the named objects' (x, y)
    (chance `grounding_chance`), and `lm_nll_token`, the LM's NLL of words independent of the scene
-   (floor `lm_nll_floor`, the language's own entropy).
+   (floor `lm_nll_floor`, the language's own entropy): the paper's claim that the LLR keeps the VLM's
+   language (Sec. on language after post-training).
 
 `EvalConfig` holds what the measures need: the world, the chunk length and the evaluation budget;
 train.RunConfig extends it with the model and the training budget. The closed loop itself is `rollout`:
@@ -65,7 +64,7 @@ import toy_env
 from config import EvalConfig
 from langforce import LangForcePolicy
 from tiny_vlm import TinyVLM
-from toy_data import SEEDS, caption_dataset, load_data, to_model_inputs
+from toy_data import SEEDS, load_data, to_model_inputs
 
 
 # -----------------------------------------------------------------------------
@@ -276,16 +275,6 @@ def conditional_mi(policy, cfg: EvalConfig, n_scenes: int, seed: int = SEEDS["cm
     return dict(cmi_nats=cmi, cmi_frac=cmi / math.log(n_l))
 
 
-def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0, obs: str = "objects") -> float:
-    """Held-out caption NLL (nats/token): how much of its 'pretrained' language a backbone kept (C8)."""
-    images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cue_strength),
-                                       n_scenes, seed=SEEDS["heldout_captions"], obs=obs)
-    with torch.no_grad():
-        x, ids, mask, _ = to_model_inputs(images, captions, device=next(backbone.parameters()).device)
-        out = backbone.forward_branch(x, ids, mask, None, "plain")
-    return float(-(out.instr_logp.sum() / mask.sum()))
-
-
 # -----------------------------------------------------------------------------
 # what post-training keeps of the stand-in VLM's pretraining: grounding and the instruction language
 
@@ -387,7 +376,6 @@ def all_measures(policy, cfg: EvalConfig, pretrained: str | None = None) -> dict
                 m[f"guided_w{w:g}_cf_both_scene"] = rate(cf, lambda e: e["completed"] == e["cue_task"])
                 m[f"guided_w{w:g}_id_success"] = rate(closed_loop(policy, cfg, "train", guidance=w),
                                                       lambda e: e["success"])
-    m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength, obs=cfg.obs)
     m.update(backbone_kept(policy, cfg, pretrained))
     return m
 

@@ -2,9 +2,10 @@
 
 `expert_action` solves the instructed task; `generate_dataset` records its successful episodes as training
 arrays (one row per visited state, the next `horizon` actions as the chunk), cached in the data folder by a
-hash of every setting; `caption_dataset` gives scenes with true captions. Demonstrations and evaluation
-scenes come from disjoint seed ranges (`demo_seeds`, `eval_seeds`), and every fixed seed of the project is
-in `SEEDS`. `to_model_inputs` turns arrays into the policy's tensors.
+hash of every setting. Demonstrations and evaluation scenes come from disjoint seed ranges (`demo_seeds`,
+`eval_seeds`), and every fixed seed of the project is in `SEEDS`. The pretraining's scenes and words
+(`grounding_scenes`, `free_instructions`, `grounding_targets`) are here too. `to_model_inputs` turns arrays
+into the policy's tensors.
 """
 import hashlib
 import json
@@ -38,8 +39,6 @@ SEEDS = dict(
     closed_loop=0,         # eval_seeds: closed-loop success, the task choice, the filmstrip and video
     cmi_scenes=9,          # eval_seeds: the ambiguous scenes of evaluate.conditional_mi
     gym_loop_check=500,    # eval_seeds: benchmarks/check_gym_loop.py, scenes no measure uses
-    captions=777,          # eval_seeds: the pretraining captions (pretrain.pretrain_backbone)
-    heldout_captions=778,  # eval_seeds: evaluate.caption_nll
     grounding=779,         # eval_seeds: the pretraining scenes (pretrain.pretrain_backbone)
     probe_fit=780,         # eval_seeds: the scenes evaluate.kept_measures fits its grounding readout on
     probe_test=781,        # eval_seeds: the scenes it measures that readout and the LM's NLL on
@@ -218,25 +217,6 @@ def load_data(cfg, n_demos: int, seed: int) -> dict:
     """The expert demonstrations of a run's world (cfg: a config.EvalConfig), from the data folder's cache."""
     return generate_dataset(cfg.env_config(), n_demos=n_demos, horizon=cfg.horizon, seed=seed,
                             cache_dir=data_dir(), progress=False)
-
-
-def caption_dataset(env_cfg, n_scenes: int, seed: int, obs: str = "objects") -> tuple[np.ndarray, np.ndarray]:
-    """Scenes (their `obs` observation) and true captions, e.g. "the blue block right the red block
-    left": each block, in random order, with the goal zone it lies nearest to. The cue is drawn but no
-    word describes it."""
-    env, rng = PushEnv(env_cfg), np.random.default_rng(seed)
-    names = [b for b, _ in task_names(env_cfg)[::env_cfg.n_goals]]
-    images, captions = [], []
-    for s in eval_seeds(seed, n_scenes):
-        o, _ = env.reset(seed=s)
-        st = env.get_state()
-        words = []
-        for b in rng.permutation(env_cfg.n_blocks):
-            g = int(np.argmin(np.linalg.norm(st.goals - st.blocks[b, :2], axis=1)))
-            words += ["the", names[b], "block", GOAL_NAMES[g]]
-        images.append(o[obs])
-        captions.append(encode_instruction(" ".join(words)))
-    return np.stack(images), np.stack(captions)
 
 
 # grounding scenes and scene-free instructions: what pretrain.py teaches and evaluate.kept_measures reads

@@ -1,4 +1,4 @@
-"""evaluate.py: the measures against what an oracle must score, and the captions against the scene."""
+"""evaluate.py: the measures against what an oracle must score."""
 import numpy as np
 import pytest
 
@@ -6,20 +6,8 @@ import toy_data
 import toy_env
 from config import EvalConfig
 from evaluate import expert_chunk, rollout, task_choice
-from toy_data import caption_dataset, eval_seeds, expert_action
+from toy_data import eval_seeds, expert_action
 from toy_env import PAD_ID, EnvConfig, PushEnv, parse_instruction
-
-
-def test_captions_are_true_of_the_scene():
-    images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous"), 5, seed=3)
-    env = toy_env.PushEnv(toy_env.EnvConfig(regime="ambiguous"))
-    for s, cap in zip(toy_data.eval_seeds(3, 5), captions):
-        env.reset(seed=s)
-        st, words = env.get_state(), toy_env.detokenize(cap).split()
-        for i in range(0, len(words), 4):  # "the <colour> block <goal>"
-            b = toy_env.BLOCK_NAMES.index(words[i + 1])
-            dists = [np.hypot(*(st.blocks[b, :2] - g)) for g in st.goals]
-            assert toy_env.GOAL_NAMES[int(np.argmin(dists))] == words[i + 3]
 
 
 @pytest.mark.parametrize("follow", ["words", "scene"])
@@ -135,7 +123,7 @@ def test_the_fixed_scene_seeds_are_pairwise_disjoint_and_the_measures_use_them(m
     used = {(space, base) for space, base in asked}
     assert used <= {("demo_seeds", scene["heldout_demos"])} | {("eval_seeds", b) for b in scene.values()}
     assert {b for s, b in used if s == "eval_seeds"} >= {scene["closed_loop"], scene["cmi_scenes"],
-                                                          scene["heldout_captions"]}
+                                                          scene["probe_fit"], scene["probe_test"]}
     # the sets themselves: every base owns its own block of episode seeds, evaluation above all demos
     n = toy_data._SEEDS_PER_BASE
     sets = {"train (largest run seed)": set(toy_data.demo_seeds(scene["heldout_demos"] - 1, 50)),
