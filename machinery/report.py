@@ -164,6 +164,8 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
         seeds = sorted({r["config"]["seed"] for r in results})
         for r in results:
             pts = [(e["step"], e["id_success"]) for e in r["log"] if "id_success" in e]
+            if "id_success" in r and (not pts or pts[-1][0] != r["config"]["steps"]):  # the final evaluation ends it
+                pts.append((r["config"]["steps"], r["id_success"]))
             k = seeds.index(r["config"]["seed"])  # each seed its own line style and marker, each method its colour
             ax.plot(*zip(*pts), marker="osD^v"[k % 5], ms=3, ls=SEED_STYLES[k % len(SEED_STYLES)],
                     color=colors[r["config"]["mode"]], label=f"{r['config']['mode']} seed {r['config']['seed']}")

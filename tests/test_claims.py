@@ -127,7 +127,7 @@ def test_the_study_skips_what_is_there_and_runs_the_rest(tmp_path, monkeypatch):
     monkeypatch.setattr(claims.pretrain, "pretrain_backbone", lambda cfg: "grounded.pt")
     runs = claims.plan(["baseline"], (0.0,), (0, 1, 2))
     written = claims.run_study(runs, workers=1, runs_dir=str(tmp_path / "runs"), results=results)
-    assert ran == [("baseline", s, "goal_block", claims.BUDGET["steps"], True, "grounded.pt") for s in (1, 2)]
+    assert ran == [("baseline", s, "goal_block", claims.RunConfig().steps, True, "grounded.pt") for s in (1, 2)]
     assert written == [claims.result_path("baseline", 0.0, s, results) for s in (1, 2)]
     stored = json.load(open(written[0]))
     assert stored["measures"]["cf_both_words"] == 0.3 and stored["curve"] == [[1000, 0.4]]

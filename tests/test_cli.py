@@ -119,7 +119,7 @@ def test_default_folders_differ_wherever_the_settings_differ():
     assert out("--ambiguous") == os.path.join("runs", "ambiguous")
     qwen = out("--backbone", "qwen3vl-tiny", "--obs", "pixels", "--quick")
     assert qwen == os.path.join("runs", "deterministic_backbone-qwen3vl-tiny_obs-pixels_quick")
-    assert out("--quick", "--steps", "61") != out("--quick") != out("--quick", "--lr", "0.002")
+    assert out("--quick", "--steps", "61") != out("--quick") != out("--quick", "--lr", "0.003")
     assert out("--methods", "baseline") == out("--seeds", "3") == os.path.join("runs", "deterministic")
     long = out(*[a for k in ("lr", "n-layers", "head-depth", "n-demos", "eval-episodes", "n-action-steps")
                  for a in (f"--{k}", "3")])

@@ -152,7 +152,7 @@ def test_no_literal_default_of_a_config_field_appears_twice_in_the_code():
 
 
 @pytest.mark.parametrize("text", ["GRID = dict(lam=0.3, steps=10)\n", "if (cfg.lam, cfg.beta) == (0.3, 0.1):\n    pass\n",
-                                  "d = {'beta': 0.1}\n", "c = RunConfig(steps=4000)\n", "h = DiTConfig(depth=4)\n",
+                                  "d = {'beta': 0.1}\n", "c = RunConfig(steps=1500)\n", "h = DiTConfig(depth=4)\n",
                                   "class RunConfig:\n    lam: float = 0.3\n"])
 def test_the_scan_finds_a_restated_default(tmp_path, text):
     (tmp_path / "x.py").write_text(text)

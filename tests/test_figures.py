@@ -54,6 +54,22 @@ def test_every_seed_has_its_own_line_style_and_the_bars_name_their_methods_with_
                                                     "the cue names another block and goal"]
 
 
+def test_a_learning_curve_ends_at_the_final_evaluation(saved):
+    """With --eval-every 1000 and 1500 steps the log holds one curve point; the run's final ID success, on
+    the same scenes, is the curve's last point (and is not added twice when the log already ends there)."""
+    rng = np.random.default_rng(0)
+    short = dict(result("baseline", 0, rng), id_success=0.85)
+    short["config"] = dict(short["config"], steps=45)
+    ends = dict(result("baseline", 1, rng), id_success=0.5)
+    ends["config"] = dict(ends["config"], steps=30)
+    report.plot_results([short, ends], ".")
+    lines = {line.get_label(): line for line in saved["success_curves.png"].axes[0].get_lines()}
+    assert list(lines["baseline seed 0"].get_xdata()) == [10, 20, 30, 45]
+    assert lines["baseline seed 0"].get_ydata()[-1] == 0.85
+    assert list(lines["baseline seed 1"].get_xdata()) == [10, 20, 30]
+    assert lines["baseline seed 1"].get_ydata()[-1] == ends["log"][-1]["id_success"]
+
+
 def test_the_filmstrip_holds_its_key_and_each_rows_outcome(saved):
     env = toy_env.PushEnv(toy_env.EnvConfig(split="cf_both"), render_mode="rgb_array")
     env.reset(seed=0)
