@@ -14,7 +14,9 @@ sampling noise, so that the same seed gives the same number:
 2. Counterfactual rates (`cf_block_words`, `cf_block_scene`, ... `cf_both_scene`): on scenes whose cue
    names another task than the words (another block, another goal, or both),
      words = P(first task done = instructed task),   scene = P(first task done = cue's task).
-   Chance 1/n each; a policy that follows the vision shortcut has scene > words.
+   Chance 1/n each; a policy that follows the vision shortcut has scene > words. On cf_both, the mixed
+   outcomes (`cf_both_block_words`, `cf_both_goal_words`): the words' block in the cue's goal, and the
+   cue's block in the words' goal (task t is block t // n_goals, goal t % n_goals), chance 1/n each.
 3. Task choice, open loop (`task_choice`, `choice_<split>_words`, `choice_cf_*_scene`): the first sampled
    chunk a^ of each scene against the expert's first chunks a*_t of every task t (`expert_chunk`),
      d_t = mean_(k, i) (a^_ki - a*_t,ki)^2,
@@ -193,6 +195,15 @@ def rate(episodes, key) -> float:
     return float(np.mean([key(e) for e in episodes]))
 
 
+def mixed_outcomes(episodes, n_goals: int) -> dict:
+    """cf_both's two mixed outcomes: the first task done is the words' block in the cue's goal, or the
+    cue's block in the words' goal."""
+    def done(e, block_of, goal_of):
+        return e["completed"] == e[block_of] // n_goals * n_goals + e[goal_of] % n_goals
+    return dict(cf_both_block_words=rate(episodes, lambda e: done(e, "task", "cue_task")),
+                cf_both_goal_words=rate(episodes, lambda e: done(e, "cue_task", "task")))
+
+
 def task_choice(act, cfg: EvalConfig, split: str, seed: int = SEEDS["closed_loop"], min_gap: float = 0.25) -> dict:
     """Open loop, the first chunk of each scene: which task does it set out to do? Cheap, and informative
     where closed-loop success is at the floor.
@@ -354,6 +365,7 @@ def all_measures(policy, cfg: EvalConfig, pretrained: str | None = None) -> dict
     for s in ("cf_block", "cf_goal", "cf_both"):
         m[f"{s}_words"] = rate(ep[s], lambda e: e["completed"] == e["task"])
         m[f"{s}_scene"] = rate(ep[s], lambda e: e["completed"] == e["cue_task"])
+    m.update(mixed_outcomes(ep["cf_both"], cfg.env_config().n_goals))
     for s in ("ood_nocue", "ood_novel"):
         m[f"{s}_success"] = rate(ep[s], lambda e: e["success"])
     for o in ("blank", "shuffled"):
