@@ -14,7 +14,9 @@ sampling noise, so that the same seed gives the same number:
 2. Counterfactual rates (`cf_block_words`, `cf_block_scene`, ... `cf_both_scene`): on scenes whose cue
    names another task than the words (another block, another goal, or both),
      words = P(first task done = instructed task),   scene = P(first task done = cue's task).
-   Chance 1/n each; a policy that follows the vision shortcut has scene > words.
+   Chance 1/n each; a policy that follows the vision shortcut has scene > words. On cf_both, the mixed
+   outcomes (`cf_both_block_words`, `cf_both_goal_words`): the words' block in the cue's goal, and the
+   cue's block in the words' goal (task t is block t // n_goals, goal t % n_goals), chance 1/n each.
 3. Task choice, open loop (`task_choice`, `choice_<split>_words`, `choice_cf_*_scene`): the first sampled
    chunk a^ of each scene against the expert's first chunks a*_t of every task t (`expert_chunk`),
      d_t = mean_(k, i) (a^_ki - a*_t,ki)^2,
@@ -40,12 +42,11 @@ sampling noise, so that the same seed gives the same number:
    success with no cue and the words rate on cf_both (with guided_full also ID success and cf_both's scene
    rate). A baseline trained with a null instruction (p_null > 0, NOTE: beyond the paper) is guided the same
    way with the null as the negative. Chance as in 1 and 2.
-7. Caption NLL (`caption_nll`): the NLL per token of true held-out captions in the plain branch [v, l]:
-   how much of its (stand-in) pretrained language the backbone kept (claim C8). Chance log |V|.
-8. What the backbone keeps of pretrain.py's pretraining (`kept_measures`, `pre_*` before post-training):
+7. What the backbone keeps of pretrain.py's pretraining (`kept_measures`, `pre_*` before post-training):
    `grounding_mse`, a refitted linear readout's error from the word states to the named objects' (x, y)
    (chance `grounding_chance`), and `lm_nll_token`, the LM's NLL of words independent of the scene
-   (floor `lm_nll_floor`, the language's own entropy).
+   (floor `lm_nll_floor`, the language's own entropy): the paper's claim that the LLR keeps the VLM's
+   language (Sec. on language after post-training).
 
 `EvalConfig` holds what the measures need: the world, the chunk length and the evaluation budget;
 train.RunConfig extends it with the model and the training budget. The closed loop itself is `rollout`:
@@ -65,7 +66,7 @@ import toy_env
 from config import EvalConfig
 from langforce import LangForcePolicy
 from tiny_vlm import TinyVLM
-from toy_data import SEEDS, caption_dataset, load_data, to_model_inputs
+from toy_data import SEEDS, load_data, to_model_inputs
 
 
 # -----------------------------------------------------------------------------
@@ -194,6 +195,15 @@ def rate(episodes, key) -> float:
     return float(np.mean([key(e) for e in episodes]))
 
 
+def mixed_outcomes(episodes, n_goals: int) -> dict:
+    """cf_both's two mixed outcomes: the first task done is the words' block in the cue's goal, or the
+    cue's block in the words' goal."""
+    def done(e, block_of, goal_of):
+        return e["completed"] == e[block_of] // n_goals * n_goals + e[goal_of] % n_goals
+    return dict(cf_both_block_words=rate(episodes, lambda e: done(e, "task", "cue_task")),
+                cf_both_goal_words=rate(episodes, lambda e: done(e, "cue_task", "task")))
+
+
 def task_choice(act, cfg: EvalConfig, split: str, seed: int = SEEDS["closed_loop"], min_gap: float = 0.25) -> dict:
     """Open loop, the first chunk of each scene: which task does it set out to do? Cheap, and informative
     where closed-loop success is at the floor.
@@ -276,16 +286,6 @@ def conditional_mi(policy, cfg: EvalConfig, n_scenes: int, seed: int = SEEDS["cm
     return dict(cmi_nats=cmi, cmi_frac=cmi / math.log(n_l))
 
 
-def caption_nll(backbone, n_scenes: int = 256, cue_strength: float = 1.0, obs: str = "objects") -> float:
-    """Held-out caption NLL (nats/token): how much of its 'pretrained' language a backbone kept (C8)."""
-    images, captions = caption_dataset(toy_env.EnvConfig(regime="ambiguous", cue_strength=cue_strength),
-                                       n_scenes, seed=SEEDS["heldout_captions"], obs=obs)
-    with torch.no_grad():
-        x, ids, mask, _ = to_model_inputs(images, captions, device=next(backbone.parameters()).device)
-        out = backbone.forward_branch(x, ids, mask, None, "plain")
-    return float(-(out.instr_logp.sum() / mask.sum()))
-
-
 # -----------------------------------------------------------------------------
 # what post-training keeps of the stand-in VLM's pretraining: grounding and the instruction language
 
@@ -365,6 +365,7 @@ def all_measures(policy, cfg: EvalConfig, pretrained: str | None = None) -> dict
     for s in ("cf_block", "cf_goal", "cf_both"):
         m[f"{s}_words"] = rate(ep[s], lambda e: e["completed"] == e["task"])
         m[f"{s}_scene"] = rate(ep[s], lambda e: e["completed"] == e["cue_task"])
+    m.update(mixed_outcomes(ep["cf_both"], cfg.env_config().n_goals))
     for s in ("ood_nocue", "ood_novel"):
         m[f"{s}_success"] = rate(ep[s], lambda e: e["success"])
     for o in ("blank", "shuffled"):
@@ -387,7 +388,6 @@ def all_measures(policy, cfg: EvalConfig, pretrained: str | None = None) -> dict
                 m[f"guided_w{w:g}_cf_both_scene"] = rate(cf, lambda e: e["completed"] == e["cue_task"])
                 m[f"guided_w{w:g}_id_success"] = rate(closed_loop(policy, cfg, "train", guidance=w),
                                                       lambda e: e["success"])
-    m["caption_nll"] = caption_nll(policy.backbone, cue_strength=cfg.cue_strength, obs=cfg.obs)
     m.update(backbone_kept(policy, cfg, pretrained))
     return m
 
