@@ -463,10 +463,9 @@ def report_markdown(records: list[dict], figure: str | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_words(records: list[dict], path: str) -> str:
-    """cf_both words rate per seed per arm, one panel per rho; hollow markers: seeds below the gate."""
-    import matplotlib
-    matplotlib.use("Agg")
+def words_figure(records: list[dict]):
+    """cf_both words rate per seed per arm, one panel per rho; hollow markers: seeds below the gate. The
+    figure, on whatever matplotlib backend is current (notebook 03 shows it inline)."""
     import matplotlib.pyplot as plt
     rhos = sorted({r["rho"] for r in records})
     fig, axes = plt.subplots(1, len(rhos), figsize=(4 + 3 * len(rhos), 3.6), squeeze=False)
@@ -483,6 +482,15 @@ def plot_words(records: list[dict], path: str) -> str:
         ax.set_title(f"rho {rho:g}")
         ax.set_ylabel("cf_both words rate")
     fig.tight_layout()
+    return fig
+
+
+def plot_words(records: list[dict], path: str) -> str:
+    """words_figure written to `path` (a png), off screen."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig = words_figure(records)
     folders.atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
     plt.close(fig)
     return path
