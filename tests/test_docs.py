@@ -116,3 +116,15 @@ def test_ci_runs_every_tier_of_the_tests():
     assert command in readme and command + "\n" in ci
     for m in deselected:
         assert re.search(rf"^python -m pytest -m {m}\b", ci, re.M), f".ci/run does not run the {m} tier"
+
+
+def test_the_starvla_mapping_gives_todays_defaults():
+    """docs/starvla.md maps each run setting to starVLA's key, beside its value here: a number in that
+    column is the RunConfig default (or the stand-in VLM's / the head's, for the fields RunConfig mirrors)."""
+    text = open(os.path.join(ROOT, "docs", "starvla.md")).read()
+    default = train.RunConfig()
+    rows = re.findall(r"^\| `(\w+)`[^|]* \| ([-+.\deE]+) \|", text, flags=re.M)
+    checked = [(name, value) for name, value in rows if hasattr(default, name)]
+    assert len(checked) >= 10, checked  # the table is there and parsed
+    for name, value in checked:
+        assert float(value) == float(getattr(default, name)), f"docs/starvla.md: {name} {value}, default {getattr(default, name)}"
