@@ -24,7 +24,7 @@ import toy_data
 import toy_env
 from dit import DiTConfig
 from langforce import MODES, LangForceConfig
-from machinery.folders import upgrade_stored
+from machinery.folders import FORMER_DEFAULTS, upgrade_config
 from tiny_vlm import VLMConfig
 
 QWEN3VL_PATCH_MERGE = 32  # an image side Qwen3-VL takes is a multiple of patch 16 x merge 2
@@ -188,10 +188,11 @@ class RunConfig(EvalConfig):
 
     def saved(self) -> dict:
         """The config as metrics.json and checkpoints store it and --resume compares it: every field of the
-        first stored format, and the later ones where they differ from their defaults, so that runs stored
-        before those existed still resume and a run at the defaults writes the same bytes as before."""
+        first stored format and of FORMER_DEFAULTS (whose absence means their former default), and the later
+        ones where they differ from their defaults, so that runs stored before those existed still resume."""
         default = RunConfig()
-        return {k: v for k, v in dataclasses.asdict(self).items() if k in FIRST_FORMAT or v != getattr(default, k)}
+        return {k: v for k, v in dataclasses.asdict(self).items()
+                if k in FIRST_FORMAT or k in FORMER_DEFAULTS or v != getattr(default, k)}
 
     @property
     def name(self) -> str:
@@ -237,7 +238,7 @@ def from_stored(stored: dict, source: str) -> RunConfig:
     A key this RunConfig does not know (written by another version) is dropped, and a field of the first
     stored format that is missing takes its default, each with a warning naming the keys; a value this
     version refuses is a ValueError naming the file. Settings renamed since are read under today's names."""
-    stored = upgrade_stored(stored)
+    stored = upgrade_config(stored)
     known = {f.name for f in dataclasses.fields(RunConfig)}
     unknown, missing = sorted(set(stored) - known), sorted(FIRST_FORMAT - set(stored))
     if unknown:

@@ -14,7 +14,7 @@ from typing import Annotated
 import toy_env
 from config import FIRST_FORMAT, MIRRORED, EvalConfig, RunConfig
 from langforce import MODES
-from machinery.folders import upgrade_stored
+from machinery.folders import upgrade_config
 
 NOT_FLAGS = ("mode", "seed", "split")  # --methods and --seeds give the first two; each measure sets its split
 
@@ -66,7 +66,7 @@ def stored_defaults(path: str) -> dict:
         stored = json.load(open(path))
     except (OSError, ValueError) as e:
         raise ValueError(f"--config {path} cannot be read as JSON: {e}") from e
-    stored = upgrade_stored(stored.get("config", stored))
+    stored = upgrade_config(stored.get("config", stored))
     unknown = sorted(set(stored) - {f.name for f in dataclasses.fields(RunConfig)})
     if unknown:
         raise ValueError(f"--config {path} holds settings this RunConfig does not know: {', '.join(unknown)}")

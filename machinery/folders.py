@@ -21,16 +21,25 @@ import torch
 # names of settings and measures that were renamed since runs were first stored: (old, new)
 RENAMED_SETTINGS = {"cmi_states": "cmi_scenes"}
 RENAMED_PREFIXES = {"intent_": "choice_"}  # the open-loop task choice's measures
+# settings whose default changed after runs had been stored without them (a run stores a setting outside its
+# first format only away from its default): a stored config that lacks one was made at the value here, and
+# RunConfig.saved() now always writes them
+FORMER_DEFAULTS = {"backbone_lr": 0.0}
+
+
+def upgrade_config(cfg: dict) -> dict:
+    """A stored config under today's names; a setting of FORMER_DEFAULTS it lacks, at its former default."""
+    return {**FORMER_DEFAULTS, **{RENAMED_SETTINGS.get(k, k): v for k, v in cfg.items()}}
 
 
 def upgrade_stored(stored: dict) -> dict:
-    """A stored run's dict (metrics.json, a checkpoint, or a config alone) under today's names."""
+    """A stored run's dict (metrics.json or a checkpoint) under today's names, its config upgraded."""
     def new(k):
         old = next((p for p in RENAMED_PREFIXES if k.startswith(p)), None)
-        return RENAMED_PREFIXES[old] + k[len(old):] if old else RENAMED_SETTINGS.get(k, k)
+        return RENAMED_PREFIXES[old] + k[len(old):] if old else k
     out = {new(k): v for k, v in stored.items()}
     if isinstance(out.get("config"), dict):
-        out["config"] = upgrade_stored(out["config"])
+        out["config"] = upgrade_config(out["config"])
     return out
 
 

@@ -66,7 +66,10 @@ def one_process(cfg: train.RunConfig, world: int = WORLD) -> tuple[torch.nn.Modu
     policy = train.make_policy(cfg)
     streams = [torch.get_rng_state()] + [torch.Generator().manual_seed(distributed.rank_seed(cfg.seed, r)).get_state()
                                          for r in range(1, world)]
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=0.01)
+    backbone = list(policy.backbone.parameters())  # the backbone at its own rate, the queries and head at lr
+    rest = [p for p in policy.parameters() if all(p is not q for q in backbone)]
+    peaks = (cfg.backbone_lr or cfg.lr, cfg.lr)
+    opt = torch.optim.AdamW([dict(params=backbone, lr=peaks[0]), dict(params=rest, lr=peaks[1])], weight_decay=0.01)
     gen, b, totals = torch.Generator().manual_seed(cfg.seed), cfg.batch_size // world, []
     for step in range(cfg.steps):
         idx = torch.randint(0, len(data["task"]), (cfg.batch_size,), generator=gen).numpy()
@@ -81,8 +84,8 @@ def one_process(cfg: train.RunConfig, world: int = WORLD) -> tuple[torch.nn.Modu
             total += loss.item()
             streams[r] = torch.get_rng_state()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        for g in opt.param_groups:
-            g["lr"] = train.lr_at(step, cfg, cfg.lr)
+        for g, peak in zip(opt.param_groups, peaks):
+            g["lr"] = train.lr_at(step, cfg, peak)
         opt.step()
         totals.append(total)
     return policy, totals
@@ -219,7 +222,7 @@ def test_under_bf16_autocast_the_master_weights_stay_float32_and_keep_updates_be
         tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = train.RunConfig(mode="langforce", regime="ambiguous", steps=1, batch_size=8, n_demos=6, eval_episodes=1,
-                          cmi_scenes=1, eval_every=0, lr=1e-6, bf16=True)
+                          cmi_scenes=1, eval_every=0, lr=1e-6, backbone_lr=1e-6, bf16=True)
     before, after, dtypes = first_step(cfg, monkeypatch)
     assert torch.bfloat16 in dtypes  # autocast ran the matmuls in bf16
     assert {v.dtype for k, v in after.items() if v.is_floating_point()} == {torch.float32}
@@ -278,8 +281,9 @@ def test_fsdp_needs_torchrun_and_a_qwen3vl_backbone(tmp_path, monkeypatch, capsy
 
 
 def test_later_fields_are_stored_only_away_from_their_defaults():
-    # a run at the defaults stores exactly the fields of the first stored format (so older runs still resume)
-    assert set(train.RunConfig().saved()) == config.FIRST_FORMAT
+    # a run at the defaults stores exactly the fields of the first stored format and those whose default
+    # changed since (so older runs still resume, and read as what they were)
+    assert set(train.RunConfig().saved()) == config.FIRST_FORMAT | set(folders.FORMER_DEFAULTS)
     stored = train.RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32).saved()
     assert set(stored) - config.FIRST_FORMAT == {"bf16", "backbone_lr", "arena", "head_width"}
     assert stored["backbone_lr"] == 1e-5 and train.RunConfig(**stored) == \
