@@ -71,10 +71,10 @@ GAIN = 0.15                  # cf_both words rate above the baseline's
 ID_KEPT = 0.05               # ID success at most this far below the baseline's
 EQUIV = 0.15                 # "about equal" band (C1)
 STUDY_DIR = "docs/results/study"
-# a baseline run at BUDGET, one thread, the machine shared with other jobs: `python train.py --cue-kind goal_block
-# --pretrain --steps 1500 --eval-episodes 100 --cmi-scenes 0 --guided-full --methods baseline --seeds 0 --workers 1`
-RUN_SECONDS = ("about 380 s for a baseline (measured once, machine shared: 275 s of training, the rest data and "
-               "evaluation; LangForce arms not measured, about twice the training)")
+# the medians of the study's own result files ("seconds": data, training and evaluation), one thread, the
+# other core busy with another run: 12 baseline, 11 LangForce, 3 vision-only runs, 2-3 of each mechanism arm
+RUN_SECONDS = ("a median of 330 s for a baseline, 260 s for vision-only, 530 s for LangForce and 520-1100 s for "
+               "its mechanism arms (the study's result files, one thread, the other core busy)")
 MEASURES = ("id_success", "cf_both_words", "cf_both_scene", "cf_block_words", "cf_block_scene", "cf_goal_words",
             "cf_goal_scene", "ood_nocue_success", "choice_train_words", "choice_cf_both_words",
             "choice_cf_both_scene", "choice_ood_nocue_words", "nll_post_token", "cf_both_block_words",
