@@ -77,9 +77,9 @@ RUN_SECONDS = ("a median of 330 s for a baseline, 260 s for vision-only, 530 s f
                "its mechanism arms (the study's result files, one thread, the other core busy)")
 MEASURES = ("id_success", "cf_both_words", "cf_both_scene", "cf_block_words", "cf_block_scene", "cf_goal_words",
             "cf_goal_scene", "ood_nocue_success", "choice_train_words", "choice_cf_both_words",
-            "choice_cf_both_scene", "choice_ood_nocue_words", "nll_post_token", "cf_both_block_words",
-            "cf_both_goal_words")
+            "choice_cf_both_scene", "choice_ood_nocue_words", "nll_post_token")
 LATER_MEASURES = ("cf_both_block_words", "cf_both_goal_words")  # added after the first runs: --remeasure
+MEASURES += LATER_MEASURES
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
 CALIBRATION_THRESHOLD = 0.7   # open-loop pairwise task-choice accuracy that counts as "solved" (chance 0.5)
 
@@ -230,7 +230,7 @@ def remeasure(runs, runs_dir: str = "runs/study", results: str = STUDY_DIR, comm
             continue
         if cfg != config.from_stored(record["config"], path):
             raise ValueError(f"{ck} is a run of other settings than {path}: "
-                             f"{folders.config_diff(dataclasses.asdict(cfg), record['config'])}")
+                             f"{folders.config_diff(cfg.saved(), config.from_stored(record['config'], path).saved())}")
         episodes = evaluate.closed_loop(policy, cfg, "cf_both")
         words = evaluate.rate(episodes, lambda e: e["completed"] == e["task"])
         if words != record["measures"]["cf_both_words"]:

@@ -84,7 +84,8 @@ class RunConfig(EvalConfig):
     pretrain_steps: Annotated[int, "steps of that pretraining (pretrain.PretrainConfig), shared by every method"] = 1000
     steps: Annotated[int, "optimizer steps of post-training (closed-loop learning curves: README)"] = 1500
     batch_size: Annotated[int, "B (under torchrun: the global batch)"] = 64
-    lr: Annotated[float, "peak AdamW learning rate of the queries and the head (linear warm-up, cosine decay to 10%)"] = 2e-3
+    lr: Annotated[float, "peak AdamW learning rate of the queries and the head (linear warm-up, cosine decay "
+                         "to 10%)"] = 2e-3
     n_demos: Annotated[int, "expert demonstrations in the training set"] = 1000
     ema: Annotated[float, "largest decay of the evaluated weights' EMA (0: none; Diffusion Policy: 0.9999)"] = 0.0
     eval_every: Annotated[int, "closed-loop ID success every this many steps, into the log (0: only at the end)"] = 1000
@@ -123,8 +124,8 @@ class RunConfig(EvalConfig):
     backbone: Annotated[str, "one of BACKBONES: tiny_vlm.TinyVLM, a tiny random or a real Qwen3-VL"] = "tiny"
     model_id: Annotated[str, "Hugging Face id or local directory for backbone 'qwen3vl'"] = ""
     resize_to: Annotated[int, "backbone 'qwen3vl': resize images to this side first (0: keep 32; 4B needs 32k)"] = 0
-    backbone_lr: Annotated[float, "peak learning rate of the backbone, pretrained: lower than the fresh head's "
-                                   "(0: lr)"] = 3e-4
+    backbone_lr: Annotated[float, "peak learning rate of the pretrained backbone, below the fresh queries' and "
+                                   "head's (0: lr)"] = 3e-4
     bf16: Annotated[bool, "bf16 autocast over float32 weights (the recipe for a real Qwen3-VL on CUDA)"] = False
     fsdp: Annotated[bool, "shard the model over torchrun's ranks with FSDP2 (a Qwen3-VL backbone)"] = False
 

@@ -127,4 +127,5 @@ def test_the_starvla_mapping_gives_todays_defaults():
     checked = [(name, value) for name, value in rows if hasattr(default, name)]
     assert len(checked) >= 10, checked  # the table is there and parsed
     for name, value in checked:
-        assert float(value) == float(getattr(default, name)), f"docs/starvla.md: {name} {value}, default {getattr(default, name)}"
+        assert float(value) == float(getattr(default, name)), \
+            f"docs/starvla.md: {name} {value}, default {getattr(default, name)}"

@@ -138,7 +138,6 @@ def test_the_fixed_scene_seeds_are_pairwise_disjoint_and_the_measures_use_them(m
     assert len(set(scene.values())) == len(scene)  # distinct bases: disjoint blocks of n episodes
 
 
-
 def test_the_mixed_outcomes_of_cf_both_name_the_block_and_the_goal_they_took():
     """On cf_both scenes (the words and the cue differ in block and goal), an episode that pushed the words'
     block into the cue's goal counts for cf_both_block_words, the cue's block into the words' goal for
@@ -150,8 +149,10 @@ def test_the_mixed_outcomes_of_cf_both_name_the_block_and_the_goal_they_took():
     by_name = lambda block_of, goal_of: names.index((names[block_of][0], names[goal_of][1]))
     assert all(names[i["task"]][0] != names[i["cue_task"]][0] and names[i["task"]][1] != names[i["cue_task"]][1]
                for i in infos)
+    # per scene, seven episodes: the words' block in the cue's goal three times, the cue's block in the words'
+    # goal once (so a swap of the two measures fails), the words' task, the cue's, nothing
     episodes = [dict(task=i["task"], cue_task=i["cue_task"], completed=c)
-                for i in infos for c in (by_name(i["task"], i["cue_task"]), by_name(i["cue_task"], i["task"]),
+                for i in infos for c in (*[by_name(i["task"], i["cue_task"])] * 3, by_name(i["cue_task"], i["task"]),
                                          i["task"], i["cue_task"], -1)]
     got = evaluate.mixed_outcomes(episodes, cfg.n_goals)
-    assert got == dict(cf_both_block_words=pytest.approx(1 / 5), cf_both_goal_words=pytest.approx(1 / 5))
+    assert got == dict(cf_both_block_words=pytest.approx(3 / 7), cf_both_goal_words=pytest.approx(1 / 7))
