@@ -216,8 +216,8 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
         for g in state.opt.param_groups:
             g["lr"] = lr_at(state.step, cfg, g["peak"])
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            losses = model(x, ids, mask, actions, state=agent, **{} if others is None else
-                           dict(other_ids=torch.as_tensor(others[idx], device=cfg.device)))
+            losses = model(x, ids, mask, actions, state=agent,
+                           other_ids=None if others is None else torch.as_tensor(others[idx], device=cfg.device))
         # the logged terms: means over the whole global batch, the same on every rank (so is the check below)
         means = distributed.mean_over_ranks(torch.stack([v.detach().float().to(device) for v in losses.values()]))
         terms = dict(zip(losses, means.unbind()))

@@ -216,8 +216,8 @@ class LossModule(nn.Module):
         super().__init__()
         self.policy = policy
 
-    def forward(self, images, instr_ids, instr_mask, actions, state=None) -> dict:
-        return self.policy.loss(images, instr_ids, instr_mask, actions, state=state)
+    def forward(self, images, instr_ids, instr_mask, actions, state=None, other_ids=None) -> dict:
+        return self.policy.loss(images, instr_ids, instr_mask, actions, state=state, other_ids=other_ids)
 
 
 def decoder_layers(policy: nn.Module) -> nn.ModuleList:

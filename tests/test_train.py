@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from machinery import report
+import toy_env
 import train
 
 TINY = train.RunConfig(mode="langforce", regime="ambiguous", steps=12, batch_size=8, n_demos=6,
@@ -42,6 +43,32 @@ def test_resume_ends_where_an_uninterrupted_run_ends():
     log_whole = torch.load("runs/whole/checkpoint.pt", weights_only=True)["log"]
     assert torch.load("runs/cut/checkpoint.pt", weights_only=True)["log"] == log_whole
     assert not [f for f in os.listdir("runs/cut") if ".tmp" in f]  # atomic writes leave no temporary file
+
+
+def test_other_instructions_are_the_scenes_other_tasks_in_the_same_words():
+    cfg = train.RunConfig()
+    names = toy_env.task_names(cfg)
+    instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(names[task], paraphrase))
+                      for task in range(len(names)) for paraphrase in range(len(toy_env.TEMPLATES))])
+    others = train.other_instructions(instr, cfg)
+    assert others.shape == (len(instr), len(names) - 1, instr.shape[1])
+    for ids, alts in zip(instr, others):
+        own = toy_env.parse_instruction(ids, cfg)
+        assert sorted(toy_env.parse_instruction(a, cfg) for a in alts) == [t for t in range(len(names)) if t != own]
+        for a in alts:  # the same template: only the block and the goal word change
+            text, alt = toy_env.detokenize(ids).split(), toy_env.detokenize(a).split()
+            assert len(alt) == len(text)
+            assert all(w == x or {w, x} <= set(toy_env.BLOCK_NAMES) | set(toy_env.GOAL_NAMES)
+                       for w, x in zip(text, alt))
+
+
+def test_the_counterfactual_contrast_trains_through_train_policy():
+    """cf_weight > 0: train_policy hands each batch's other instructions to the loss (which refuses to run
+    without them), and logs the contrast's cross-entropy."""
+    cfg = dataclasses.replace(TINY, steps=4, cf_weight=0.1)
+    train.train_policy(cfg, "runs/cf", log_every=2, ckpt_every=100)
+    log = torch.load("runs/cf/checkpoint.pt", weights_only=True)["log"]
+    assert len(log) == 2 and all(math.isfinite(e["cf_ce"]) and e["cf_ce"] > 0 for e in log)
 
 
 def test_mean_ci_is_the_t_interval():
