@@ -38,7 +38,7 @@ import time
 import numpy as np
 import torch
 
-import config
+import runconfig
 import evaluate
 import pretrain
 import train
@@ -149,8 +149,8 @@ def pending(runs, results: str = STUDY_DIR) -> list[tuple[str, float, int]]:
             continue
         stored, want = json.load(open(path))["config"], run_config(arm, rho, seed)
         # compared as configs, value by value: a default that changes later leaves a stored run the same run
-        if config.from_stored(stored, path) != want:
-            diff = folders.config_diff(dataclasses.asdict(config.from_stored(stored, path)), dataclasses.asdict(want))
+        if runconfig.from_stored(stored, path) != want:
+            diff = folders.config_diff(dataclasses.asdict(runconfig.from_stored(stored, path)), dataclasses.asdict(want))
             raise ValueError(f"{path} holds a run of other settings ({diff}): move it aside, or give this study's "
                              f"arms, rhos and seeds")
     return todo
@@ -230,9 +230,9 @@ def remeasure(runs, runs_dir: str = "runs/study", results: str = STUDY_DIR, comm
         if step != cfg.steps:
             print(f"{path}: the checkpoint at {ck} stopped at step {step} of {cfg.steps}: left as it is", flush=True)
             continue
-        if cfg != config.from_stored(record["config"], path):
+        if cfg != runconfig.from_stored(record["config"], path):
             raise ValueError(f"{ck} is a run of other settings than {path}: "
-                             f"{folders.config_diff(cfg.saved(), config.from_stored(record['config'], path).saved())}")
+                             f"{folders.config_diff(cfg.saved(), runconfig.from_stored(record['config'], path).saved())}")
         episodes = evaluate.closed_loop(policy, cfg, "cf_both")
         words = evaluate.rate(episodes, lambda e: e["completed"] == e["task"])
         if words != record["measures"]["cf_both_words"]:

@@ -63,7 +63,7 @@ import torch
 
 import toy_data
 import toy_env
-from config import EvalConfig
+from runconfig import EvalConfig
 from langforce import LangForcePolicy
 from tiny_vlm import TinyVLM
 from toy_data import SEEDS, load_data, to_model_inputs

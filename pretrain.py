@@ -33,7 +33,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import toy_env
-from config import RunConfig, vlm_config
+from runconfig import RunConfig, vlm_config
 from evaluate import word_states
 from machinery.folders import atomic_write, read_checkpoint, save_json
 from tiny_vlm import TinyVLM

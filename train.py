@@ -10,7 +10,7 @@
 Stages: expert data (toy_data.py, or a LeRobot folder); the stand-in VLM's pretraining, one backbone for
 every method (pretrain.py; --no-pretrain starts from scratch); post-training in one of the modes of
 langforce.py (`train_policy`); every measure of evaluate.py (`run_one`). Every setting is a field of
-config.RunConfig and a flag (machinery/flags.py). Under torchrun `--batch-size` is the global batch, split
+runconfig.RunConfig and a flag (machinery/flags.py). Under torchrun `--batch-size` is the global batch, split
 over the ranks; rank 0 alone writes and evaluates.
 """
 
@@ -30,7 +30,7 @@ import evaluate
 import pretrain
 import toy_data
 import toy_env
-from config import RunConfig, from_stored, head_config, method_config, vlm_config
+from runconfig import RunConfig, from_stored, head_config, method_config, vlm_config
 from ecosystem import lerobot_format
 from evaluate import closed_loop, rate
 from langforce import MODES, LangForcePolicy

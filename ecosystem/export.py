@@ -36,7 +36,7 @@ from safetensors.torch import load_model, save_file, save_model
 from ecosystem import lerobot_format
 import toy_data
 import toy_env
-from config import RunConfig
+from runconfig import RunConfig
 from train import load_policy, make_policy, param_groups, training_data
 
 WEIGHTS, CONFIG = "model.safetensors", "config.json"

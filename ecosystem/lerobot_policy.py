@@ -23,7 +23,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from safetensors.torch import load_model
 
 import train
-from config import RunConfig
+from runconfig import RunConfig
 from ecosystem import export
 
 

@@ -12,7 +12,7 @@ import warnings
 from typing import Annotated
 
 import toy_env
-from config import FIRST_FORMAT, MIRRORED, EvalConfig, RunConfig
+from runconfig import FIRST_FORMAT, MIRRORED, EvalConfig, RunConfig
 from langforce import MODES
 from machinery.folders import upgrade_config
 

@@ -1,4 +1,4 @@
-"""config.py and the command line made from it: every setting declared once, every field of every config a
+"""runconfig.py and the command line made from it: every setting declared once, every field of every config a
 run builds reachable as a flag with help, a stored config read back exactly (--config)."""
 import ast
 import dataclasses
@@ -8,11 +8,11 @@ import os
 
 import pytest
 
-import config
+import runconfig
 from machinery.flags import NOT_FLAGS, field_type
 import toy_env
 import train
-from config import RunConfig
+from runconfig import RunConfig
 from dit import DiTConfig
 from langforce import LangForceConfig
 from tiny_vlm import VLMConfig
@@ -22,7 +22,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DERIVED = {toy_env.EnvConfig: {"split"}, LangForceConfig: set(),
            VLMConfig: {"obs", "n_objects", "object_dim", "vocab_size", "max_instr_len", "max_queries"},
            DiTConfig: {"action_dim", "horizon", "cond_dim", "state_dim"}}
-PREFIX = {toy_env.EnvConfig: "", **dict(config.MIRRORED)}
+PREFIX = {toy_env.EnvConfig: "", **dict(runconfig.MIRRORED)}
 
 
 @pytest.fixture(autouse=True)
@@ -108,7 +108,7 @@ def distinctive(value) -> bool:
     return value not in (0, 1, -1)
 
 
-CONFIGS = {c.__name__: c for c in (toy_env.EnvConfig, config.EvalConfig, RunConfig, LangForceConfig, VLMConfig,
+CONFIGS = {c.__name__: c for c in (toy_env.EnvConfig, runconfig.EvalConfig, RunConfig, LangForceConfig, VLMConfig,
                                    DiTConfig)}
 
 
@@ -117,7 +117,7 @@ def restated(paths) -> list[str]:
     `dict(x=...)`, `replace(c, x=...)`, `{"x": ...}` or `(c.x, ...) == (<literal>, ...)` with RunConfig's
     default of x, or a RunConfig field declared with the literal default of the field it mirrors."""
     run, mirrored = numeric_defaults(RunConfig), {}
-    for cls, prefix in config.MIRRORED + ((toy_env.EnvConfig, ""),):
+    for cls, prefix in runconfig.MIRRORED + ((toy_env.EnvConfig, ""),):
         mirrored |= {prefix + k: v for k, v in numeric_defaults(cls).items()}
     found = []
     for path in paths:
@@ -171,7 +171,7 @@ def test_a_run_stored_under_the_old_names_is_read_under_todays(tmp_path):
     stored = folders.load_stored(str(path), cfg.saved())  # raises if the configs compared unequal
     assert stored["choice_train_words"] == 0.5 and stored["id_success"] == 0.25
     assert "intent_train_words" not in stored and "cmi_states" not in stored["config"]
-    assert config.from_stored(old_config, str(path)) == cfg
+    assert runconfig.from_stored(old_config, str(path)) == cfg
 
 
 def test_a_run_stored_before_a_default_changed_reads_as_what_it_was(tmp_path):
@@ -181,7 +181,7 @@ def test_a_run_stored_before_a_default_changed_reads_as_what_it_was(tmp_path):
     import json
     from machinery import folders
     old = {k: v for k, v in RunConfig(backbone_lr=0.0).saved().items() if k != "backbone_lr"}
-    assert config.from_stored(old, "old.json").backbone_lr == 0.0 != RunConfig().backbone_lr
+    assert runconfig.from_stored(old, "old.json").backbone_lr == 0.0 != RunConfig().backbone_lr
     assert RunConfig().saved()["backbone_lr"] == RunConfig().backbone_lr
     path = tmp_path / "metrics.json"
     path.write_text(json.dumps({"config": old}))

@@ -22,7 +22,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-import config
+import runconfig
 from machinery import distributed
 from machinery import folders
 import train
@@ -283,8 +283,8 @@ def test_fsdp_needs_torchrun_and_a_qwen3vl_backbone(tmp_path, monkeypatch, capsy
 def test_later_fields_are_stored_only_away_from_their_defaults():
     # a run at the defaults stores exactly the fields of the first stored format and those whose default
     # changed since (so older runs still resume, and read as what they were)
-    assert set(train.RunConfig().saved()) == config.FIRST_FORMAT | set(folders.FORMER_DEFAULTS)
+    assert set(train.RunConfig().saved()) == runconfig.FIRST_FORMAT | set(folders.FORMER_DEFAULTS)
     stored = train.RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32).saved()
-    assert set(stored) - config.FIRST_FORMAT == {"bf16", "backbone_lr", "arena", "head_width"}
+    assert set(stored) - runconfig.FIRST_FORMAT == {"bf16", "backbone_lr", "arena", "head_width"}
     assert stored["backbone_lr"] == 1e-5 and train.RunConfig(**stored) == \
         train.RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32)

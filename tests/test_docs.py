@@ -5,7 +5,7 @@ import re
 
 import pytest
 
-import config
+import runconfig
 import dit
 import evaluate
 import langforce
@@ -16,7 +16,7 @@ import train
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER_TITLE = "LangForce: Bayesian Decomposition of Vision Language Action Models via Latent Action Queries"
 PUBLIC = [langforce.LangForcePolicy, langforce.LangForceConfig, langforce.Backbone, langforce.BranchOutput,
-          tiny_vlm.TinyVLM, tiny_vlm.VLMConfig, dit.DiTConfig, dit.FlowMatchingHead, config.EvalConfig,
+          tiny_vlm.TinyVLM, tiny_vlm.VLMConfig, dit.DiTConfig, dit.FlowMatchingHead, runconfig.EvalConfig,
           train.RunConfig, queries.LatentActionQueries]
 
 

@@ -4,7 +4,7 @@ import pytest
 
 import toy_data
 import toy_env
-from config import EvalConfig
+from runconfig import EvalConfig
 from evaluate import expert_chunk, rollout, task_choice
 from toy_data import eval_seeds, expert_action
 from toy_env import PAD_ID, EnvConfig, PushEnv, parse_instruction

@@ -16,7 +16,7 @@ from ecosystem import export
 import toy_data
 import toy_env
 import train
-from config import RunConfig
+from runconfig import RunConfig
 
 CFG = RunConfig(mode="baseline", regime="ambiguous", steps=6, batch_size=8, n_demos=4, eval_episodes=1, cmi_scenes=0,
                 ema=0.9)

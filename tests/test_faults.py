@@ -185,18 +185,18 @@ def test_an_unreadable_checkpoint_is_named_with_what_to_do(content, said, capsys
 
 
 def test_a_stored_config_with_unknown_or_missing_keys_loads_with_a_warning_naming_them():
-    import config
+    import runconfig
     stored = train.RunConfig(lr=0.002).saved()
     del stored["ema"]
     with pytest.warns(UserWarning) as seen:
-        cfg = config.from_stored(stored | dict(old_knob=3), "r/checkpoint.pt")
+        cfg = runconfig.from_stored(stored | dict(old_knob=3), "r/checkpoint.pt")
     assert cfg == train.RunConfig(lr=0.002)
     assert [str(w.message) for w in seen] == [
         "r/checkpoint.pt: ignoring stored settings this version does not know: old_knob",
         "r/checkpoint.pt: stored config lacks ema: taking the defaults"]
     with pytest.raises(ValueError, match=r"^r/checkpoint.pt: its stored config is refused by this version: lr must "), \
             pytest.warns(UserWarning):
-        config.from_stored(stored | dict(lr=-1.0), "r/checkpoint.pt")
+        runconfig.from_stored(stored | dict(lr=-1.0), "r/checkpoint.pt")
     json.dump(dict(config=stored), open("m.json", "w"))
     with pytest.warns(UserWarning, match="^--config m.json lacks ema: those take the flags' defaults$"):
         assert train.parse_args(["--config", "m.json"]).base == train.RunConfig(lr=0.002)

@@ -28,7 +28,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FOLDERS = ("machinery", "ecosystem")
 LAYER = {"claims": 13, "ecosystem.lerobot_policy": 12, "ecosystem.export": 11, "train": 10, "machinery.videos": 9, "pretrain": 8,
-         "machinery.flags": 8, "machinery.report": 7, "evaluate": 6, "config": 5, "machinery.checkpoints": 4,
+         "machinery.flags": 8, "machinery.report": 7, "evaluate": 6, "runconfig": 5, "machinery.checkpoints": 4,
          "machinery.pool": 4, "machinery.folders": 3, "machinery.distributed": 3, "tiny_vlm": 2,
          "ecosystem.qwen3vl": 2, "ecosystem.lerobot_format": 2, "langforce": 1, "toy_data": 1, "queries": 0,
          "dit": 0, "toy_env": 0}
@@ -36,7 +36,7 @@ THE_METHOD = ("queries", "dit", "langforce", "tiny_vlm")
 # packages a user of this project may well install beside it, whose import names we must not take
 ECOSYSTEM = {"lerobot", "gym_pusht", "starvla", "openpi", "transformers", "datasets", "accelerate", "peft",
              "diffusers", "huggingface_hub", "safetensors", "torchvision", "av", "gymnasium", "distributed",
-             "dask", "runs", "adapters", "wandb", "hydra", "omegaconf"}
+             "dask", "runs", "adapters", "wandb", "hydra", "omegaconf", "config"}  # config: PyPI's config package
 
 
 def path_of(module: str) -> str:
@@ -95,7 +95,7 @@ def test_the_world_and_the_head_import_nothing_of_ours():
 @pytest.mark.parametrize("module", THE_METHOD)
 def test_the_method_knows_no_toy_world_no_machinery_and_no_transformers(module):
     top = {name.split(".")[0] for name in imported(module)}
-    assert not top & {"toy_env", "toy_data", "evaluate", "config", "train", "transformers", *FOLDERS}
+    assert not top & {"toy_env", "toy_data", "evaluate", "runconfig", "train", "transformers", *FOLDERS}
 
 
 def test_the_dataset_format_needs_only_the_world_and_its_file_libraries():

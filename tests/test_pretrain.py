@@ -15,7 +15,7 @@ import pretrain
 import toy_data
 import toy_env
 import train
-from config import RunConfig
+from runconfig import RunConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORLD = toy_env.EnvConfig(regime="ambiguous")
@@ -109,7 +109,7 @@ def test_a_corrupt_cache_is_made_again_with_a_warning(tmp_path):
 @pytest.mark.slow
 def test_two_commands_at_once_pretrain_once_and_both_read_it(tmp_path):
     code = ("import sys; sys.path.insert(0, %r); import torch; torch.set_num_threads(1); import pretrain; "
-            "from config import RunConfig; print('PATH', pretrain.pretrain_backbone(RunConfig(), cache_dir=%r, "
+            "from runconfig import RunConfig; print('PATH', pretrain.pretrain_backbone(RunConfig(), cache_dir=%r, "
             "steps=60, n_scenes=64))" % (ROOT, str(tmp_path)))
     env = dict(os.environ, OMP_NUM_THREADS="1")
     procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
