@@ -46,10 +46,8 @@ from machinery import folders, pool, report
 from train import RunConfig
 
 WORLD = dict(cue_kind="goal_block", pretrain=True)  # the grounded backbone: whatever pretrain.py gives `pretrain`
-# the pre-registration's budget and its amendment's rates, pinned here so the study does not move with
-# train.py's defaults (today they are the same values; a stored run's config is compared value by value)
-BUDGET = dict(steps=1500, eval_episodes=100, lr=2e-3, backbone_lr=3e-4, cmi_scenes=0, guidance=True,
-              guided_full=True)
+# issue 27's budget on the defaults (100 episodes, 1500 steps, issue 26's rates on the grounded backbone)
+BUDGET = dict(cmi_scenes=0, guidance=True, guided_full=True)
 RHOS = (0.0, 0.1, 0.3)       # graded data, rho 0 first
 SEEDS = tuple(range(8))      # MIN_SEEDS; where a verdict's interval straddles 0, seeds 8-15 follow
 ARMS = {                     # the trained arms, in the run order of the pre-registration
@@ -572,7 +570,7 @@ def parse_seeds(text: str) -> tuple[int, ...]:
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="claims.py", description=__doc__.split("\n\n")[0],
-                                epilog=f"One run at the study's budget ({BUDGET['steps']} steps, "
+                                epilog=f"One run at the study's budget ({RunConfig().steps} steps, "
                                        f"{RunConfig(**BUDGET).eval_episodes} episodes per split), one thread: "
                                        f"{RUN_SECONDS}.")
     p.add_argument("--arms", default=None, help=f"comma-separated trained arms of {', '.join(ARMS)} (default: all at "

@@ -91,7 +91,7 @@ def test_install_md_says_where_to_stand():
 def test_the_readme_quotes_the_claims_studys_constants():
     import claims
     text = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
-    assert f"`BUDGET`: {claims.BUDGET['steps']} steps a run" in text
+    assert f"`BUDGET`: {claims.RunConfig().steps} steps a run" in text
     assert f"`RHOS` = {', '.join(f'{r:g}' for r in claims.RHOS)}," in text
     assert f"`SEEDS` = {len(claims.SEEDS)} seeds to start with" in text
 
