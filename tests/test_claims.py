@@ -1,5 +1,5 @@
 """claims.py: the intervals against hand computations, the pre-registered rules on synthetic seeds, the study's
-skip-and-resume on synthetic result files (no training, but the slow smoke run), the report they give."""
+skip-and-resume on synthetic result files (no training, but the slow run of every arm), the report they give."""
 import dataclasses
 import json
 import math
@@ -211,3 +211,30 @@ def test_the_report_from_synthetic_files(tmp_path):
     assert "langforce_w1" not in text                                  # guidance w = 1 not measured here
     assert "Where the two verdicts on the words differ: langforce rho 0" in text
     assert "| C4 |" in text and "| C2 | vision-only falls to chance on ambiguous data | **not read**" in text
+
+
+@pytest.mark.slow
+def test_every_arm_of_the_study_runs_end_to_end(tmp_path, monkeypatch):
+    """Each trained arm at rho 0, and LangForce at rho 0.1 (graded data), through the study's own path
+    (pretraining, data, train.run_one, evaluation, the result file) at a tiny budget: every measure the report
+    reads is in each file, and the guided readings are in the files of the arms acting with guidance. (The
+    counterfactual contrast once stopped at its first training step here, unseen until its first real run.)"""
+    monkeypatch.chdir(tmp_path)  # the data and pretrained-backbone caches stay inside the test's folder
+    monkeypatch.delenv("LANGFORCE_DATA_DIR", raising=False)
+    real = claims.run_config
+    tiny = dict(steps=3, batch_size=4, n_demos=4, eval_episodes=1, pretrain_steps=2, max_steps=8)
+    monkeypatch.setattr(claims, "run_config", lambda *a: dataclasses.replace(real(*a), **tiny))
+    runs = claims.plan(list(claims.ARMS), (0.0,), (0,)) + claims.plan(["langforce"], (0.1,), (0,))
+    written = claims.run_study(runs, workers=1, runs_dir="runs", results="study")
+    assert written == [claims.result_path(*run, "study") for run in runs]
+    guided = {trained for trained, _ in claims.GUIDED.values()}
+    for (arm, rho, seed), path in zip(runs, written):
+        stored = json.load(open(path))
+        assert (stored["arm"], stored["rho"], stored["seed"]) == (arm, rho, seed)
+        missing = [k for k in claims.MEASURES if k not in stored["measures"]]
+        if arm in guided:
+            missing += [f"guided_w{w}_{k}" for w in (1, 2, 3)
+                        for k in ("id_success", "cf_both_words", "cf_both_scene", "ood_nocue")
+                        if f"guided_w{w}_{k}" not in stored["measures"]]
+        assert not missing, f"{arm} rho {rho:g}: {missing}"
+        assert 0.0 <= stored["measures"]["id_success"] <= 1.0
