@@ -314,7 +314,7 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
 
 # What --quick sets, where a flag does not say otherwise; QUICK_SECONDS: its wall time, measured with
 # `time python train.py --quick --out /tmp/q --data-dir /tmp/empty` (an empty data folder: data and
-# pretraining included) on the 2-core machine beside two one-thread jobs at nice 15
+# pretraining included) on the 2-core machine beside two one-thread jobs (nice does not lower their share here)
 QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce", pretrain_steps=100,
              max_steps=20)  # episodes of a policy that fails run 20 steps, not 80: most of its evaluation time
 QUICK_SECONDS = "about 50 s (75 s with --workers 1)"  # two runs, of the goal-driven regime: every success 0.00 at this budget

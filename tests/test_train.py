@@ -58,8 +58,8 @@ def test_other_instructions_are_the_scenes_other_tasks_in_the_same_words():
         for a in alts:  # the same template: only the block and the goal word change
             text, alt = toy_env.detokenize(ids).split(), toy_env.detokenize(a).split()
             assert len(alt) == len(text)
-            assert all(w == x or {w, x} <= set(toy_env.BLOCK_NAMES) | set(toy_env.GOAL_NAMES)
-                       for w, x in zip(text, alt))
+            assert all(w == x or {w, x} <= set(toy_env.BLOCK_NAMES) or {w, x} <= set(toy_env.GOAL_NAMES)
+                       for w, x in zip(text, alt))  # a block word for a block word, a goal word for a goal word
 
 
 def test_the_counterfactual_contrast_trains_through_train_policy():
