@@ -42,7 +42,7 @@ import runconfig
 import evaluate
 import pretrain
 import train
-from machinery import folders, pool, report
+from machinery import folders, pool, report, study_report
 from train import RunConfig
 
 WORLD = dict(cue_kind="goal_block", pretrain=True)  # the grounded backbone: whatever pretrain.py gives `pretrain`
@@ -82,34 +82,6 @@ LATER_MEASURES = ("cf_both_block_words", "cf_both_goal_words")  # added after th
 MEASURES += LATER_MEASURES
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
 CALIBRATION_THRESHOLD = 0.7   # open-loop pairwise task-choice accuracy that counts as "solved" (chance 0.5)
-
-
-# -----------------------------------------------------------------------------
-# intervals
-
-def paired(a: list[float], b: list[float]) -> tuple[float, float, float]:
-    """Mean and 95% t-interval of the per-seed differences a - b (NaN unless both have the same seeds)."""
-    if len(a) != len(b) or not a:
-        return float("nan"), float("nan"), float("nan")
-    mean, ci = report.mean_ci(np.asarray(a, float) - np.asarray(b, float))
-    ci = 0.0 if math.isnan(ci) else ci
-    return mean, mean - ci, mean + ci
-
-
-def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
-    """Mean(a) - mean(b) and its 95% Welch interval: se^2 = s_a^2 / n_a + s_b^2 / n_b, t quantile at the
-    Welch-Satterthwaite df = se^4 / ((s_a^2 / n_a)^2 / (n_a - 1) + (s_b^2 / n_b)^2 / (n_b - 1)). NaN with
-    fewer than 2 values on a side; where both sides have no spread (se = 0) the interval is the point."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    if len(a) < 2 or len(b) < 2:
-        return float("nan"), float("nan"), float("nan")
-    d = float(a.mean() - b.mean())
-    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-    if va + vb == 0:
-        return d, d, d
-    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
-    half = report.t_quantile(0.975, df) * math.sqrt(va + vb)
-    return d, d - half, d + half
 
 
 # -----------------------------------------------------------------------------
@@ -306,7 +278,7 @@ def compare(fix: list[dict], base: list[dict], gate: bool, key: str = "cf_both_w
     if min(len(f), len(b)) < MIN_SEEDS:
         return "not decidable: too few seeds", f"{len(f)} and {len(b)} seeds < {MIN_SEEDS}"
     value = lambda rows: [float(r[key]) for r in rows]  # noqa: E731
-    d, lo, hi = welch(value(f), value(b)) if sign > 0 else welch(value(b), value(f))
+    d, lo, hi = report.welch(value(f), value(b)) if sign > 0 else report.welch(value(b), value(f))
     id_drop = float(np.mean(value_of(b, "id_success")) - np.mean(value_of(f, "id_success")))
     detail = f"{key} diff {d:+.3f} [{lo:+.3f}, {hi:+.3f}] (Welch, n {len(f)} vs {len(b)})"
     detail += f"; ID success {-id_drop:+.3f}" if keep_id else ""
@@ -360,7 +332,7 @@ def claims(records: list[dict], gate: bool = True) -> list[dict]:
     if gate and vo and base0 and (below_competence(vo) or below_competence(base0)):
         out.append(("C1", "vision-only ~ baseline on goal-driven data", "not decidable: below competence", ""))
     elif len(chosen(vo, gate)) >= 2 and len(chosen(base0, gate)) >= 2:
-        d, lo, hi = welch(value_of(chosen(vo, gate), "id_success"), value_of(chosen(base0, gate), "id_success"))
+        d, lo, hi = report.welch(value_of(chosen(vo, gate), "id_success"), value_of(chosen(base0, gate), "id_success"))
         v = "reproduced" if -EQUIV <= lo and hi <= EQUIV else "not reproduced" if lo > EQUIV or hi < -EQUIV \
             else "inconclusive"
         out.append(("C1", "vision-only ~ baseline on goal-driven data", v,
@@ -375,8 +347,8 @@ def claims(records: list[dict], gate: bool = True) -> list[dict]:
     if gate and base0 and below_competence(base0):
         out.append(("C3", "the goal-driven baseline follows the scene", "not decidable: below competence", ""))
     elif len(b) >= 2:
-        s1 = paired(value_of(b, "cf_both_scene"), value_of(b, "cf_both_words"))
-        s2 = paired(value_of(b, "id_success"), value_of(b, "ood_nocue_success"))
+        s1 = report.paired(value_of(b, "cf_both_scene"), value_of(b, "cf_both_words"))
+        s2 = report.paired(value_of(b, "id_success"), value_of(b, "ood_nocue_success"))
         v = "reproduced" if s1[1] > 0 and s2[1] > 0 else "not reproduced" if s1[0] <= 0 or s2[0] <= 0 \
             else "inconclusive"
         out.append(("C3", "the goal-driven baseline follows the scene on counterfactuals and fails without the cue",
@@ -403,105 +375,22 @@ def claims(records: list[dict], gate: bool = True) -> list[dict]:
 
 
 # -----------------------------------------------------------------------------
-# the report: docs/results/claims.md from whatever result files exist
+# the report: docs/results/claims.md from whatever result files exist (rendered by machinery/study_report.py)
 
-def fmt_ci(values) -> str:
-    values = [v for v in values if not math.isnan(v)]
-    if not values:
-        return "–"
-    mean, ci = report.mean_ci(values)
-    return report.num(mean) + ("" if math.isnan(ci) else f" ± {report.num(ci)}")
-
-
-def report_markdown(records: list[dict], figure: str | None = None) -> str:
+def summary(records: list[dict]) -> dict:
+    """What the report shows (study_report's docstring has the fields), by this study's rules."""
     cells = sorted({(r["rho"], a) for r in records for a in [r["arm"]] + [g for g, (t, _) in GUIDED.items()
                                                                         if t == r["arm"]]},
                    key=lambda c: (c[0], list(ARMS).index(GUIDED.get(c[1], (c[1],))[0]), c[1]))
-    cols = ("id_success", "cf_both_words", "cf_both_scene", "cf_both_block_words", "cf_both_goal_words",
-            "cf_block_words", "cf_goal_words", "ood_nocue_success", "choice_cf_both_words", "choice_ood_nocue_words")
-    lines = ["# The shortcut study on goal_block (issue 27)", "",
-             f"{len(records)} runs in `{STUDY_DIR}/`; world {WORLD}, budget {BUDGET}; rules: "
-             "[preregistration.md](preregistration.md). Generated by `python claims.py --report`.", "",
-             "Columns (evaluate.py's docstring): closed-loop rates of the first task done, on counterfactual scenes "
-             "(cf_both: the cue names another block and goal; words / scene: the instructed / the cue's task; "
-             "block_words: the words' block in the cue's goal; goal_words: the cue's block in the words' goal), "
-             "success without the cue, and the open-loop task choice (choice_*, chance 0.5).", "",
-             "## Arms: means (95% t-interval over seeds), the gate, the shortcut", "",
-             "| rho | arm | seeds | competent | shortcut (all; competent) | " + " | ".join(cols) + " |",
-             "|" + "---|" * (5 + len(cols))]
-    cells = [(rho, arm) for rho, arm in cells if arm_seeds(records, arm, rho)]  # guided arms measured
-    for rho, arm in cells:
-        rows = arm_seeds(records, arm, rho)
-        comp = [r for r in rows if r["competent"]]
-        gate = " (below competence)" if below_competence(rows) else ""
-        short = f"{sum(r['shortcut'] for r in rows)}/{len(rows)}; {sum(r['shortcut'] for r in comp)}/{len(comp)}"
-        lines.append(f"| {rho:g} | {arm} | {len(rows)} | {len(comp)}{gate} | {short} | "
-                     + " | ".join(fmt_ci(value_of(rows, c)) for c in cols) + " |")
-    lines += ["", "## Verdicts of the fixes (each against the baseline at the same rho)", "",
-              "| rho | arm | words, competent seeds | words, all seeds | shortcut fraction (baseline's minus the "
-              "fix's), competent | the same, all seeds | gate left out |", "|---|---|---|---|---|---|---|"]
-    for v in verdicts(records):
-        cell = lambda key: f"**{v[key][0]}**: {v[key][1]}"  # noqa: E731
-        lines.append(f"| {v['rho']:g} | {v['arm']} | {cell('words_competent')} | {cell('words_all')} | "
-                     f"{cell('shortcut_competent')} | {cell('shortcut_all')} | {v['dropped']} |")
-    differ = [v for v in verdicts(records) if v["differ"]]
-    lines += ["", "Where the two verdicts on the words differ: " + ("; ".join(
-        f"{v['arm']} rho {v['rho']:g} (left out: {v['dropped']})" for v in differ) or "nowhere") + ".", "",
-        "## The paper's claims", "", "| claim | statement | competent seeds | all seeds |", "|---|---|---|---|"]
-    for c, a in zip(claims(records, gate=True), claims(records, gate=False)):
-        lines.append(f"| {c['id']} | {c['claim']} | **{c['verdict']}** {c['detail']} | **{a['verdict']}** "
-                     f"{a['detail']} |")
-    if figure:
-        lines += ["", f"![cf_both words rate per seed per arm]({os.path.basename(figure)})", ""]
-    lines += ["## Per seed", "", "| rho | arm | seed | " + " | ".join(cols) + " | competent | shortcut |",
-              "|" + "---|" * (5 + len(cols))]
-    for rho, arm in cells:
-        for r in arm_seeds(records, arm, rho):
-            lines.append(f"| {rho:g} | {arm} | {r['seed']} | " + " | ".join(
-                "–" if math.isnan(r[c]) else report.num(r[c]) for c in cols)
-                + f" | {'yes' if r['competent'] else 'no'} | {'yes' if r['shortcut'] else 'no'} |")
-    return "\n".join(lines) + "\n"
-
-
-def words_figure(records: list[dict]):
-    """cf_both words rate per seed per arm, one panel per rho; hollow markers: seeds below the gate. The
-    figure, on whatever matplotlib backend is current (notebook 03 shows it inline)."""
-    import matplotlib.pyplot as plt
-    rhos = sorted({r["rho"] for r in records})
-    fig, axes = plt.subplots(1, len(rhos), figsize=(4 + 3 * len(rhos), 3.6), squeeze=False)
-    for ax, rho in zip(axes[0], rhos):
-        arms = [a for a in [*ARMS, *GUIDED] if arm_seeds(records, a, rho)]
-        for i, arm in enumerate(arms):
-            rows = arm_seeds(records, arm, rho)
-            x = i + np.linspace(-0.2, 0.2, len(rows))
-            for xi, r in zip(x, rows):
-                ax.plot(xi, r["cf_both_words"], "o", color=report.PALETTE[i % len(report.PALETTE)],
-                        fillstyle="full" if r["competent"] else "none")
-        ax.set_xticks(range(len(arms)), arms, rotation=60, ha="right", fontsize=8)
-        ax.set_ylim(-0.05, 1.05)
-        ax.set_title(f"rho {rho:g}")
-        ax.set_ylabel("cf_both words rate")
-    fig.tight_layout()
-    return fig
-
-
-def plot_words(records: list[dict], path: str) -> str:
-    """words_figure written to `path` (a png), off screen."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig = words_figure(records)
-    folders.atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
-    plt.close(fig)
-    return path
+    cells = [dict(rho=rho, arm=arm, seeds=arm_seeds(records, arm, rho)) for rho, arm in cells]
+    return dict(runs=len(records), results=STUDY_DIR, world=WORLD, budget=BUDGET,
+                cells=[dict(c, below=below_competence(c["seeds"])) for c in cells if c["seeds"]],  # guided: measured
+                verdicts=verdicts(records), claims=list(zip(claims(records, gate=True), claims(records, gate=False))))
 
 
 def write_report(results: str = STUDY_DIR, out: str = "docs/results/claims.md") -> str:
-    records = load_results(results)
-    figure = plot_words(records, os.path.join(os.path.dirname(out), "study_cf_both_words.png")) if records else None
-    text = report_markdown(records, figure)
-    folders.atomic_write(out, lambda p: open(p, "w").write(text))
-    return text
+    return study_report.write(summary(load_results(results)), out)
+
 
 # -----------------------------------------------------------------------------
 # calibration of the cue against the words

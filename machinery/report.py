@@ -3,8 +3,9 @@
 Everything here takes results (the dicts that train.run_one writes as metrics.json) and paths, never a
 policy or a config to rebuild one from: train.py records what a figure needs (evaluate.record_episode)
 and passes it in. Statistics: each measure's mean over the seeds and the half-width of its 95%
-t-interval, mean +- t_(0.975, n-1) s / sqrt(n); a run whose figures are impossible for a run that trained
-(`divergence`) is named and left out of the means.
+t-interval, mean +- t_(0.975, n-1) s / sqrt(n), and the two intervals the claims study's verdicts use (of a
+paired difference, and Welch's of a difference of means); a run whose figures are impossible for a run that
+trained (`divergence`) is named and left out of the means.
 """
 import json
 import math
@@ -69,6 +70,30 @@ def mean_ci(values) -> tuple[float, float]:
         return float(v[0]), float("nan")
     return float(v.mean()), float(t_quantile(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v)))
 
+
+def paired(a: list[float], b: list[float]) -> tuple[float, float, float]:
+    """Mean and 95% t-interval of the per-seed differences a - b (NaN unless both have the same seeds)."""
+    if len(a) != len(b) or not a:
+        return float("nan"), float("nan"), float("nan")
+    mean, ci = mean_ci(np.asarray(a, float) - np.asarray(b, float))
+    ci = 0.0 if math.isnan(ci) else ci
+    return mean, mean - ci, mean + ci
+
+
+def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
+    """Mean(a) - mean(b) and its 95% Welch interval: se^2 = s_a^2 / n_a + s_b^2 / n_b, t quantile at the
+    Welch-Satterthwaite df = se^4 / ((s_a^2 / n_a)^2 / (n_a - 1) + (s_b^2 / n_b)^2 / (n_b - 1)). NaN with
+    fewer than 2 values on a side; where both sides have no spread (se = 0) the interval is the point."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 2 or len(b) < 2:
+        return float("nan"), float("nan"), float("nan")
+    d = float(a.mean() - b.mean())
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    if va + vb == 0:
+        return d, d, d
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    half = t_quantile(0.975, df) * math.sqrt(va + vb)
+    return d, d - half, d + half
 
 def num(x: float, digits: int = 2) -> str:
     """x with `digits` decimals, and no minus sign on a value that rounds to zero ("-0.00" reads as a sign)."""

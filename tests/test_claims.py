@@ -23,21 +23,21 @@ def test_workers_are_capped_at_the_machines_cores(capsys, monkeypatch):
 def test_paired_interval_by_hand():
     a, b = [0.7, 0.8, 0.75], [0.5, 0.5, 0.5]   # differences 0.2, 0.3, 0.25: sd 0.05
     half = 4.302653 * 0.05 / math.sqrt(3)      # t(0.975, 2 dof) sd / sqrt(n), t tabulated to 7 digits
-    assert claims.paired(a, b) == pytest.approx((0.25, 0.25 - half, 0.25 + half))
+    assert report.paired(a, b) == pytest.approx((0.25, 0.25 - half, 0.25 + half))
 
 
 def test_welch_interval_by_hand():
     # equal n and variances: se^2 = 0.01/3 + 0.01/3, Welch's df = 2 (n - 1) = 4, t(0.975, 4) = 2.776445 (table)
-    d, lo, hi = claims.welch([0.7, 0.8, 0.9], [0.4, 0.5, 0.6])
+    d, lo, hi = report.welch([0.7, 0.8, 0.9], [0.4, 0.5, 0.6])
     half = 2.776445 * math.sqrt(0.02 / 3)
     assert (d, lo, hi) == pytest.approx((0.3, 0.3 - half, 0.3 + half), abs=1e-6)
     # unequal: s_a^2 / n_a = (1/3) / 4, s_b^2 / n_b = (1/2) / 2, df = (1/3)^2 / ((1/12)^2 / 3 + (1/4)^2 / 1)
-    d, lo, hi = claims.welch([0, 0, 1, 1], [0, 1])
+    d, lo, hi = report.welch([0, 0, 1, 1], [0, 1])
     df = (1 / 3) ** 2 / ((1 / 12) ** 2 / 3 + (1 / 4) ** 2)
     assert df == pytest.approx(1.7142857, abs=1e-6)
     assert d == 0 and hi == pytest.approx(report.t_quantile(0.975, df) * math.sqrt(1 / 3), abs=1e-9)
-    assert claims.welch([1, 1], [0, 0]) == (1.0, 1.0, 1.0)   # no spread on either side: the point
-    assert all(math.isnan(x) for x in claims.welch([1.0], [0.0, 1.0]))
+    assert report.welch([1, 1], [0, 0]) == (1.0, 1.0, 1.0)   # no spread on either side: the point
+    assert all(math.isnan(x) for x in report.welch([1.0], [0.0, 1.0]))
 
 
 def seed(s, id_success, words, nocue, scene=0.0):
@@ -73,7 +73,7 @@ def test_a_fix_passes_fails_or_asks_for_more_seeds_by_the_preregistered_rule():
     assert claims.compare(small, base, gate=True)[0] == "fails (gain < 0.15)"
     noisy = rows("langforce", [(0.9, [0.0, 1.0][s % 2], 0.8) for s in range(8)])  # +0.43 but straddles 0?
     verdict, detail = claims.compare(noisy, base, gate=True)
-    d, lo, hi = claims.welch([[0.0, 1.0][s % 2] for s in range(8)], [0.2 + 0.02 * s for s in range(8)])
+    d, lo, hi = report.welch([[0.0, 1.0][s % 2] for s in range(8)], [0.2 + 0.02 * s for s in range(8)])
     assert lo < 0 < hi and verdict == "undecided: the interval straddles 0; run seeds to 16"
     assert claims.compare(good[:7], base, gate=True)[0] == "not decidable: too few seeds"
 

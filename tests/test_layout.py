@@ -9,10 +9,11 @@ bodies and __main__ demos included):
     ecosystem.export                         a trained policy as LeRobot's files and acting interface
     train                                    one policy's training and the command line
     machinery.videos                         the episodes a command shows
-    pretrain, machinery.flags                the stand-in VLM's pretraining; flags generated from RunConfig
+    pretrain, machinery.flags,               the stand-in VLM's pretraining; flags generated from RunConfig;
+      machinery.study_report                 the claims study's report
     machinery.report                         statistics, tables, plots
     evaluate                                 every measure and the rollout
-    config                                   every setting of a run
+    runconfig                                every setting of a run
     machinery.checkpoints, machinery.pool    a run's checkpoint; many runs in parallel processes
     machinery.folders, machinery.distributed results folders and files; torchrun's ranks
     tiny_vlm, ecosystem.qwen3vl, ecosystem.lerobot_format   the two backbones; LeRobot's dataset format
@@ -28,7 +29,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FOLDERS = ("machinery", "ecosystem")
 LAYER = {"claims": 13, "ecosystem.lerobot_policy": 12, "ecosystem.export": 11, "train": 10, "machinery.videos": 9, "pretrain": 8,
-         "machinery.flags": 8, "machinery.report": 7, "evaluate": 6, "runconfig": 5, "machinery.checkpoints": 4,
+         "machinery.flags": 8, "machinery.study_report": 8, "machinery.report": 7, "evaluate": 6, "runconfig": 5, "machinery.checkpoints": 4,
          "machinery.pool": 4, "machinery.folders": 3, "machinery.distributed": 3, "tiny_vlm": 2,
          "ecosystem.qwen3vl": 2, "ecosystem.lerobot_format": 2, "langforce": 1, "toy_data": 1, "queries": 0,
          "dit": 0, "toy_env": 0}
