@@ -71,10 +71,6 @@ GAIN = 0.15                  # cf_both words rate above the baseline's
 ID_KEPT = 0.05               # ID success at most this far below the baseline's
 EQUIV = 0.15                 # "about equal" band (C1)
 STUDY_DIR = "docs/results/study"
-# the medians of the study's own result files ("seconds": data, training and evaluation), one thread, the
-# other core busy with another run: 12 baseline, 11 LangForce, 3 vision-only runs, 2-3 of each mechanism arm
-RUN_SECONDS = ("a median of 330 s for a baseline, 260 s for vision-only, 530 s for LangForce and 520-1100 s for "
-               "its mechanism arms (the study's result files, one thread, the other core busy)")
 MEASURES = ("id_success", "cf_both_words", "cf_both_scene", "cf_block_words", "cf_block_scene", "cf_goal_words",
             "cf_goal_scene", "ood_nocue_success", "choice_train_words", "choice_cf_both_words",
             "choice_cf_both_scene", "choice_ood_nocue_words", "nll_post_token")
@@ -172,7 +168,7 @@ def run_study(runs, workers: int = 2, runs_dir: str = "runs/study", results: str
     """Every run of `runs` without its result file, in parallel one-thread processes; the files written."""
     todo = pending(runs, results)
     print(f"{len(runs) - len(todo)} of {len(runs)} runs already in {results}; {len(todo)} to run "
-          f"(each {RUN_SECONDS})", flush=True)
+          f"(each: {run_seconds(load_results(results))})", flush=True)
     if not todo:
         return []
     pretrained = pretrain.pretrain_backbone(run_config(*todo[0])) if WORLD["pretrain"] else None
@@ -221,6 +217,16 @@ def remeasure(runs, runs_dir: str = "runs/study", results: str = STUDY_DIR, comm
 
 def load_results(results: str = STUDY_DIR) -> list[dict]:
     return [json.load(open(p)) for p in sorted(glob.glob(os.path.join(results, "*_rho*_s*.json")))]
+
+
+def run_seconds(records: list[dict]) -> str:
+    """The measured time of one run, per trained arm: the median over its result files of their "seconds"
+    (data, training and evaluation; one thread, the other core busy with another run, or with more)."""
+    per_arm = {arm: [sum(r["seconds"].values()) for r in records if r["arm"] == arm and r.get("seconds")]
+               for arm in ARMS}
+    medians = [f"{arm} {np.median(s):.0f} s ({len(s)} run{'s' * (len(s) > 1)})" for arm, s in per_arm.items() if s]
+    return ("medians of the study's result files: " + ", ".join(medians) + " (one thread, the other core busy)"
+            if medians else "no run measured yet")
 
 
 # -----------------------------------------------------------------------------
@@ -461,7 +467,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="claims.py", description=__doc__.split("\n\n")[0],
                                 epilog=f"One run at the study's budget ({RunConfig().steps} steps, "
                                        f"{RunConfig(**BUDGET).eval_episodes} episodes per split), one thread: "
-                                       f"{RUN_SECONDS}.")
+                                       f"{run_seconds(load_results())}.")
     p.add_argument("--arms", default=None, help=f"comma-separated trained arms of {', '.join(ARMS)} (default: all at "
                                                 f"rho 0, {', '.join(SWEEP_ARMS)} at rho > 0)")
     p.add_argument("--rho", default=None, help=f"comma-separated values of rho (default {', '.join(map(str, RHOS))})")

@@ -191,6 +191,16 @@ def test_remeasure_adds_the_later_measures_from_the_runs_checkpoint(tmp_path, mo
         claims.remeasure(runs, runs_dir, results)
 
 
+def test_the_time_per_run_is_the_median_of_the_result_files():
+    runs = [dict(record("baseline", 0.0, s, 0.9, 0.5, 0.8), seconds=dict(data=1.0, train=t, evaluate=9.0))
+            for s, t in enumerate((100.0, 300.0, 140.0))]               # totals 110, 310, 150: median 150
+    runs.append(dict(record("lam0", 0.0, 0, 0.9, 0.5, 0.8), seconds=dict(train=500.0, evaluate=100.0)))
+    runs.append(record("beta0", 0.0, 0, 0.9, 0.5, 0.8))                  # seconds None: not measured
+    assert claims.run_seconds(runs) == ("medians of the study's result files: baseline 150 s (3 runs), "
+                                        "lam0 600 s (1 run) (one thread, the other core busy)")
+    assert claims.run_seconds([]) == "no run measured yet"
+
+
 def test_the_report_from_synthetic_files(tmp_path):
     results, out = str(tmp_path / "study"), str(tmp_path / "claims.md")
     for s in range(8):
