@@ -388,7 +388,8 @@ def summary(records: list[dict]) -> dict:
     cells = sorted({(r["rho"], a) for r in records for a in [r["arm"]] + [g for g, (t, _) in GUIDED.items()
                                                                         if t == r["arm"]]},
                    key=lambda c: (c[0], list(ARMS).index(GUIDED.get(c[1], (c[1],))[0]), c[1]))
-    cells = [dict(rho=rho, arm=arm, seeds=arm_seeds(records, arm, rho)) for rho, arm in cells]
+    cells = [dict(rho=rho, arm=arm, trained=GUIDED.get(arm, (arm,))[0], seeds=arm_seeds(records, arm, rho))
+             for rho, arm in cells]
     return dict(runs=len(records), results=STUDY_DIR, world=WORLD, budget=BUDGET,
                 cells=[dict(c, below=below_competence(c["seeds"])) for c in cells if c["seeds"]],  # guided: measured
                 verdicts=verdicts(records), claims=list(zip(claims(records, gate=True), claims(records, gate=False))))

@@ -5,9 +5,10 @@ verdicts and the claims of docs/results/preregistration.md) and decides nothing 
 of plain values,
 
     runs, results, world, budget           how many result files, their folder, the study's settings
-    cells: [dict(rho, arm, seeds, below)]  per (rho, arm), in the report's order: the per-seed measures
-                                           (claims.seed_measures, each with "competent" and "shortcut")
-                                           and whether the arm is below the competence share
+    cells: [dict(rho, arm, trained,        per (rho, arm), in the report's order: the arm whose runs it
+                 seeds, below)]            reads (itself, or the trained arm of a guided one), the per-seed
+                                           measures (claims.seed_measures, each with "competent" and
+                                           "shortcut") and whether the arm is below the competence share
     verdicts: [dict]                       claims.verdicts
     claims: [(gated, all)]                 claims.claims on the competent seeds and on all, claim by claim
 
@@ -100,17 +101,20 @@ def markdown(summary: dict, figure: str | None = None) -> str:
 
 
 def words_figure(summary: dict):
-    """cf_both words rate per seed per arm, one panel per rho; hollow markers: seeds below the gate. The
-    figure, on whatever matplotlib backend is current (notebook 03 shows it inline)."""
+    """cf_both words rate per seed per arm, one panel per rho, a colour per trained arm (a guided arm in its
+    trained arm's); hollow markers: seeds below the gate. The figure, on whatever matplotlib backend is
+    current (notebook 03 shows it inline)."""
     import matplotlib.pyplot as plt
     rhos = sorted({c["rho"] for c in summary["cells"]})
+    trained = list(dict.fromkeys(c["trained"] for c in summary["cells"]))
     fig, axes = plt.subplots(1, max(1, len(rhos)), figsize=(4 + 3 * len(rhos), 3.6), squeeze=False)
     for ax, rho in zip(axes[0], rhos):
         cells = [c for c in summary["cells"] if c["rho"] == rho]
         for i, cell in enumerate(cells):
             x = i + np.linspace(-0.2, 0.2, len(cell["seeds"]))
             for xi, r in zip(x, cell["seeds"]):
-                ax.plot(xi, r["cf_both_words"], "o", color=report.PALETTE[i % len(report.PALETTE)],
+                colour = report.PALETTE[trained.index(cell["trained"]) % len(report.PALETTE)]
+                ax.plot(xi, r["cf_both_words"], "o", color=colour,
                         fillstyle="full" if r["competent"] else "none")
         ax.set_xticks(range(len(cells)), [c["arm"] for c in cells], rotation=60, ha="right", fontsize=8)
         ax.set_ylim(-0.05, 1.05)
