@@ -7,8 +7,8 @@
 
 The question: over many seeds, how often does the goal-driven baseline take the vision shortcut, and does
 LangForce, or a fix beyond the paper, make a competent policy follow the words instead. Which route a seed
-takes is decided by chance at this budget (docs/notes.md section 10), so every figure is a distribution over
-seeds. The rules below are those of docs/results/preregistration.md, committed before the first run:
+takes is decided by chance at this budget (docs/notes.md section 6, "Seeds"), so every figure is a
+distribution over seeds. The rules below are those of docs/results/preregistration.md, committed before the first run:
 
 - the competence gate, per seed: ID success >= COMPETENCE; a seed below it is reported and left out of the
   gated verdict; an arm with fewer than COMPETENT_SHARE of its seeds competent is "not decidable: below
@@ -425,7 +425,7 @@ def calibrate(out: str = "runs/calibration", steps: int = 1000, n_demos: int = R
               workers: int = 2, cue_kind: str = WORLD["cue_kind"]) -> dict:
     """Steps a vision-only policy needs to solve goal-driven data by reading the cue, per cue strength,
     against the steps the baseline needs when the cue is removed and only the words tell the task.
-    NOTE: on goal_block, cue_strength dims the mark's colour only, not its place (docs/notes.md section 10)."""
+    NOTE: on goal_block, cue_strength dims the mark's colour only, not its place (docs/notes.md section 3)."""
     import multiprocessing as mp
     base = RunConfig(regime="deterministic", steps=steps, n_demos=n_demos, eval_episodes=40, cmi_scenes=0,
                      cue_kind=cue_kind)

@@ -175,7 +175,8 @@ class BranchOutput:
 class Backbone(nn.Module):
     """The operations LangForce needs from a VLM. Subclasses set `d_model` and implement forward_branch;
     they may override forward_branches to share the vision prefix between branches. Two implementations:
-    tiny_vlm.TinyVLM, a small stand-in trained from scratch on a CPU, and qwen3vl.Qwen3VLBackbone on Qwen3-VL."""
+    tiny_vlm.TinyVLM, a small stand-in VLM that trains on a CPU, and ecosystem.qwen3vl.Qwen3VLBackbone on
+    Qwen3-VL."""
     d_model: int
 
     def forward_branch(self, v: torch.Tensor, instr_ids: torch.Tensor, instr_mask: torch.Tensor,

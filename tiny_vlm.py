@@ -1,6 +1,6 @@
 """The stand-in VLM: a small causal transformer that implements langforce.Backbone (paper Sec. 3.2-3.3, Eq. 5-7).
 
-`TinyVLM` stands in for Qwen3-VL (qwen3vl.py) on a CPU. One branch is one pass over the sequence that
+`TinyVLM` stands in for Qwen3-VL (ecosystem/qwen3vl.py) on a CPU. One branch is one pass over the sequence that
 queries.build_layout lays out, prior [v, Q, l] (Eq. 5), posterior [v, l, Q] (Eq. 6) or plain [v, l], returning the
 last-layer hidden states, H_Q and log p(l_j | what precedes l_j) (Eq. 7); `forward_branches` runs several branches
 in one pass over [v | suffix_1 | suffix_2 ..], v computed once (shared_prefix_mask).

@@ -214,7 +214,7 @@ def data_dir() -> str:
 
 
 def load_data(cfg, n_demos: int, seed: int) -> dict:
-    """The expert demonstrations of a run's world (cfg: a config.EvalConfig), from the data folder's cache."""
+    """The expert demonstrations of a run's world (cfg: a runconfig.EvalConfig), from the data folder's cache."""
     return generate_dataset(cfg.env_config(), n_demos=n_demos, horizon=cfg.horizon, seed=seed,
                             cache_dir=data_dir(), progress=False)
 

@@ -8,9 +8,9 @@ Files, as a LeRobot policy folder holds them (checked against huggingface/lerobo
 (RunConfig.saved(), the dict metrics.json holds; `load` rebuilds the policy from it); `model.safetensors`,
 the weights (the EMA's where the run kept one, as the evaluation used); `policy_preprocessor.json` and
 `policy_postprocessor.json`, LeRobot's processor pipelines, their normaliser steps' statistics (the
-training data's, lerobot.dataset_stats, with quantiles) in safetensors beside them. The stand-in VLM ties
-its word embedding and LM head to one tensor; safetensors' save_file refuses shared storage, save_model
-writes it once and load_model ties it again. NOTE: the policy reads the env's values as they are
+training data's, lerobot_format.dataset_stats, with quantiles) in safetensors beside them. The stand-in
+VLM ties its word embedding and LM head to one tensor; safetensors' save_file refuses shared storage,
+save_model writes it once and load_model ties it again. NOTE: the policy reads the env's values as they are
 (positions and actions in [-1, 1], images in [0, 1]), so every normalisation mode is IDENTITY.
 
 Interface (`LeRobotPolicy`, an nn.Module with PreTrainedPolicy's methods): `select_action(batch)` gives
@@ -80,7 +80,7 @@ def _write_pipeline(out_dir: str, name: str, steps: list, stats: dict) -> None:
 
 def export(policy, cfg: RunConfig, out_dir: str, stats: dict | None = None) -> str:
     """LeRobot's policy folder of `policy` (a LangForcePolicy built from `cfg`) in `out_dir`; `stats`
-    (lerobot.dataset_stats' form) default to those of the run's training data."""
+    (lerobot_format.dataset_stats' form) default to those of the run's training data."""
     inputs, outputs = policy_features(cfg)
     stats = stats or lerobot_format.dataset_stats(training_data(cfg))
     missing = sorted((set(inputs) | set(outputs)) - set(stats))

@@ -7,8 +7,8 @@ Concept: torchrun starts N copies of train.py, the ranks. Every rank draws the s
 samples from the same data generator and keeps its own share of B / N samples (`share`); backward averages
 the gradients over the ranks, so each optimizer step sees the whole global batch, and the same flags give
 the same optimisation at any N. With DDP every rank holds the whole model and its optimizer state; with
-FSDP2 (`shard`) each holds 1/N of every parameter, gradient and optimizer moment, and a decoder layer's
-full weights exist only while that layer runs.
+FSDP2 (`wrap(policy, d, fsdp=True)`) each holds 1/N of every parameter, gradient and optimizer moment, and
+a decoder layer's full weights exist only while that layer runs.
 
 Conventions
 - The backend follows the device: gloo on CPU, nccl on CUDA, where each rank's "cuda" is its own GPU,

@@ -39,7 +39,7 @@ def flag_group(name: str) -> str:
     if name in {f.name for f in dataclasses.fields(toy_env.EnvConfig)} - {"action"}:
         return "the world (toy_env.EnvConfig)"
     if name in {f.name for f in dataclasses.fields(EvalConfig)}:
-        return "the evaluation (config.EvalConfig)"
+        return "the evaluation (runconfig.EvalConfig)"
     for owner, prefix in MIRRORED:
         if name.startswith(prefix) and name[len(prefix):] in {f.name for f in dataclasses.fields(owner)}:
             return f"{owner.__module__}.{owner.__name__}"
