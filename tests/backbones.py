@@ -1,8 +1,9 @@
 """The two implementations of langforce.Backbone as test cases, so that one test checks the method on both.
 
-Each case builds a small policy and a padded batch, and states, written out by hand rather than read from
-the code under test, what an independent computation needs: where each row's first instruction token
-sits in the branch's sequence, and which backbone token each project word is.
+Each case builds a small policy (its action head randomised out of its zero start: `randomise_zero_init`)
+and a padded batch, and states, written out by hand rather than read from the code under test, what an
+independent computation needs: where each row's first instruction token sits in the branch's sequence, and
+which backbone token each project word is.
 - TINY, the stand-in VLM: right-padded rows [v, Q, l, pad..] / [v, l, pad.., Q] / [v, l, pad..].
 - QWEN, a tiny random Qwen3-VL: rows [vb, Q, l, pad..] / [vb, l, pad.., Q] / [vb, l, pad..],
   vb = <vision_start> <image> x N_v <vision_end>; word i is token TINY_WORD_OFFSET + i. Its tests skip
@@ -20,6 +21,18 @@ from tiny_vlm import VLMConfig, build_policy
 
 K = 3  # queries in every test policy
 HAS_TRANSFORMERS = importlib.util.find_spec("transformers") is not None
+
+
+def randomise_zero_init(module: torch.nn.Module, std: float = 0.3) -> torch.nn.Module:
+    """`module` with every all-zero parameter drawn from N(0, std^2), from the current torch seed. The action
+    head starts as DiT does (adaLN-Zero gates and output layer at 0): its velocity is 0 for every input, so
+    its FM loss ignores the condition and sends no gradient into the backbone or the queries, and a test of
+    what the FM terms reach, or of how a condition steers acting, would pass whatever the code did."""
+    with torch.no_grad():
+        for p in module.parameters():
+            if not p.any():
+                p.normal_(0.0, std)
+    return module
 
 
 @dataclass(frozen=True)
@@ -48,7 +61,9 @@ class TinyCase(Case):
 
     def policy(self, mode: str = "langforce", seed: int = 0, **kw) -> LangForcePolicy:
         torch.manual_seed(seed)
-        return build_policy(self.vlm, LangForceConfig(**{"mode": mode, "n_queries": K, **kw}), self.head)
+        policy = build_policy(self.vlm, LangForceConfig(**{"mode": mode, "n_queries": K, **kw}), self.head)
+        randomise_zero_init(policy.head)
+        return policy
 
     def first_instr_pos(self, mask: torch.Tensor, order: str) -> torch.Tensor:
         """(B,): the instruction follows Q (prior) or v directly (posterior, plain), in every row."""
@@ -74,7 +89,9 @@ class QwenCase(Case):
         backbone = Qwen3VLBackbone.tiny_random(list(self.words), image_size=self.image_size, seed=seed,
                                                max_instr_len=8)
         torch.manual_seed(seed)
-        return LangForcePolicy(backbone, LangForceConfig(**{"mode": mode, "n_queries": K, **kw}), self.head)
+        policy = LangForcePolicy(backbone, LangForceConfig(**{"mode": mode, "n_queries": K, **kw}), self.head)
+        randomise_zero_init(policy.head)
+        return policy
 
     def first_instr_pos(self, mask: torch.Tensor, order: str) -> torch.Tensor:
         """(B,): the instruction follows Q (prior) or the vision block vb directly (posterior, plain)."""

@@ -11,26 +11,12 @@ import sys
 import numpy as np
 import pytest
 
+from commands import TINY, usage_error
 from machinery import report
 import train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# the smallest budget that runs the whole path; lr and cue strength given, as the resume test changes them
-TINY = ["--steps", "2", "--n-demos", "2", "--eval-episodes", "2", "--methods", "baseline", "--seeds", "0",
-        "--workers", "1", "--lr", "0.001", "--cue-strength", "1.0", "--no-pretrain"]
-
-
-@pytest.fixture(autouse=True)
-def in_tmp(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # data/ and runs/ stay inside the test's folder
-
-
-def usage_error(argv, capsys, parse=train.parse_args) -> str:
-    """The one line of a refused command line (after argparse's usage), checking that it exits with 2."""
-    with pytest.raises(SystemExit) as e:
-        parse(argv)
-    assert e.value.code == 2
-    return capsys.readouterr().err.strip().splitlines()[-1]
+pytestmark = pytest.mark.usefixtures("in_tmp")
 
 
 # -----------------------------------------------------------------------------

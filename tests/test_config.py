@@ -25,9 +25,7 @@ DERIVED = {toy_env.EnvConfig: {"split"}, LangForceConfig: set(),
 PREFIX = {toy_env.EnvConfig: "", **dict(runconfig.MIRRORED)}
 
 
-@pytest.fixture(autouse=True)
-def in_tmp(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
+pytestmark = pytest.mark.usefixtures("in_tmp")
 
 
 def test_every_field_of_every_config_the_run_builds_is_a_run_field_or_derived():
@@ -82,7 +80,7 @@ def test_each_flag_parses_its_own_default():
         assert args.cfgs[0] == base, f.name
 
 
-def test_config_file_repeats_a_stored_run_and_flags_still_win():
+def test_config_file_repeats_a_stored_run_and_flags_still_win(capsys):
     stored = RunConfig(mode="vision_only", seed=3, regime="ambiguous", head_width=32, lr=2e-3, steps=7)
     with open("metrics.json", "w") as fh:
         json.dump(dict(config=stored.saved(), id_success=0.5), fh)
@@ -92,8 +90,9 @@ def test_config_file_repeats_a_stored_run_and_flags_still_win():
     assert args.cfgs == [dataclasses.replace(stored, steps=9, seed=s) for s in (0, 1)]
     with open("bad.json", "w") as fh:
         json.dump(dict(config=dict(stored.saved(), warp_drive=1)), fh)
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as e:
         train.parse_args(["--config", "bad.json"])
+    assert e.value.code == 2 and "warp_drive" in capsys.readouterr().err.strip().splitlines()[-1]
 
 
 def numeric_defaults(cls) -> dict:

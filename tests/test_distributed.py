@@ -22,6 +22,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+from commands import usage_error
 import runconfig
 from machinery import distributed
 from machinery import folders
@@ -29,7 +30,6 @@ import train
 from evaluate import all_measures
 from toy_data import load_data, to_model_inputs
 
-pytestmark = pytest.mark.slow  # every test here starts torchrun ranks or trains
 
 WORLD = 2
 CFG = train.RunConfig(mode="langforce", regime="ambiguous", steps=4, batch_size=8, n_demos=6, eval_episodes=2,
@@ -112,6 +112,7 @@ def two_ranks(tmp_path_factory):
     return cwd
 
 
+@pytest.mark.slow
 def test_two_ranks_end_where_one_process_with_the_whole_global_batch_ends(two_ranks, monkeypatch):
     monkeypatch.chdir(two_ranks)
     ck = stored("runs/whole")
@@ -123,6 +124,7 @@ def test_two_ranks_end_where_one_process_with_the_whole_global_batch_ends(two_ra
     assert ck["log"][-1]["total"] == pytest.approx(sum(totals) / len(totals), abs=1e-5)
 
 
+@pytest.mark.slow
 def test_a_resumed_two_rank_run_ends_where_an_uninterrupted_one_ends(two_ranks, monkeypatch):
     monkeypatch.chdir(two_ranks)
     whole, cut = stored("runs/whole"), stored("runs/cut")
@@ -131,6 +133,7 @@ def test_a_resumed_two_rank_run_ends_where_an_uninterrupted_one_ends(two_ranks, 
     assert whole["log"] == cut["log"]
 
 
+@pytest.mark.slow
 def test_rank_0_alone_evaluates_and_gets_what_one_process_gets_from_the_same_weights(two_ranks, monkeypatch):
     monkeypatch.chdir(two_ranks)
     metrics = folders.load_stored("runs/whole/metrics.json", CFG.saved())
@@ -141,6 +144,7 @@ def test_rank_0_alone_evaluates_and_gets_what_one_process_gets_from_the_same_wei
     assert sorted(os.listdir("runs/whole")) == ["checkpoint.pt", "metrics.json", "seconds.json"]  # no temporary file
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_checkpoint_of_another_world_size(two_ranks, tmp_path, monkeypatch):
     shutil.copytree(two_ranks / "runs" / "whole", tmp_path / "runs" / "whole")
     shutil.copytree(two_ranks / "data", tmp_path / "data")
@@ -153,6 +157,7 @@ FSDP_CFG = train.RunConfig(mode="langforce", regime="ambiguous", backbone="qwen3
                            batch_size=4, n_demos=4, eval_episodes=1, cmi_scenes=1, eval_every=0, fsdp=True)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the tiny Qwen3-VL needs transformers")
 def test_fsdp2_on_two_gloo_ranks_trains_what_one_process_trains(tmp_path, monkeypatch):
     """FSDP2 (each decoder layer of the tiny Qwen3-VL its own unit, the rest the root) on the CPU, against the
@@ -167,6 +172,7 @@ def test_fsdp2_on_two_gloo_ranks_trains_what_one_process_trains(tmp_path, monkey
     assert_same(whole["model"], stored("runs/cut")["model"], atol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the tiny Qwen3-VL needs transformers")
 def test_fsdp2_with_bf16_computes_the_layers_in_bf16_and_keeps_float32_weights(tmp_path, monkeypatch):
     cfg = train.dataclasses.replace(FSDP_CFG, steps=1, bf16=True)
@@ -199,6 +205,7 @@ def first_step(cfg: train.RunConfig, monkeypatch) -> tuple[dict, dict, list]:
     return before, after, dtypes
 
 
+@pytest.mark.slow
 def test_the_backbone_and_the_queries_and_head_step_at_their_own_rates(tmp_path, monkeypatch):
     """Adam's first step moves every weight whose gradient is well above eps by its group's rate (plus the
     weight decay lr * 0.01 * w), whatever the gradient's size, and a weight without gradient not at all: the
@@ -218,6 +225,7 @@ def test_the_backbone_and_the_queries_and_head_step_at_their_own_rates(tmp_path,
     assert train.lr_at(0, cfg, 1e-5) == pytest.approx(1e-5)
 
 
+@pytest.mark.slow
 def test_under_bf16_autocast_the_master_weights_stay_float32_and_keep_updates_below_bf16s_resolution(
         tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -247,13 +255,6 @@ def under_torchrun(monkeypatch, tmp_path):
     monkeypatch.setenv("RANK", "0")
     monkeypatch.setenv("WORLD_SIZE", "3")
     monkeypatch.setenv("LOCAL_RANK", "0")
-
-
-def usage_error(argv, capsys) -> str:
-    with pytest.raises(SystemExit) as e:
-        train.parse_args(argv)
-    assert e.value.code == 2
-    return capsys.readouterr().err.strip().splitlines()[-1]
 
 
 def test_a_global_batch_that_the_ranks_cannot_share_is_refused(under_torchrun, capsys):

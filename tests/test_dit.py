@@ -4,6 +4,7 @@ import math
 import pytest
 import torch
 
+from backbones import randomise_zero_init
 from dit import DiTConfig, FlowMatchingHead, sample_time
 
 torch.set_num_threads(1)
@@ -14,12 +15,7 @@ SMALL = dict(action_dim=2, horizon=3, cond_dim=8, width=32, depth=2, n_heads=4)
 def random_head(seed=0, **kw):
     """A head whose zero-initialised layers are randomised too, so its field is a non-trivial function."""
     torch.manual_seed(seed)
-    head = FlowMatchingHead(DiTConfig(**{**SMALL, **kw}))
-    with torch.no_grad():
-        for p in head.parameters():
-            if not p.any():
-                p.normal_(0.0, 0.3)
-    return head
+    return randomise_zero_init(FlowMatchingHead(DiTConfig(**{**SMALL, **kw})))
 
 
 class PointField(FlowMatchingHead):

@@ -12,6 +12,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from backbones import randomise_zero_init
 from dit import DiTConfig, FlowMatchingHead, modulate, sample_time, timestep_embedding
 
 torch.set_num_threads(1)
@@ -80,12 +81,7 @@ def random_head(dtype, **kw):
     torch.manual_seed(0)
     cfg = DiTConfig(**{**dict(action_dim=2, horizon=8, cond_dim=16, width=32, depth=4, n_heads=4, state_dim=2,
                               repeats=4), **kw})
-    head = FlowMatchingHead(cfg).to(dtype)
-    with torch.no_grad():
-        for p in head.parameters():
-            if not p.any():
-                p.normal_(0.0, 0.3)
-    return head
+    return randomise_zero_init(FlowMatchingHead(cfg).to(dtype))
 
 
 def batch(head, dtype, B=6, K=5, masked=True):

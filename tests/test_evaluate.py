@@ -69,7 +69,8 @@ def test_rollout_lockstep_with_expert(n_action_steps):
     assert np.mean([r["success"] for r in res]) >= 0.95
     for r, env in zip(res, mirror.envs):
         assert r["steps"] == env.steps and r["task"] == env.task and r["cue_task"] == env.cue_task
-        assert r["completed"] == (r["task"] if r["success"] else r["completed"])
+        assert r["completed"] == env.satisfied()  # episodes end at the first task done: the mirror's end state
+        assert r["success"] == (r["completed"] == r["task"])
         assert r["policy_task"] == r["task"]
 
 

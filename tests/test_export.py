@@ -43,10 +43,7 @@ STATS = {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"
 ACTION_ATOL = 100 * float(np.finfo(np.float32).eps)
 
 
-@pytest.fixture(autouse=True)
-def in_tmp(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("in_tmp")
 
 
 def test_export_of_a_checkpoint_holds_the_ema_weights_and_loads_back():

@@ -10,20 +10,17 @@ import sys
 import pytest
 import torch
 
+from commands import TINY, usage_error
 import pretrain
 import toy_data
 import train
 from machinery import folders
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = ["--steps", "2", "--n-demos", "2", "--eval-episodes", "2", "--methods", "baseline", "--seeds", "0",
-        "--workers", "1", "--lr", "0.001", "--cue-strength", "1.0", "--no-pretrain"]
 RUN = "x/scratch_deterministic_rho0/baseline_s0"
 
 
-@pytest.fixture(autouse=True)
-def in_tmp(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # data/ and runs/ stay inside the test's folder
+pytestmark = pytest.mark.usefixtures("in_tmp")
 
 
 def refuse_nan(name):
@@ -39,13 +36,6 @@ def command(*argv, script="train.py"):
     r = subprocess.run([sys.executable, os.path.join(ROOT, script), *argv], capture_output=True, text=True)
     lines = r.stderr.strip().splitlines()
     return r.returncode, lines[-1] if lines else ""
-
-
-def usage_error(argv, capsys) -> str:
-    with pytest.raises(SystemExit) as e:
-        train.parse_args(argv)
-    assert e.value.code == 2
-    return capsys.readouterr().err.strip().splitlines()[-1]
 
 
 # -----------------------------------------------------------------------------

@@ -137,6 +137,9 @@ def test_prior_fm_trains_the_head_only(case):
     policy.loss(images, ids, mask, actions)["total"].backward()
     assert all((g == 0).all() for g in backbone_and_query_grads(policy))
     assert sum(g.abs().sum() for g in grads(policy.head)) > 0
+    control = case.policy(lam=0.0, beta=0.0)  # total = FM(H_Q^post): the same head's loss does reach them
+    control.loss(images, ids, mask, actions)["total"].backward()
+    assert sum(g.abs().sum() for g in grads(control.backbone)) > 0 and control.queries.embedding.grad.abs().sum() > 0
 
 
 # --- 6. the total loss ------------------------------------------------------------------------------
@@ -174,6 +177,8 @@ def test_total_gradient_on_backbone_is_posterior_fm_plus_beta_cross_entropy(case
     torch.manual_seed(3)
     out_post = policy.backbone.forward_branch(images, ids, mask, policy.queries(), "posterior")
     ((1 - lam) * policy.head.loss(actions, out_post.h_q)).backward()  # the first noise draw, as in loss()
+    fm_part = backbone_and_query_grads(policy)
+    assert sum(g.abs().sum() for g in fm_part[:-1]) > 0 and fm_part[-1].abs().sum() > 0  # both halves count
     (beta * prior_cross_entropy(case, policy, images, ids, mask)).backward()
     for g, w in zip(got, backbone_and_query_grads(policy)):
         assert torch.allclose(g, w, atol=1e-7, rtol=1e-4)
@@ -248,12 +253,16 @@ def test_acting_runs_the_backbone_once(mode, monkeypatch):
 
 
 def test_langforce_acting_equals_queries_acting_with_the_same_weights():
-    lf, q = TINY.policy("langforce"), TINY.policy("queries")
-    q.load_state_dict({k: v for k, v in lf.state_dict().items() if k != "gate_nll_ema"}, strict=False)
+    lf, q = TINY.policy("langforce"), TINY.policy("queries", seed=1)  # other weights until they are loaded
     images, ids, mask, _ = TINY.batch()
-    a = lf.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
-    b = q.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
-    assert torch.equal(a, b)
+
+    def act(policy, ids=ids, mask=mask):
+        return policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
+
+    assert not torch.allclose(act(lf), act(q), atol=1e-3)
+    q.load_state_dict({k: v for k, v in lf.state_dict().items() if k != "gate_nll_ema"}, strict=False)
+    assert torch.equal(act(lf), act(q))
+    assert not torch.allclose(act(lf), act(lf, ids.flip(0), mask.flip(0)), atol=1e-3)  # the words count
 
 
 def test_guidance_weight_one_is_plain_posterior_sampling():
@@ -262,14 +271,17 @@ def test_guidance_weight_one_is_plain_posterior_sampling():
     plain = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
     guided = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0), guidance=1.0)
     assert torch.allclose(plain, guided, atol=1e-5)
+    stronger = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0), guidance=2.0)
+    assert not torch.allclose(plain, stronger, atol=1e-3)  # the prior's velocity differs from the posterior's
 
 
 def test_vision_only_ignores_the_instruction():
-    policy = TINY.policy("vision_only")
     images, ids, mask, _ = TINY.batch()
-    a = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
-    b = policy.act(images, ids.flip(0), mask.flip(0), generator=torch.Generator().manual_seed(0))
-    assert torch.equal(a, b)
+    for mode, ignores in (("vision_only", True), ("baseline", False)):  # the baseline: a control that reads l
+        policy = TINY.policy(mode)
+        a = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
+        b = policy.act(images, ids.flip(0), mask.flip(0), generator=torch.Generator().manual_seed(0))
+        assert torch.equal(a, b) == ignores, mode
 
 
 # --- 11. bad input ------------------------------------------------------------------------------------
@@ -414,6 +426,10 @@ def test_null_instruction_replaces_the_words_of_a_p_null_fraction():
     out = policy.backbone.forward_branch(images, ids[:, :0], mask[:, :0], policy.null(), "posterior")
     want = policy.head.loss(actions, out.hidden)
     assert torch.allclose(got, want, atol=1e-5)  # masked pads against no pads: float rounding
+    torch.manual_seed(2)
+    torch.rand(ids.shape[0])
+    words = policy.head.loss(actions, *policy.condition(images, ids, mask))  # the same draws, the words kept
+    assert not torch.allclose(got, words, atol=1e-3)
 
 
 def test_null_guidance_is_v_null_plus_w_times_the_words_contrast():
@@ -449,11 +465,9 @@ def test_counterfactual_contrast_is_a_cross_entropy_over_the_scene_s_instruction
     other = torch.stack([(ids + k).clamp(max=TINY.vocab_size - 1).masked_fill(~mask, 0) for k in (1, 2)], 1)
     torch.manual_seed(6)
     terms = policy.loss(images, ids, mask, actions, other_ids=other)
-    torch.manual_seed(6)  # the draws before the contrast's: the FM loss's (and the prior's)
+    torch.manual_seed(6)  # the draws before the contrast's: the posterior FM loss's (the prior's come after)
     cond, cond_mask = policy.condition(images, ids, mask)
     policy.head.loss(actions, cond, cond_mask=cond_mask)
-    if mode == "langforce":
-        policy.head.loss(actions, cond)
     eps = torch.randn(actions.shape)
     t = sample_time(ids.shape[0])
     ce = []
@@ -465,6 +479,7 @@ def test_counterfactual_contrast_is_a_cross_entropy_over_the_scene_s_instruction
             v = policy.head.velocity(x_t, t[b:b + 1], c, cm)
             fm.append(((v - (actions[b:b + 1] - eps[b:b + 1])) ** 2).mean())
         logits = -torch.stack(fm) / tau
+        assert logits.std() > 1e-3  # the instructions steer the head, so the cross-entropy is not log(M + 1)
         ce.append(torch.logsumexp(logits, 0) - logits[0])
     assert torch.allclose(terms["cf_ce"], torch.stack(ce).mean(), atol=1e-5)  # padded batch vs one row: rounding
     with pytest.raises(ValueError, match="needs other_ids"):

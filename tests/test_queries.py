@@ -30,16 +30,22 @@ def test_posterior_layout_matches_hand_built_mask():
     assert lay.instr_pos.tolist() == [2, 3, 4] and lay.query_pos.tolist() == [5, 6]
     assert lay.pred_pos.tolist() == [1, 2, 3]  # the last vision token predicts the first word
     # sample 1: the two pads (columns 3, 4) are invisible to the queries
+    full = rows("x......", "xx.....", "xxx....", "xxxx...", "xxxxx..", "xxxxxx.", "xxxxxxx")
     short = rows("x......", "xx.....", "xxx....", "xxxx...", "xxx.x..", "xxx..x.", "xxx..xx")
-    assert torch.equal(lay.attn_mask[1], short)
+    assert torch.equal(lay.attn_mask[0], full) and torch.equal(lay.attn_mask[1], short)
     assert lay.position_ids.tolist() == [[0, 1, 2, 3, 4, 5, 6]] * 2
     assert build_layout(2, MASK, 2, "posterior", max_instr_len=5).position_ids[0].tolist() == [0, 1, 2, 3, 4, 7, 8]
     assert lay.valid[1].tolist() == [True, True, True, False, False, True, True]
 
 
 def test_plain_layout_has_no_queries():
-    lay = build_layout(2, MASK, 0, "plain")
+    lay = build_layout(2, MASK, 0, "plain")  # v v l l l: the baseline's and vision-only's sequence
     assert lay.query_pos.numel() == 0 and lay.instr_pos.tolist() == [2, 3, 4]
+    assert lay.pred_pos.tolist() == [1, 2, 3]
+    full = rows("x....", "xx...", "xxx..", "xxxx.", "xxxxx")
+    short = rows("x....", "xx...", "xxx..", "xxxx.", "xxx.x")  # sample 1: each pad sees the real tokens, itself
+    assert torch.equal(lay.attn_mask[0], full) and torch.equal(lay.attn_mask[1], short)
+    assert lay.position_ids.tolist() == [[0, 1, 2, 3, 4]] * 2
 
 
 def test_assemble_puts_each_embedding_at_its_positions():

@@ -20,9 +20,10 @@ def case(request):
     return request.param
 
 
-def close(got: torch.Tensor, want: torch.Tensor) -> bool:
-    """Relative to the reference's norm: |got - want| <= RTOL |want| (exact where want is zero)."""
-    return bool((got - want).norm() <= RTOL * want.norm())
+def close(got: torch.Tensor, want: torch.Tensor, floor: float = 0.0) -> bool:
+    """Relative to the reference's norm: |got - want| <= RTOL |want| + floor (exact where want is zero and
+    floor is 0)."""
+    return bool((got - want).norm() <= RTOL * want.norm() + floor)
 
 
 @pytest.mark.parametrize("K", [1, 8])
@@ -60,7 +61,11 @@ def test_shared_prefix_gives_the_reference_loss_terms_and_every_gradient(case, K
     ref_terms, ref_grads = loss_and_grads(policy, batch, shared=False)
     assert terms.keys() == ref_terms.keys() and all(close(terms[k], v) for k, v in ref_terms.items())
     assert grads and grads.keys() == ref_grads.keys()
-    bad = [n for n, g in ref_grads.items() if not close(grads[n], g)]
+    # With K = 1 the head's cross-attention has one key, so its query's gradient is zero in exact arithmetic
+    # (a softmax over one score is 1 whatever the score) and float noise (~1e-9) on both paths: the floor,
+    # a millionth of the whole gradient's norm, lets noise be noise and still sees any real gradient differ.
+    floor = 1e-6 * torch.cat([g.flatten() for g in ref_grads.values()]).norm()
+    bad = [n for n, g in ref_grads.items() if not close(grads[n], g, floor)]
     assert not bad, f"gradients differ beyond {RTOL} relative: {bad}"
 
 
@@ -76,13 +81,16 @@ def test_the_other_modes_train_on_one_backbone_pass(case, mode, monkeypatch):
     assert calls == [policy.acting_order]
 
 
-def test_guided_acting_runs_the_shared_branches(case):
+def test_guided_acting_runs_the_shared_branches(case, monkeypatch):
     policy = case.policy("langforce")
     images, ids, mask, _ = case.batch()
+    shared_calls, shared_path = [], policy.backbone.forward_branches
+    monkeypatch.setattr(policy.backbone, "forward_branches", lambda *a: shared_calls.append(a[-1]) or shared_path(*a))
     chunks = []
     for shared in (True, False):
         policy.cfg.shared_prefix = shared
         chunks.append(policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0), guidance=2.0))
+    assert shared_calls == [("posterior", "prior")]  # the shared pass once, then two full passes
     assert close(*chunks)
 
 

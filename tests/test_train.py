@@ -16,9 +16,7 @@ TINY = train.RunConfig(mode="langforce", regime="ambiguous", steps=12, batch_siz
                        eval_episodes=2, cmi_scenes=1)
 
 
-@pytest.fixture(autouse=True)
-def in_tmp(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # data/ and runs/ caches stay inside the test's folder
+pytestmark = pytest.mark.usefixtures("in_tmp")
 
 
 @pytest.mark.slow

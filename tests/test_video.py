@@ -18,10 +18,7 @@ CFG = train.RunConfig(mode="baseline", regime="ambiguous", steps=2, batch_size=8
                       cmi_scenes=0, render_size=64)
 
 
-@pytest.fixture(autouse=True)
-def in_tmp(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("in_tmp")
 
 
 @pytest.fixture
