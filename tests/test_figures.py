@@ -118,10 +118,3 @@ def evaluate_episode(cfg):
     import evaluate
     import train
     return evaluate.record_episode(train.make_policy(cfg).eval(), cfg, "cf_both")
-
-
-def test_the_words_score_is_defined_where_it_is_printed():
-    import inspect
-    import train
-    assert "words score \"\n          f\"{metrics['words_score']:.2f} (the task choice with no cue and against the cue, " \
-           "chance 0.5)" in inspect.getsource(train.run_one)

@@ -20,8 +20,11 @@ pytestmark = pytest.mark.usefixtures("in_tmp")
 
 
 @pytest.mark.slow
-def test_same_seed_same_metrics():
+def test_same_seed_same_metrics(capsys):
     a = train.run_one((TINY, "runs/a", False, None))
+    # the printed words score says what it is, beside its value
+    assert f"words score {a['words_score']:.2f} (the task choice with no cue and against the cue, chance 0.5)" \
+        in capsys.readouterr().out
     b = train.run_one((TINY, "runs/b", False, None))
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # NaN-aware: "NaN" == "NaN"
     assert open("runs/a/metrics.json").read() == open("runs/b/metrics.json").read()
