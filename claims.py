@@ -73,7 +73,9 @@ EQUIV = 0.15                 # "about equal" band (C1)
 STUDY_DIR = "docs/results/study"
 MEASURES = ("id_success", "cf_both_words", "cf_both_scene", "cf_block_words", "cf_block_scene", "cf_goal_words",
             "cf_goal_scene", "ood_nocue_success", "choice_train_words", "choice_cf_both_words",
-            "choice_cf_both_scene", "choice_ood_nocue_words", "nll_post_token")
+            "choice_cf_both_scene", "choice_ood_nocue_words", "nll_post_token", "lm_nll_token", "grounding_mse")
+# the same for every run (one pretrained backbone, one world): what the backbone's measures are read against
+REFERENCES = ("lm_nll_floor", "pre_lm_nll_token", "grounding_chance", "pre_grounding_mse")
 LATER_MEASURES = ("cf_both_block_words", "cf_both_goal_words")  # added after the first runs: --remeasure
 MEASURES += LATER_MEASURES
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
@@ -390,7 +392,9 @@ def summary(records: list[dict]) -> dict:
                    key=lambda c: (c[0], list(ARMS).index(GUIDED.get(c[1], (c[1],))[0]), c[1]))
     cells = [dict(rho=rho, arm=arm, trained=GUIDED.get(arm, (arm,))[0], seeds=arm_seeds(records, arm, rho))
              for rho, arm in cells]
-    return dict(runs=len(records), results=STUDY_DIR, world=WORLD, budget=BUDGET,
+    references = {k: float(np.mean([r["measures"][k] for r in records if k in r["measures"]] or [np.nan]))
+                  for k in REFERENCES}
+    return dict(runs=len(records), results=STUDY_DIR, world=WORLD, budget=BUDGET, references=references,
                 cells=[dict(c, below=below_competence(c["seeds"])) for c in cells if c["seeds"]],  # guided: measured
                 verdicts=verdicts(records), claims=list(zip(claims(records, gate=True), claims(records, gate=False))))
 

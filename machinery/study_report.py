@@ -5,6 +5,7 @@ verdicts and the claims of docs/results/preregistration.md) and decides nothing 
 of plain values,
 
     runs, results, world, budget           how many result files, their folder, the study's settings
+    references                             the backbone's measures before post-training, and their floors
     cells: [dict(rho, arm, trained,        per (rho, arm), in the report's order: the arm whose runs it
                  seeds, below)]            reads (itself, or the trained arm of a guided one), the per-seed
                                            measures (claims.seed_measures, each with "competent" and
@@ -25,15 +26,16 @@ from machinery.folders import atomic_write
 
 COLUMNS = ("id_success", "cf_both_words", "cf_both_scene", "cf_both_block_words", "cf_both_goal_words",
            "cf_block_words", "cf_goal_words", "ood_nocue_success", "choice_cf_both_words", "choice_ood_nocue_words")
+KEPT = ("nll_post_token", "lm_nll_token", "grounding_mse")  # the backbone after post-training (trained arms)
 
 
-def fmt_ci(values) -> str:
+def fmt_ci(values, digits: int = 2) -> str:
     """'mean ± half-width' of the measured values (NaN: not measured), '–' where none is."""
     values = [v for v in values if not math.isnan(v)]
     if not values:
         return "–"
     mean, ci = report.mean_ci(values)
-    return report.num(mean) + ("" if math.isnan(ci) else f" ± {report.num(ci)}")
+    return report.num(mean, digits) + ("" if math.isnan(ci) else f" ± {report.num(ci, digits)}")
 
 
 def column(rows: list[dict], key: str) -> list[float]:
@@ -65,13 +67,31 @@ def verdicts_table(verdicts: list[dict]) -> list[str]:
         f"{v['arm']} rho {v['rho']:g} (left out: {v['dropped']})" for v in differ) or "nowhere") + "."]
 
 
+def kept_table(cells: list[dict], references: dict) -> list[str]:
+    """The backbone after post-training, per trained arm (a guided arm acts with the same weights)."""
+    ref = lambda k: report.num(references[k], 3)  # noqa: E731
+    lines = ["The backbone after post-training, per trained arm: nll_post_token, the instruction's NLL given the "
+             "training scene (nats/token; a backbone that ignores the scene gets about the language's entropy, "
+             f"{ref('lm_nll_floor')}, one that reads the task off it less); lm_nll_token, the NLL of words "
+             f"independent of the scene (floor {ref('lm_nll_floor')}, {ref('pre_lm_nll_token')} before "
+             f"post-training); grounding_mse, a refitted linear readout's error from the word states to the "
+             f"named objects (chance {ref('grounding_chance')}, {ref('pre_grounding_mse')} before) "
+             "(evaluate.py's docstring, section 7).", "",
+             "| rho | arm | seeds | " + " | ".join(KEPT) + " |", "|" + "---|" * (3 + len(KEPT))]
+    for cell in cells:
+        if cell["arm"] == cell["trained"]:
+            lines.append(f"| {cell['rho']:g} | {cell['arm']} | {len(cell['seeds'])} | "
+                         + " | ".join(fmt_ci(column(cell["seeds"], c), 3) for c in KEPT) + " |")
+    return lines
+
+
 def per_seed_table(cells: list[dict]) -> list[str]:
-    lines = ["| rho | arm | seed | " + " | ".join(COLUMNS) + " | competent | shortcut |",
-             "|" + "---|" * (5 + len(COLUMNS))]
+    lines = ["| rho | arm | seed | " + " | ".join(COLUMNS + KEPT) + " | competent | shortcut |",
+             "|" + "---|" * (5 + len(COLUMNS + KEPT))]
     for cell in cells:
         for r in cell["seeds"]:
             lines.append(f"| {cell['rho']:g} | {cell['arm']} | {r['seed']} | " + " | ".join(
-                "–" if math.isnan(r[c]) else report.num(r[c]) for c in COLUMNS)
+                "–" if math.isnan(r[c]) else report.num(r[c], 3 if c in KEPT else 2) for c in COLUMNS + KEPT)
                 + f" | {'yes' if r['competent'] else 'no'} | {'yes' if r['shortcut'] else 'no'} |")
     return lines
 
@@ -96,7 +116,8 @@ def markdown(summary: dict, figure: str | None = None) -> str:
                      f"{a['detail']} |")
     if figure:
         lines += ["", f"![cf_both words rate per seed per arm]({os.path.basename(figure)})", ""]
-    lines += ["## Per seed", "", *per_seed_table(summary["cells"])]
+    lines += ["## What the backbone keeps", "", *kept_table(summary["cells"], summary["references"]), "",
+              "## Per seed", "", *per_seed_table(summary["cells"])]
     return "\n".join(lines) + "\n"
 
 

@@ -219,6 +219,9 @@ def test_the_report_from_synthetic_files(tmp_path):
     assert words_all.startswith("**fails (ID success drops > 0.05)**: cf_both_words diff +0.600")  # ID 0.825
     assert short_all.startswith("**passes**: shortcut diff +1.000 [+1.000, +1.000]")   # 8/8 against 0/8
     assert "langforce_w1" not in text                                  # guidance w = 1 not measured here
+    kept = text.split("## What the backbone keeps")[1].split("## Per seed")[0]
+    assert "| 0 | baseline | 8 | 0.500 ± 0.000 | 0.500 ± 0.000 | 0.500 ± 0.000 |" in kept
+    assert "langforce_w2" not in kept                                  # a guided arm acts with the same weights
     assert "Where the two verdicts on the words differ: langforce rho 0" in text
     assert "| C4 |" in text and "| C2 | vision-only falls to chance on ambiguous data | **not read**" in text
 
