@@ -97,13 +97,46 @@ def test_the_filmstrip_holds_its_key_and_each_rows_outcome(saved):
     assert label_bottom > max(ax.get_window_extent(renderer).y1 for ax in axes[1])
 
 
-def test_record_episode_says_which_task_was_done_and_where_the_goals_are():
-    import re
+def mirrored(cfg, split, task_of):
+    """A stand-in for evaluate.policy_fn that drives a copy of record_episode's env (same split, same scene,
+    deterministic, so in lockstep with it) with the scripted expert of task_of(env), or holds the agent
+    still where task_of gives None."""
+    import evaluate
+    import toy_data
+    env = toy_env.PushEnv(cfg.env_config(split))
+    env.reset(seed=toy_data.eval_seeds(evaluate.SEEDS["closed_loop"], 1)[0])
+
+    def act(v, agent, instruction):
+        assert np.array_equal(v[0], env._obs()[cfg.obs])  # the scene record_episode shows the policy
+        chunk = []
+        for _ in range(cfg.n_action_steps):
+            task = task_of(env)
+            still = np.asarray(agent[0], np.float32) if cfg.action == "target" else np.zeros(2, np.float32)
+            chunk.append(still if task is None else toy_data.expert_action(env, task=task))
+            env.step(chunk[-1])
+        return np.stack(chunk)[None]
+    return act
+
+
+@pytest.mark.parametrize("follows", ["words", "cue", "nothing"])
+def test_record_episode_says_which_task_was_done(follows, monkeypatch):
+    import evaluate
+    import train
+    cfg = train.RunConfig(mode="baseline")
+    task_of = dict(words=lambda env: env.task, cue=lambda env: env.cue_task, nothing=lambda env: None)[follows]
+    monkeypatch.setattr(evaluate, "policy_fn", lambda policy, seed: mirrored(cfg, "cf_both", task_of))
+    ep = evaluate.record_episode(None, cfg, "cf_both")
+    names = toy_env.task_names(cfg.env_config("cf_both"))
+    want = {"words": "did the instructed task",
+            "cue": "did another task: {} block to {} goal (the cue's)".format(*names[ep["info"]["cue_task"]]),
+            "nothing": f"no task done in {cfg.max_steps} steps"}[follows]
+    assert ep["outcome"] == want and len(ep["frames"]) - 1 <= cfg.max_steps
+
+
+def test_record_episode_says_where_the_goals_are():
     import train
     cfg = train.RunConfig(mode="baseline")
     ep = evaluate_episode(cfg)
-    assert re.fullmatch(r"did the instructed task|did another task: \w+ block to \w+ goal( \(the cue's\))?|"
-                        rf"no task done in {len(ep['frames']) - 1} steps", ep["outcome"])
     assert [g for g, _, _ in ep["key"]["goals"]] == toy_env.GOAL_NAMES[:cfg.n_goals]
     assert all(0 < x < 1 and 0 < y < 1 for _, x, y in ep["key"]["goals"])
     x, y, colour = ep["key"]["cue"]
