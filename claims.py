@@ -8,7 +8,8 @@
 The question: over many seeds, how often does the goal-driven baseline take the vision shortcut, and does
 LangForce, or a fix beyond the paper, make a competent policy follow the words instead. Which route a seed
 takes is decided by chance at this budget (docs/notes.md section 6, "Seeds"), so every figure is a
-distribution over seeds. The rules below are those of docs/results/preregistration.md, committed before the first run:
+distribution over seeds. The rules below are those of docs/results/preregistration.md, committed before the
+first run:
 
 - the competence gate, per seed: ID success >= COMPETENCE; a seed below it is reported and left out of the
   gated verdict; an arm with fewer than COMPETENT_SHARE of its seeds competent is "not decidable: below
@@ -340,7 +341,8 @@ def claims(records: list[dict], gate: bool = True) -> list[dict]:
     if gate and vo and base0 and (below_competence(vo) or below_competence(base0)):
         out.append(("C1", "vision-only ~ baseline on goal-driven data", "not decidable: below competence", ""))
     elif len(chosen(vo, gate)) >= 2 and len(chosen(base0, gate)) >= 2:
-        d, lo, hi = report.welch(value_of(chosen(vo, gate), "id_success"), value_of(chosen(base0, gate), "id_success"))
+        d, lo, hi = report.welch(value_of(chosen(vo, gate), "id_success"),
+                                 value_of(chosen(base0, gate), "id_success"))
         v = "reproduced" if -EQUIV <= lo and hi <= EQUIV else "not reproduced" if lo > EQUIV or hi < -EQUIV \
             else "inconclusive"
         out.append(("C1", "vision-only ~ baseline on goal-driven data", v,
