@@ -272,6 +272,12 @@ def below_competence(rows: list[dict]) -> bool:
     return sum(r["competent"] for r in rows) < COMPETENT_SHARE * len(rows)
 
 
+def shortfall(**arms: list[dict]) -> str:
+    """Which of the named arms the gate finds below competence, with their counts of competent seeds."""
+    return "; ".join(f"{name} {sum(r['competent'] for r in rows)}/{len(rows)} seeds competent"
+                     for name, rows in arms.items() if below_competence(rows))
+
+
 # -----------------------------------------------------------------------------
 # the pre-registered verdicts
 
@@ -280,9 +286,7 @@ def compare(fix: list[dict], base: list[dict], gate: bool, key: str = "cf_both_w
     """A fix against the baseline (same rho): (verdict, the numbers). sign -1 compares a rate that should
     fall (the shortcut fraction: baseline's minus the fix's)."""
     if gate and (below_competence(fix) or below_competence(base)):
-        low = [f"{name} {sum(r['competent'] for r in rows)}/{len(rows)} seeds competent"
-               for name, rows in (("fix", fix), ("baseline", base)) if below_competence(rows)]
-        return "not decidable: below competence", "; ".join(low)
+        return "not decidable: below competence", shortfall(fix=fix, baseline=base)
     f, b = chosen(fix, gate), chosen(base, gate)
     if min(len(f), len(b)) < MIN_SEEDS:
         return "not decidable: too few seeds", f"{len(f)} and {len(b)} seeds < {MIN_SEEDS}"
@@ -339,7 +343,8 @@ def claims(records: list[dict], gate: bool = True) -> list[dict]:
 
     vo = arm_seeds(records, "vision_only", 0.0)
     if gate and vo and base0 and (below_competence(vo) or below_competence(base0)):
-        out.append(("C1", "vision-only ~ baseline on goal-driven data", "not decidable: below competence", ""))
+        out.append(("C1", "vision-only ~ baseline on goal-driven data", "not decidable: below competence",
+                    shortfall(vision_only=vo, baseline=base0)))
     elif len(chosen(vo, gate)) >= 2 and len(chosen(base0, gate)) >= 2:
         d, lo, hi = report.welch(value_of(chosen(vo, gate), "id_success"),
                                  value_of(chosen(base0, gate), "id_success"))
@@ -355,7 +360,8 @@ def claims(records: list[dict], gate: bool = True) -> list[dict]:
 
     b = chosen(base0, gate)
     if gate and base0 and below_competence(base0):
-        out.append(("C3", "the goal-driven baseline follows the scene", "not decidable: below competence", ""))
+        out.append(("C3", "the goal-driven baseline follows the scene", "not decidable: below competence",
+                    shortfall(baseline=base0)))
     elif len(b) >= 2:
         s1 = report.paired(value_of(b, "cf_both_scene"), value_of(b, "cf_both_words"))
         s2 = report.paired(value_of(b, "id_success"), value_of(b, "ood_nocue_success"))

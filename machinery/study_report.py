@@ -114,6 +114,9 @@ def markdown(summary: dict, figure: str | None = None) -> str:
     for c, a in summary["claims"]:
         lines.append(f"| {c['id']} | {c['claim']} | **{c['verdict']}** {c['detail']} | **{a['verdict']}** "
                      f"{a['detail']} |")
+    differ = [f"{c['id']} ({c['verdict']} on the competent seeds, {a['verdict']} on all)"
+              for c, a in summary["claims"] if c["verdict"] != a["verdict"]]
+    lines += ["", "Where the two verdicts of a claim differ: " + ("; ".join(differ) or "nowhere") + "."]
     if figure:
         lines += ["", f"![cf_both words rate per seed per arm]({os.path.basename(figure)})", ""]
     lines += ["## What the backbone keeps", "", *kept_table(summary["cells"], summary["references"]), "",

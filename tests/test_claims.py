@@ -8,7 +8,7 @@ import os
 import pytest
 
 import claims
-from machinery import report
+from machinery import report, study_report
 
 
 def test_workers_are_capped_at_the_machines_cores(capsys, monkeypatch):
@@ -86,6 +86,22 @@ def test_the_competence_gate_per_seed_and_per_arm():
     ok = rows("langforce", [(0.9, 0.8, 0.8)] * 6 + [(0.5, 0.0, 0.1)] * 2)     # 6 of 8: decidable, on 6 seeds
     assert claims.compare(ok, base, gate=True) == ("not decidable: too few seeds", "6 and 8 seeds < 8")
     assert claims.dropped(ok) == "s6 (ID 0.50, shortcut), s7 (ID 0.50, shortcut)"
+
+
+def test_a_claim_below_competence_names_the_arm_and_its_count():
+    base = [record("baseline", 0.0, s, 0.9, 0.6, 0.8) for s in range(8)]
+    vo = [record("vision_only", 0.0, s, id_success, 0.0, 0.0)      # 5 of 6 seeds at 0.6: 1/6 competent
+          for s, id_success in enumerate((0.81, 0.6, 0.6, 0.6, 0.6, 0.6))]
+    gated, = [c for c in claims.claims(base + vo, gate=True) if c["id"] == "C1"]
+    assert (gated["verdict"], gated["detail"]) == ("not decidable: below competence",
+                                                   "vision_only 1/6 seeds competent")
+    every, = [c for c in claims.claims(base + vo, gate=False) if c["id"] == "C1"]
+    d, lo, hi = report.welch([0.81] + [0.6] * 5, [0.9] * 8)
+    assert hi < -claims.EQUIV                                           # wholly outside the band
+    assert every["verdict"] == "not reproduced" and f"{d:+.3f} [{lo:+.3f}, {hi:+.3f}]" in every["detail"]
+    text = study_report.markdown(claims.summary(base + vo))
+    assert "Where the two verdicts of a claim differ: C1 (not decidable: below competence on the competent " \
+           "seeds, not reproduced on all)." in text
 
 
 def test_guided_arms_read_the_guided_measures_of_their_trained_arm():
