@@ -95,6 +95,7 @@ def welch(a: list[float], b: list[float]) -> tuple[float, float, float]:
     half = t_quantile(0.975, df) * math.sqrt(va + vb)
     return d, d - half, d + half
 
+
 def num(x: float, digits: int = 2) -> str:
     """x with `digits` decimals, and no minus sign on a value that rounds to zero ("-0.00" reads as a sign)."""
     s = f"{x:.{digits}f}"
