@@ -28,11 +28,9 @@ nothing. NOTE: mode, budget and backbone of every arm are fixed in ARMS, BUDGET 
 
 import argparse
 import dataclasses
-import glob
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 
@@ -43,7 +41,8 @@ import runconfig
 import evaluate
 import pretrain
 import train
-from machinery import folders, pool, report, study_report
+from machinery import folders, pool, report, study, study_report
+from machinery.study import commit_file, parse_seeds, result_record
 from train import RunConfig
 
 WORLD = dict(cue_kind="goal_block", pretrain=True)  # the grounded backbone: whatever pretrain.py gives `pretrain`
@@ -108,29 +107,8 @@ def plan(arms=None, rhos=None, seeds=None) -> list[tuple[str, float, int]]:
 
 
 def pending(runs, results: str = STUDY_DIR) -> list[tuple[str, float, int]]:
-    """The runs whose result file is not there yet. A file there made with other settings is refused
-    (ValueError naming it): the study's settings are fixed, so it is a result of another study."""
-    todo = []
-    for arm, rho, seed in runs:
-        path = result_path(arm, rho, seed, results)
-        if not os.path.exists(path):
-            todo.append((arm, rho, seed))
-            continue
-        stored, want = json.load(open(path))["config"], run_config(arm, rho, seed)
-        # compared as configs, value by value: a default that changes later leaves a stored run the same run
-        if runconfig.from_stored(stored, path) != want:
-            diff = folders.config_diff(dataclasses.asdict(runconfig.from_stored(stored, path)), dataclasses.asdict(want))
-            raise ValueError(f"{path} holds a run of other settings ({diff}): move it aside, or give this study's "
-                             f"arms, rhos and seeds")
-    return todo
-
-
-def result_record(arm: str, rho: float, seed: int, metrics: dict, seconds: dict | None = None) -> dict:
-    """What a result file holds: the run's config and every scalar measure, the ID success curve, its times."""
-    curve = [(e["step"], e["id_success"]) for e in metrics.get("log", []) if e.get("id_success") is not None]
-    scalars = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-    return dict(arm=arm, rho=rho, seed=seed, config=metrics["config"], measures=scalars, curve=curve,
-                seconds=seconds)
+    """The runs whose result file is not there yet (study.pending: a file of other settings is refused)."""
+    return study.pending(runs, lambda *run: result_path(*run, results), run_config)
 
 
 def _study_job(job) -> str:
@@ -152,18 +130,6 @@ def _study_job(job) -> str:
                           f"{metrics['cf_both_words']:.2f}, no cue {metrics['ood_nocue_success']:.2f} "
                           f"(python claims.py, {sum((seconds or {}).values()):.0f} s)")
     return path
-
-
-def commit_file(path: str, message: str, tries: int = 20) -> None:
-    """git add + commit of one file; another worker's commit holding the index lock is waited for."""
-    for _ in range(tries):
-        add = subprocess.run(["git", "add", path], capture_output=True, text=True)
-        done = add.returncode == 0 and subprocess.run(["git", "commit", "-q", "-m", message, "--", path],
-                                                       capture_output=True, text=True).returncode == 0
-        if done:
-            return
-        time.sleep(3)
-    print(f"could not commit {path}: commit it by hand", file=sys.stderr, flush=True)
 
 
 def run_study(runs, workers: int = 2, runs_dir: str = "runs/study", results: str = STUDY_DIR,
@@ -219,17 +185,12 @@ def remeasure(runs, runs_dir: str = "runs/study", results: str = STUDY_DIR, comm
 
 
 def load_results(results: str = STUDY_DIR) -> list[dict]:
-    return [json.load(open(p)) for p in sorted(glob.glob(os.path.join(results, "*_rho*_s*.json")))]
+    return study.load_results(results)
 
 
 def run_seconds(records: list[dict]) -> str:
-    """The measured time of one run, per trained arm: the median over its result files of their "seconds"
-    (data, training and evaluation; one thread, the other core busy with another run, or with more)."""
-    per_arm = {arm: [sum(r["seconds"].values()) for r in records if r["arm"] == arm and r.get("seconds")]
-               for arm in ARMS}
-    medians = [f"{arm} {np.median(s):.0f} s ({len(s)} run{'s' * (len(s) > 1)})" for arm, s in per_arm.items() if s]
-    return ("medians of the study's result files: " + ", ".join(medians) + " (one thread, the other core busy)"
-            if medians else "no run measured yet")
+    """The measured time of one run, per trained arm (study.median_seconds)."""
+    return study.median_seconds(records, ARMS)
 
 
 # -----------------------------------------------------------------------------
@@ -288,19 +249,10 @@ def compare(fix: list[dict], base: list[dict], gate: bool, key: str = "cf_both_w
     if gate and (below_competence(fix) or below_competence(base)):
         return "not decidable: below competence", shortfall(fix=fix, baseline=base)
     f, b = chosen(fix, gate), chosen(base, gate)
-    if min(len(f), len(b)) < MIN_SEEDS:
-        return "not decidable: too few seeds", f"{len(f)} and {len(b)} seeds < {MIN_SEEDS}"
-    value = lambda rows: [float(r[key]) for r in rows]  # noqa: E731
-    d, lo, hi = report.welch(value(f), value(b)) if sign > 0 else report.welch(value(b), value(f))
-    id_drop = float(np.mean(value_of(b, "id_success")) - np.mean(value_of(f, "id_success")))
-    detail = f"{key} diff {d:+.3f} [{lo:+.3f}, {hi:+.3f}] (Welch, n {len(f)} vs {len(b)})"
-    detail += f"; ID success {-id_drop:+.3f}" if keep_id else ""
-    if lo > 0 and d >= GAIN and (not keep_id or id_drop <= ID_KEPT):
-        return "passes", detail
-    if lo <= 0 <= hi and lo < hi and min(len(f), len(b)) < MORE_SEEDS:
-        return f"undecided: the interval straddles 0; run seeds to {MORE_SEEDS}", detail
-    why = "interval not above 0" if lo <= 0 else f"gain < {GAIN}" if d < GAIN else f"ID success drops > {ID_KEPT}"
-    return f"fails ({why})", detail
+    id_drop = float(np.mean(value_of(b, "id_success")) - np.mean(value_of(f, "id_success"))) if f and b else 0.0
+    verdict, detail = study.better(value_of(f, key), value_of(b, key), GAIN, MIN_SEEDS, MORE_SEEDS,
+                                   id_drop if keep_id else None, ID_KEPT, sign)
+    return verdict, detail if verdict.startswith("not decidable") else f"{key} {detail}"
 
 
 def value_of(rows, key):
@@ -464,17 +416,6 @@ def calibrate(out: str = "runs/calibration", steps: int = 1000, n_demos: int = R
 
 # -----------------------------------------------------------------------------
 # command line
-
-def parse_seeds(text: str) -> tuple[int, ...]:
-    """'0-7' or '0,3,5' (or both, comma-separated) -> the seeds, refused naming a bad part."""
-    seeds = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        if not (lo.isdigit() and (not hi or hi.isdigit())) or (hi and int(hi) < int(lo)):
-            raise ValueError(f"seeds: {part!r} is not a seed or a range lo-hi")
-        seeds += range(int(lo), int(hi or lo) + 1)
-    return tuple(seeds)
-
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="claims.py", description=__doc__.split("\n\n")[0],

@@ -124,7 +124,8 @@ def rollout(act, cfg: "toy_env.EnvConfig", n_episodes: int, seed: int = 0, n_act
         instr = np.asarray(instruction_override(instr), dtype=np.int64)
     elif instruction_override is not None:
         raise ValueError(f"instruction_override={instruction_override!r}: not 'blank', 'shuffled' or a function")
-    res = [{"seed": s, "task": env.task, "cue_task": env.cue_task, "policy_task": toy_env.parse_instruction(i, cfg),
+    res = [{"seed": s, "task": env.task, "cue_task": env.cue_task,
+            "policy_task": toy_env.parse_instruction(i, cfg, env.colours),
             "completed": -1, "success": False, "steps": 0} for s, env, i in zip(seeds, envs, instr)]
     active = list(range(M))
     while active:
@@ -157,17 +158,33 @@ def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=Non
 
 
 def record_episode(policy, cfg: EvalConfig, split: str, seed: int = SEEDS["closed_loop"],
-                   episode: int = 0) -> dict:
+                   episode: int = 0, words: str | None = None) -> dict:
     """Closed-loop episode `episode` of `split` (0: the scene closed_loop starts with), rendered frame by
     frame: frames (render_size, render_size, 3) uint8, the last info, the instruction's words, the cue's
-    task names (None without a cue), the outcome in words and the figures' key (each goal's name and place,
-    the cue's place and colour). The policy runs on this scene alone, with closed_loop's noise seed: the
-    scene is closed_loop's, the noise draws are not (those are shared over its batch)."""
+    task names (None without a cue), the outcome in words, the figures' key (each goal's name and place,
+    the cue's place and colour) and the blocks' colours in slot order. The policy runs on this scene alone,
+    with closed_loop's noise seed: the scene is closed_loop's, the noise draws are not (those are shared
+    over its batch). `words` replaces the
+    scene's instruction (any phrasing of the vocabulary; success is then judged on the task they name):
+    ValueError naming an unknown word, or words that name no single block of the scene and goal."""
     if episode < 0:
         raise ValueError(f"episode={episode} must be >= 0")
     act = policy_fn(policy, seed=seed + SEEDS["closed_loop_noise"])
     env = toy_env.PushEnv(cfg.env_config(split), render_mode="rgb_array")
-    obs, info = env.reset(seed=toy_data.eval_seeds(seed, episode + 1)[episode])
+    scene = toy_data.eval_seeds(seed, episode + 1)[episode]
+    obs, info = env.reset(seed=scene)
+    if words is not None:
+        try:
+            ids = toy_env.encode_instruction(words)
+        except ValueError as e:
+            raise ValueError(f"{e}; the vocabulary: {' '.join(toy_env.VOCAB[1:])}") from None
+        task = toy_env.parse_instruction(ids, env.cfg, env.colours)
+        if task < 0:
+            raise ValueError(f"{words!r} names no single task of this scene: name one of its blocks "
+                             f"({', '.join(toy_env.BLOCK_NAMES[c] for c in env.colours)}) and one goal "
+                             f"({', '.join(toy_env.GOAL_NAMES[:env.cfg.n_goals])})")
+        obs, info = env.reset(seed=scene, options={"task": task})
+        env.instruction, obs["instruction"] = ids, ids.copy()  # every later observation carries them too
     frames, done = [env.render()], False
     while not done:
         chunk = act(obs[cfg.obs][None], obs["agent"][None], obs["instruction"][None])[0]
@@ -176,7 +193,7 @@ def record_episode(policy, cfg: EvalConfig, split: str, seed: int = SEEDS["close
             frames.append(env.render())
             if (done := term or trunc):
                 break
-    names = toy_env.task_names(env.cfg)
+    names = env.task_names()
     cue = names[info["cue_task"]] if info["cue_task"] >= 0 else None
     done = info["satisfied"]
     outcome = "did the instructed task" if info["success"] else \
@@ -188,7 +205,7 @@ def record_episode(policy, cfg: EvalConfig, split: str, seed: int = SEEDS["close
                cue=None if cue is None else (env.cue_pos[0] / side, env.cue_pos[1] / side,
                                              tuple(c / 255 for c in env.cue_colour)))
     return dict(frames=frames, info=info, words=toy_env.detokenize(env.instruction), cue=cue, outcome=outcome,
-                key=key)
+                key=key, blocks=[toy_env.BLOCK_NAMES[c] for c in env.colours])
 
 
 def rate(episodes, key) -> float:
@@ -264,13 +281,15 @@ def conditional_mi(policy, cfg: EvalConfig, n_scenes: int, seed: int = SEEDS["cm
     mean over states and l of log pi(a | v, l) - log mean_l' pi(a | v, l'), with a ~ pi(. | v, l)."""
     env_cfg = dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0)
     env = toy_env.PushEnv(env_cfg)
-    first = [env.reset(seed=s)[0] for s in toy_data.eval_seeds(SEEDS["cmi_scenes"], n_scenes)]
+    first, instr = [], []
+    for s in toy_data.eval_seeds(SEEDS["cmi_scenes"], n_scenes):
+        first.append(env.reset(seed=s)[0])
+        instr += [toy_env.encode_instruction(toy_env.instruction_text(t, 1)) for t in env.task_names()]
     images, agent = np.stack([o[cfg.obs] for o in first]), np.stack([o["agent"] for o in first])
-    instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(t, 1)) for t in toy_env.task_names(env_cfg)])
-    n_l = len(instr)
-    # every (state, instruction) pair: (n_scenes * n_l, ...)
+    n_l = env_cfg.n_tasks
+    # every (state, instruction) pair: (n_scenes * n_l, ...), the scene's instructions in task order
     rep = lambda a: np.repeat(a, n_l, axis=0)
-    x, ids, mask, state = to_model_inputs(rep(images), np.tile(instr, (n_scenes, 1)), rep(agent), cfg.device)
+    x, ids, mask, state = to_model_inputs(rep(images), np.stack(instr), rep(agent), cfg.device)
     cond, cond_mask = policy.condition(x, ids, mask)
     gen = torch.Generator(cfg.device).manual_seed(seed)
     a = policy.head.sample(cond, cond_mask=cond_mask, state=state, generator=gen)   # (S*n_l, T, A)
@@ -316,28 +335,49 @@ def kept_measures(backbone, cfg: EvalConfig, prefix: str = "", n_scenes: int | N
     NOTE: a readout refitted on the backbone as it is, not the pretraining's kept frozen (those are
     discarded): post-training may rotate the states freely without losing where the objects are; this asks
     whether a linear readout can still find them, which is what the policy's head needs."""
-    env_cfg = dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0)
+    # the pretraining's world: every colour of the palette shown and named (the words' template drawn anyway)
+    env_cfg = dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0, held_out_colour="")
     device = next(backbone.parameters()).device
     n_scenes = n_scenes or max(128, 5 * cfg.eval_episodes)  # 128: twice the readout's D + 1 unknowns
     feats = {}
     for name in ("probe_fit", "probe_test"):
         views, rows = toy_data.grounding_scenes(env_cfg, n_scenes, SEEDS[name], cfg.obs)
-        instr = toy_data.free_instructions(env_cfg, n_scenes, np.random.default_rng(SEEDS[name]))
+        instr = toy_data.free_instructions(env_cfg, n_scenes, np.random.default_rng(SEEDS[name]), rows)
         g = toy_data.grounding_targets(rows, instr, env_cfg.n_blocks)
         x, ids, mask, _ = to_model_inputs(views, instr, device=device)
         out = backbone.forward_branch(x, ids, mask, None, "plain")
         h = word_states(out, g["at"]).float().cpu()                                    # (n, 3, D)
-        feats[name] = (h, torch.as_tensor(g["target"]), out.instr_logp.cpu(), mask.cpu())
-    (h, y, _, _), (ht, yt, logp, mask) = feats["probe_fit"], feats["probe_test"]
+        feats[name] = (h, torch.as_tensor(g["target"]), out.instr_logp.cpu(), mask.cpu(), instr)
+    (h, y, _, _, _), (ht, yt, logp, mask, instr) = feats["probe_fit"], feats["probe_test"]
     word = _ridge(h[:, :2].flatten(0, 1), y[:, :4].reshape(-1, 2))                   # colour and place words
     task = _ridge(h[:, 2], y[:, 4:])                                                  # the last word
     apply = lambda w, x: torch.cat([x, torch.ones(len(x), 1)], 1).double() @ w
     pred = torch.cat([apply(word, ht[:, :2].flatten(0, 1)).view(-1, 4), apply(task, ht[:, 2])], 1)
     n_instr = env_cfg.n_tasks * len(toy_env.TEMPLATES)
-    return {prefix + "grounding_mse": float(((pred - yt.double()) ** 2).mean()),
-            prefix + "grounding_chance": float(((yt - y.mean(0)) ** 2).mean()),
-            prefix + "lm_nll_token": float(-(logp.sum() / mask.sum())),
-            prefix + "lm_nll_floor": len(mask) * math.log(n_instr) / int(mask.sum())}
+    err = (pred - yt.double()) ** 2                                                   # (n, 8)
+    out = {prefix + "grounding_mse": float(err.mean()),
+           prefix + "grounding_chance": float(((yt - y.mean(0)) ** 2).mean()),
+           prefix + "lm_nll_token": float(-(logp.sum() / mask.sum())),
+           prefix + "lm_nll_floor": len(mask) * math.log(n_instr) / int(mask.sum())}
+    for group, rows in held_out_groups(instr, cfg).items():  # the same two measures on what was held out
+        rows = torch.as_tensor(rows)
+        out[f"{prefix}grounding_mse_{group}"] = float(err[rows].mean())
+        out[f"{prefix}lm_nll_token_{group}"] = float(-(logp[rows].sum() / mask[rows].sum()))
+    return out
+
+
+def held_out_groups(instr: np.ndarray, cfg: EvalConfig) -> dict:
+    """Which of the instructions (n, L) post-training saw and which it held out, as (n,) bool masks: by
+    template where cfg.paraphrase fixes one (seen_phrasing, held_out_phrasing), by the colour they name where
+    cfg.held_out_colour is set (seen_colours, held_out_colour). Empty where nothing is held out."""
+    groups = {}
+    if cfg.paraphrase >= 0:
+        seen = np.array([toy_env.template_of(ids) == cfg.paraphrase for ids in instr])
+        groups.update(seen_phrasing=seen, held_out_phrasing=~seen)
+    if cfg.held_out_colour:
+        held = (instr == toy_env.VOCAB.index(cfg.held_out_colour)).any(1)
+        groups.update(seen_colours=~held, held_out_colour=held)
+    return groups
 
 
 def backbone_kept(policy, cfg: EvalConfig, pretrained: str | None = None) -> dict:
@@ -350,6 +390,38 @@ def backbone_kept(policy, cfg: EvalConfig, pretrained: str | None = None) -> dic
         before = copy.deepcopy(policy.backbone)
         before.load_state_dict(torch.load(pretrained, weights_only=True, map_location=cfg.device))
         m.update(kept_measures(before, cfg, prefix="pre_"))
+    return m
+
+
+# -----------------------------------------------------------------------------
+# what the VLM knew and post-training never showed: a held-out phrasing, a held-out colour
+
+def held_out_measures(policy, cfg: EvalConfig) -> dict:
+    """Closed-loop success and the open-loop task choice on what post-training held out (empty where it held
+    out nothing), each on the closed-loop scenes with fixed noise, as `id_success` and `choice_train_words`:
+      phrase<p>_success, choice_phrase<p>_words   the ID scenes instructed in template p != cfg.paraphrase
+                                                  (H(task | v) and chance as ID: 1/n, 1/2)
+      held_out_phrasing_success                   their mean over the held-out templates
+      held_out_colour_success, choice_held_out_colour_words   split held_out_colour: one block has the
+                                                  held-out colour and the words name it, H(task | v) =
+                                                  log n_goals; chance 1/n (a task at random) and 1/2
+      held_out_colour_seen_block                  there, the first task done moved the other, seen-colour
+                                                  block (the words' colour not followed)"""
+    m, act = {}, policy_fn(policy, seed=SEEDS["choice_noise"])
+    if cfg.paraphrase >= 0:
+        held_out = [p for p in range(len(toy_env.TEMPLATES)) if p != cfg.paraphrase]
+        for p in held_out:
+            phrased = dataclasses.replace(cfg, paraphrase=p)
+            m[f"phrase{p}_success"] = rate(closed_loop(policy, phrased, "train"), lambda e: e["success"])
+            m[f"choice_phrase{p}_words"] = task_choice(act, phrased, "train")["choice_train_words"]
+        m["held_out_phrasing_success"] = float(np.mean([m[f"phrase{p}_success"] for p in held_out]))
+    if cfg.held_out_colour:
+        ep = closed_loop(policy, cfg, "held_out_colour")
+        m["held_out_colour_success"] = rate(ep, lambda e: e["success"])
+        n_goals = cfg.env_config().n_goals
+        m["held_out_colour_seen_block"] = rate(ep, lambda e: e["completed"] >= 0 and
+                                               e["completed"] // n_goals != e["task"] // n_goals)
+        m.update(task_choice(act, cfg, "held_out_colour"))
     return m
 
 
@@ -374,6 +446,7 @@ def all_measures(policy, cfg: EvalConfig, pretrained: str | None = None) -> dict
         m.update(task_choice(policy_fn(policy, seed=SEEDS["choice_noise"]), cfg, s))
     # how much the policy acts on the words: task choice with no cue, and against the cue
     m["words_score"] = float(np.mean([m["choice_ood_nocue_words"], m["choice_cf_both_words"]]))
+    m.update(held_out_measures(policy, cfg))
     m.update(instruction_nll(policy, cfg))
     m["H_l_given_v"] = toy_env.task_entropy(cfg.env_config())
     if cfg.cmi_scenes:

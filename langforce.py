@@ -14,8 +14,9 @@ plus a constant) the backbone and the queries only (the tests check both to the 
 NOTE (deviations): Q is a parameter written into the input embeddings, not K new vocabulary rows (equivalent);
 vision_only reads the states of v from a [v, l] pass (under the causal mask, those of [v] alone); an instruction
 without a real token raises in `loss` and `llr` (check_scored) instead of scoring 0; the public code's hard-token
-LLR and shortcut gate are options, off by default. Three more options, off by default, are not in the paper (each
-marked NOTE: where it acts): `llr_reaches` ("queries_and_head": the LLR's gradient reaches only the queries and the
+LLR and shortcut gate are options, off by default, and so is the paper's auxiliary-language control (`aux_lm`:
+a policy without the LLR trained on -log p(l | v) of its acting branch beside FM). Three more options, off by
+default, are not in the paper (each marked NOTE: where it acts): `llr_reaches` ("queries_and_head": the LLR's gradient reaches only the queries and the
 LM head, a probe of the mechanism by which the LLR teaches the shared blocks the scene's cue); `p_null`
 (classifier-free guidance against a learned null instruction, mode baseline); `cf_weight` (a counterfactual
 contrast of the demonstrated chunk's FM loss over the scene's instructions). No demo here: `python tiny_vlm.py`
@@ -65,6 +66,8 @@ class LangForceConfig:
     cf_weight: Annotated[float, "weight of the counterfactual contrast of the FM loss over the scene's "
                                 "instructions (0: off)"] = 0.0
     cf_tau: Annotated[float, "tau, temperature of that contrast's softmax over -FM / tau"] = 0.1
+    aux_lm: Annotated[float, "the paper's auxiliary-language control: weight of -log p(l | v), mean over l's "
+                             "tokens, of the acting branch, added to the loss (0: off)"] = 0.0
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -89,6 +92,11 @@ class LangForceConfig:
             raise ValueError(f"cf_weight must be finite and >= 0, got {self.cf_weight}")
         if not (self.cf_tau > 0 and math.isfinite(self.cf_tau)):
             raise ValueError(f"cf_tau must be finite and > 0, got {self.cf_tau}")
+        if self.aux_lm < 0 or not math.isfinite(self.aux_lm):
+            raise ValueError(f"aux_lm must be finite and >= 0, got {self.aux_lm}")
+        if self.aux_lm and self.mode == "langforce":
+            raise ValueError(f"aux_lm {self.aux_lm} is the control of a policy without the LLR; mode 'langforce' "
+                             f"trains the language through -beta LLR: use beta")
 
     @property
     def uses_queries(self) -> bool:
@@ -354,14 +362,17 @@ class LangForcePolicy(nn.Module):
             words_mask_1 = torch.cat([cond_mask, cond_mask.new_zeros(len(cond_mask), 1)], 1)  # (B, S + 1)
             cond_mask = torch.where(drop[:, None], null_mask, words_mask_1)
         fm_post = self.head.loss(actions, cond, cond_mask=cond_mask, state=state)
-        nll_post = -mean_token(post.instr_logp, instr_mask).mean().detach()
+        nll_post = -mean_token(post.instr_logp, instr_mask).mean()
         extra = {}
         if self.cfg.cf_weight:
             ce = self.contrast(v, actions, state, words_cond, words_mask, other_ids)
             fm_post, extra = fm_post + self.cfg.cf_weight * ce, dict(cf_ce=ce.detach())
         if not langforce:
-            return dict(total=fm_post, fm_post=fm_post.detach(), fm_prior=nan, llr=nan, nll_post=nll_post,
+            # the auxiliary-language control: the LLR's language term without the prior branch (Tab. aux)
+            total = fm_post + self.cfg.aux_lm * nll_post if self.cfg.aux_lm else fm_post
+            return dict(total=total, fm_post=fm_post.detach(), fm_prior=nan, llr=nan, nll_post=nll_post.detach(),
                         nll_prior=nan, **extra)
+        nll_post = nll_post.detach()
         prior = self.prior_for_llr(v, instr_ids, instr_mask) if separate else prior[0]
         fm_prior = self.head.loss(actions, prior.h_q.detach(), state=state)   # sg(H_Q^prior): head only
         llr = self.llr(prior, post).mean()

@@ -51,16 +51,27 @@ class PretrainConfig:
     lr: float = 1e-3          # AdamW, constant (as for the readouts' short life, no schedule)
     moved: float = 0.5        # fraction of the scenes with the agent and the blocks moved anywhere
     lm_weight: float = 1.0    # weight of the instruction NLL (nats/token) beside the grounding MSE
+    seed: int = -1            # -1: the fixed initialisation and batch order of SEEDS; s >= 0: both drawn from s
 
     def __post_init__(self):
         for name in ("steps", "n_scenes", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.seed < -1:
+            raise ValueError(f"seed must be -1 (the fixed seeds) or >= 0, got {self.seed}")
+
+    def seeds(self) -> tuple[int, np.random.Generator]:
+        """The initialisation's torch seed and the batch order's generator."""
+        if self.seed < 0:
+            return SEEDS["pretrain_init"], np.random.default_rng(SEEDS["pretrain_batches"])
+        init = int(np.random.SeedSequence([SEEDS["pretrain_init"], self.seed]).generate_state(1)[0])
+        return init, np.random.default_rng([SEEDS["pretrain_batches"], self.seed])
 
 
 def world(cfg: RunConfig) -> toy_env.EnvConfig:
-    """The run's world on ambiguous scenes: the cue drawn, the task unrelated to it."""
-    return dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0)
+    """The run's world on ambiguous scenes (the cue drawn, the task unrelated to it), holding nothing out:
+    every template (free_instructions draws them all) and every colour of the palette."""
+    return dataclasses.replace(cfg.env_config(), regime="ambiguous", rho=0.0, paraphrase=-1, held_out_colour="")
 
 
 def cache_key(cfg: RunConfig, pcfg: PretrainConfig) -> str:
@@ -75,16 +86,16 @@ def train_backbone(cfg: RunConfig, pcfg: PretrainConfig) -> tuple[TinyVLM, list[
     """Pretrain a fresh stand-in VLM; returns it and its log (grounding MSE and LM NLL every 50 steps)."""
     env_cfg = world(cfg)
     views, rows = grounding_scenes(env_cfg, pcfg.n_scenes, SEEDS["grounding"], cfg.obs, pcfg.moved)
-    torch.manual_seed(SEEDS["pretrain_init"])
+    init, rng = pcfg.seeds()
+    torch.manual_seed(init)
     backbone = TinyVLM(vlm_config(cfg))
     D = backbone.d_model
     readouts = nn.ModuleDict(dict(word=nn.Linear(D, 2), task=nn.Linear(D, 4)))  # NOTE: discarded afterwards
     opt = torch.optim.AdamW([*backbone.parameters(), *readouts.parameters()], lr=pcfg.lr)
-    rng = np.random.default_rng(SEEDS["pretrain_batches"])
     log, sums = [], np.zeros(2)
     for step in range(1, pcfg.steps + 1):
         idx = rng.integers(0, pcfg.n_scenes, pcfg.batch_size)
-        instr = free_instructions(env_cfg, pcfg.batch_size, rng)
+        instr = free_instructions(env_cfg, pcfg.batch_size, rng, rows[idx])
         g = grounding_targets(rows[idx], instr, env_cfg.n_blocks)
         x, ids, mask, _ = to_model_inputs(views[idx], instr)
         out = backbone.forward_branch(x, ids, mask, None, "plain")
@@ -122,10 +133,10 @@ def readable(path: str, warn: bool) -> bool:
 
 def pretrain_backbone(cfg: RunConfig, cache_dir: str | None = None, steps: int | None = None,
                       n_scenes: int = PretrainConfig.n_scenes) -> str:
-    """The path of the pretrained stand-in VLM of cfg's world and VLM, pretrained here unless cached in
-    `cache_dir` (default: pretrained/ in the data folder, data_dir()). `steps` defaults to
+    """The path of the pretrained stand-in VLM of cfg's world, VLM and pretrain_seed, pretrained here unless
+    cached in `cache_dir` (default: pretrained/ in the data folder, data_dir()). `steps` defaults to
     cfg.pretrain_steps. Beside it, <name>.json holds the settings, the log and the seconds it took."""
-    pcfg = PretrainConfig(steps=steps or cfg.pretrain_steps, n_scenes=n_scenes)
+    pcfg = PretrainConfig(steps=steps or cfg.pretrain_steps, n_scenes=n_scenes, seed=cfg.pretrain_seed)
     cache_dir = cache_dir or os.path.join(data_dir(), "pretrained")
     path = os.path.join(cache_dir, f"pretrain_{cache_key(cfg, pcfg)}.pt")
     if readable(path, warn=False):  # no lock needed to read: the file is renamed into place whole

@@ -82,6 +82,8 @@ class RunConfig(EvalConfig):
     seed: Annotated[int, "seeds data order, initialisation, noise (the command line takes --seeds)"] = 0
     pretrain: Annotated[bool, "backbone 'tiny' starts pretrained (pretrain.py); a Qwen3-VL arrives pretrained"] = True
     pretrain_steps: Annotated[int, "steps of that pretraining (pretrain.PretrainConfig), shared by every method"] = 1000
+    pretrain_seed: Annotated[int, "seed of that pretraining's initialisation and batches (-1: the fixed one "
+                                  "every run shares)"] = -1
     steps: Annotated[int, "optimizer steps of post-training (closed-loop learning curves: README)"] = 1500
     batch_size: Annotated[int, "B (under torchrun: the global batch)"] = 64
     lr: Annotated[float, "peak AdamW learning rate of the queries and the head (linear warm-up, cosine decay "
@@ -105,6 +107,7 @@ class RunConfig(EvalConfig):
     p_null: float = LangForceConfig.p_null
     cf_weight: float = LangForceConfig.cf_weight
     cf_tau: float = LangForceConfig.cf_tau
+    aux_lm: float = LangForceConfig.aux_lm
     # the stand-in VLM of backbone 'tiny': tiny_vlm.VLMConfig (image_size is the world's)
     d_model: int = VLMConfig.d_model
     n_layers: int = VLMConfig.n_layers
@@ -157,6 +160,11 @@ class RunConfig(EvalConfig):
             raise ValueError(f"ema must lie in [0, 1) (0: no EMA), got {self.ema}")
         if self.eval_every < 0:
             raise ValueError(f"eval_every must be >= 0 (0: off), got {self.eval_every}")
+        if self.pretrain_seed < -1:
+            raise ValueError(f"pretrain_seed must be -1 (the shared backbone) or >= 0, got {self.pretrain_seed}")
+        if self.palette and self.cf_weight:
+            raise ValueError(f"cf_weight {self.cf_weight} swaps the words of the world's fixed block names; with "
+                             f"palette {self.palette} each scene names its own colours: use palette 0")
         if self.dataset and not os.path.isfile(os.path.join(self.dataset, "meta", "info.json")):
             raise ValueError(f"dataset {self.dataset!r} is not a LeRobot v3 folder: it holds no meta/info.json")
         self._check_model_source()

@@ -22,7 +22,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from toy_env import (ACTION_DIM, AGENT_DIM, BLOCK_NAMES, GOAL_NAMES, MAX_INSTR_LEN, OBJECT_DIM, OBJECT_KINDS, PAD_ID,
+from toy_env import (ACTION_DIM, AGENT_DIM, BLOCK_COLOURS, BLOCK_NAMES, GOAL_NAMES, MAX_INSTR_LEN, OBJECT_DIM,
+                     OBJECT_KINDS, PAD_ID,
                      REGIMES, TEMPLATES, VOCAB, EnvConfig, PushEnv, detokenize, encode_instruction, instruction_text,
                      object_features, render, segment_distance, task_names)
 
@@ -245,18 +246,35 @@ def grounding_scenes(env_cfg, n_scenes: int, seed: int, obs: str, moved: float =
     return np.stack(views), np.stack(rows)
 
 
-def free_instructions(env_cfg, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, L) ids of instructions whose task and template are uniform and independent of any scene."""
+def row_colours(rows: np.ndarray, n_blocks: int) -> np.ndarray:
+    """(n, n_blocks) the blocks' colours of object rows (n, N_obj, F), indices into BLOCK_NAMES, read off the
+    rows' RGB columns (which hold the rendered colour exactly)."""
+    rgb = rows[:, 1:1 + n_blocks, -3:]                                                     # (n, n_blocks, 3)
+    table = np.asarray(BLOCK_COLOURS, np.float64) / 255.0                                  # (colours, 3)
+    return np.abs(rgb[:, :, None].astype(np.float64) - table).sum(-1).argmin(-1)
+
+
+def free_instructions(env_cfg, n: int, rng: np.random.Generator, rows: np.ndarray | None = None) -> np.ndarray:
+    """(n, L) ids of instructions whose task and template are uniform and independent of any scene. With a
+    palette (env_cfg.palette) the blocks' colours differ by scene: each instruction names its task's block by
+    the colour it has in its scene, read off that scene's object rows (n, N_obj, F), which it then needs."""
     names = task_names(env_cfg)
     table = np.stack([[encode_instruction(instruction_text(t, p)) for p in range(len(TEMPLATES))]
                       for t in names])                                             # (n_tasks, templates, L)
-    return table[rng.integers(env_cfg.n_tasks, size=n), rng.integers(len(TEMPLATES), size=n)]
+    task, template = rng.integers(env_cfg.n_tasks, size=n), rng.integers(len(TEMPLATES), size=n)
+    if not env_cfg.palette:
+        return table[task, template]
+    if rows is None or len(rows) != n:
+        raise ValueError(f"palette {env_cfg.palette}: the words name each scene's colours, so the {n} scenes' "
+                         f"object rows are needed, got {None if rows is None else len(rows)}")
+    return np.stack([encode_instruction(instruction_text(task_names(env_cfg, c)[t], p))
+                     for c, t, p in zip(row_colours(rows, env_cfg.n_blocks), task, template)])
 
 
 def grounding_targets(rows: np.ndarray, ids: np.ndarray, n_blocks: int) -> dict:
     """Where the words of each instruction point. `at` (B, 3): the slots of its colour word, its place word
-    and its last word; `target` (B, 8): the (x, y) of the block row the colour word names, of the goal row
-    the place word names, and, for the last word, both (the task's block, then its goal)."""
+    and its last word; `target` (B, 8): the (x, y) of the block row of the colour the colour word names, of
+    the goal row the place word names, and, for the last word, both (the task's block, then its goal)."""
     kind = np.full(len(VOCAB), -1)
     kind[[VOCAB.index(w) for w in BLOCK_NAMES]] = np.arange(len(BLOCK_NAMES))
     place = np.full(len(VOCAB), -1)
@@ -264,9 +282,13 @@ def grounding_targets(rows: np.ndarray, ids: np.ndarray, n_blocks: int) -> dict:
     B = len(ids)
     colour_at, place_at = (kind[ids] >= 0).argmax(1), (place[ids] >= 0).argmax(1)
     last_at = (ids != PAD_ID).sum(1) - 1
-    block, goal = kind[ids[np.arange(B), colour_at]], place[ids[np.arange(B), place_at]]
-    if (block < 0).any() or (goal < 0).any():
+    colour, goal = kind[ids[np.arange(B), colour_at]], place[ids[np.arange(B), place_at]]
+    if (colour < 0).any() or (goal < 0).any():
         raise ValueError("every instruction must name a block and a goal")
+    is_named = row_colours(rows, n_blocks) == colour[:, None]                              # (B, n_blocks)
+    if not is_named.any(1).all():
+        raise ValueError(f"instruction {int((~is_named.any(1)).argmax())} names a colour no block of its scene has")
+    block = is_named.argmax(1)
     b_xy, g_xy = rows[np.arange(B), 1 + block, XY], rows[np.arange(B), 1 + n_blocks + goal, XY]
     return dict(at=np.stack([colour_at, place_at, last_at], 1),
                 target=np.concatenate([b_xy, g_xy, b_xy, g_xy], 1).astype(np.float32))

@@ -14,6 +14,13 @@ colour at a random free place) or "goal_block" (a disc in c's goal zone in c's b
 train; cf_block / cf_goal / cf_both (the words' task differs from c in the block, the goal or both);
 ood_nocue (no mark) and ood_novel (a grey mark no training scene has).
 
+What the VLM knew and post-training never showed (the generalisation study): `paraphrase` fixes the template
+of every instruction (post-training on one, evaluation on the others, which pretraining's language has);
+`palette` draws each scene's block colours from BLOCK_NAMES[:palette] (one colour per block), and
+`held_out_colour` keeps one of them out of every scene of the training and counterfactual splits: split
+held_out_colour gives one block that colour and instructs it (the goal uniform), so H(task | v) = log n_goals
+there. The pretraining's world (pretrain.world) holds nothing out.
+
 Conventions: world y points down, like image rows. An action is 2 numbers, clipped to [-1, 1] and cast
 to float32 inside the env (a float32 dataset replays bit-exactly): "delta" moves the agent's target by
 action * max_step_size, "target" is an absolute target in the observation's [-1, 1] coordinates (what
@@ -66,6 +73,7 @@ AGENT_DIM = 2    # the "agent" observation: its position (x, y) in [-1, 1]
 OBS_KINDS = ("objects", "pixels")  # the observation entries a policy may read as v
 OBS_TYPES = (None, "pixels", "pixels_agent_pos", "environment_state_agent_pos", "state")  # PushEnv(obs_type=...)
 SPLITS = ("train", "cf_block", "cf_goal", "cf_both", "ood_nocue", "ood_novel")
+HELD_OUT_SPLITS = ("held_out_colour",)  # a split of a world with EnvConfig.held_out_colour only
 
 
 def tokenize(text):
@@ -95,10 +103,24 @@ def instruction_text(task, paraphrase=0):
     return TEMPLATES[paraphrase].format(b=task[0], g=task[1])
 
 
-def parse_instruction(ids, cfg):
-    """Task index named by token ids, or -1 if they name no single block and goal (e.g. blank)."""
+def template_of(ids):
+    """The index of the template the token ids were written in, or -1 if none."""
     words = detokenize(ids).split()
-    blocks = [BLOCK_NAMES.index(w) for w in words if w in BLOCK_NAMES[:cfg.n_blocks]]
+    for p, template in enumerate(TEMPLATES):
+        pattern = template.split()
+        if len(words) == len(pattern) and all(w == q or (q == "{b}" and w in BLOCK_NAMES) or
+                                              (q == "{g}" and w in GOAL_NAMES) for w, q in zip(words, pattern)):
+            return p
+    return -1
+
+
+def parse_instruction(ids, cfg, colours=None):
+    """Task index named by token ids in a scene whose blocks have `colours` (indices into BLOCK_NAMES, one
+    per block; default block i is BLOCK_NAMES[i]), or -1 if they name no single block there and goal."""
+    colours = list(range(cfg.n_blocks)) if colours is None else list(colours)
+    words = detokenize(ids).split()
+    blocks = [colours.index(BLOCK_NAMES.index(w)) for w in words
+              if w in BLOCK_NAMES and BLOCK_NAMES.index(w) in colours]
     goals = [GOAL_NAMES.index(w) for w in words if w in GOAL_NAMES[:cfg.n_goals]]
     return blocks[0] * cfg.n_goals + goals[0] if len(blocks) == 1 and len(goals) == 1 else -1
 
@@ -117,6 +139,10 @@ class EnvConfig:
     rho: Annotated[float, "graded regime only: fraction of ambiguous scenes"] = 0.0
     split: Annotated[str, "one of SPLITS; reset(options={'split': ...}) overrides it"] = "train"
     paraphrase: Annotated[int, "template index used for every instruction, -1 = uniform over TEMPLATES"] = -1
+    palette: Annotated[int, "block colours drawn per scene from BLOCK_NAMES[:palette], one per block (0: block "
+                            "i is always BLOCK_NAMES[i])"] = 0
+    held_out_colour: Annotated[str, "a palette colour no train or cf scene shows; split held_out_colour "
+                                    "instructs it ('': none)"] = ""
     # the cue
     cue_strength: Annotated[float, "blend weight of the cue colour over the floor, in [0, 1]"] = 1.0
     cue_radius: Annotated[float, "radius of the cue mark, world units"] = 22.0
@@ -139,9 +165,22 @@ class EnvConfig:
     agent_max_force: Annotated[float, "pivot-joint force bound: pushes two blocks, squeezes none through a wall"] = 1e5
 
     def __post_init__(self):
-        for name, allowed in (("regime", REGIMES), ("split", SPLITS), ("action", ACTIONS), ("cue_kind", CUE_KINDS)):
+        for name, allowed in (("regime", REGIMES), ("split", SPLITS + HELD_OUT_SPLITS), ("action", ACTIONS),
+                              ("cue_kind", CUE_KINDS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}, expected one of {allowed}")
+        if self.palette and not self.n_blocks <= self.palette <= len(BLOCK_NAMES):
+            raise ValueError(f"palette={self.palette} must be 0 or in [n_blocks={self.n_blocks}, {len(BLOCK_NAMES)}]")
+        if self.held_out_colour:
+            seen = self.palette - 1
+            if self.held_out_colour not in BLOCK_NAMES[:self.palette]:
+                raise ValueError(f"held_out_colour={self.held_out_colour!r} is not a colour of the palette "
+                                 f"{BLOCK_NAMES[:self.palette]} (palette={self.palette})")
+            if seen < self.n_blocks:
+                raise ValueError(f"held_out_colour={self.held_out_colour!r} leaves {seen} colours for "
+                                 f"{self.n_blocks} blocks: palette must be > n_blocks")
+        elif self.split in HELD_OUT_SPLITS:
+            raise ValueError(f"split={self.split!r} needs a held_out_colour")
         for name, lo, hi in (("rho", 0, 1), ("cue_strength", 0, 1), ("n_blocks", 1, len(BLOCK_NAMES)),
                              ("n_goals", 1, len(GOAL_NAMES)), ("paraphrase", -1, len(TEMPLATES) - 1)):
             if not lo <= getattr(self, name) <= hi:
@@ -165,9 +204,11 @@ class EnvConfig:
         return 1 + self.n_blocks + self.n_goals + 1
 
 
-def task_names(cfg):
-    """[(block_name, goal_name)] in task-index order."""
-    return [(b, g) for b in BLOCK_NAMES[:cfg.n_blocks] for g in GOAL_NAMES[:cfg.n_goals]]
+def task_names(cfg, colours=None):
+    """[(block_name, goal_name)] in task-index order, in a scene whose blocks have `colours` (indices into
+    BLOCK_NAMES, one per block; default: block i is BLOCK_NAMES[i])."""
+    colours = range(cfg.n_blocks) if colours is None else colours
+    return [(BLOCK_NAMES[c], g) for c in colours for g in GOAL_NAMES[:cfg.n_goals]]
 
 
 def _split_candidates(cfg, split, cue):
@@ -189,9 +230,12 @@ def task_entropy(cfg):
     train: the entropy of the mixture (1 - rho) onehot(c) + rho U, i.e. -(q log q + (n-1) p log p) with
     p = rho/n, q = 1 - rho + p (0 deterministic, log n ambiguous; rho log n would hold only if the
     ambiguous scenes were marked); cf splits: log(#tasks contradicting c as the split asks); ood splits
-    and cue_strength 0: log n. H(l|v) adds the paraphrase choice: instruction_entropy.
+    and cue_strength 0: log n; held_out_colour: log n_goals (the block is the held-out one, the goal
+    uniform). H(l|v) adds the paraphrase choice: instruction_entropy.
     """
     n = cfg.n_tasks
+    if cfg.split == "held_out_colour":
+        return math.log(cfg.n_goals)
     if cfg.split in ("ood_nocue", "ood_novel") or cfg.cue_strength == 0.0:
         return math.log(n)
     if cfg.split != "train":
@@ -217,6 +261,7 @@ class State:
     goals: np.ndarray       # (n_goals, 2)
     cue_pos: np.ndarray     # (2,)
     cue_colour: tuple       # RGB, or None when the cue is absent
+    colours: tuple = None   # the blocks' colours, indices into BLOCK_NAMES (None: block i is BLOCK_NAMES[i])
 
 
 def segment_distance(p, a, b):
@@ -270,20 +315,43 @@ def _try_layout(cfg, rng):
     return agent, np.column_stack([blocks, rng.uniform(0, math.pi / 2, cfg.n_blocks)]), np.array(goals), cue_pos
 
 
-def sample_layout(cfg, rng, max_tries=1000):
-    """(State at rest, cue index c). Rejection sampling keeps every task feasible: blocks outside all
-    goals, apart, far enough from the walls to stand behind, with straight block-to-goal paths that cross
-    no other goal and pass no other block; a "colour" cue mark is clear of goals, blocks and agent."""
+def _draw_colours(cfg, rng, split):
+    """The blocks' colours of one scene (indices into BLOCK_NAMES), or None where the palette is off. With a
+    held-out colour, split held_out_colour gives it to one block, drawn uniformly, every other split to none."""
+    if not cfg.palette:
+        return None
+    held = BLOCK_NAMES.index(cfg.held_out_colour) if cfg.held_out_colour else -1
+    seen = [c for c in range(cfg.palette) if c != held]
+    if split != "held_out_colour":
+        return tuple(int(c) for c in rng.permutation(seen)[:cfg.n_blocks])
+    colours = [int(c) for c in rng.permutation(seen)[:cfg.n_blocks - 1]]
+    colours.insert(int(rng.integers(cfg.n_blocks)), held)
+    return tuple(colours)
+
+
+def block_colours(state):
+    """The blocks' colours of a State, indices into BLOCK_NAMES."""
+    return tuple(range(len(state.blocks))) if state.colours is None else state.colours
+
+
+def sample_layout(cfg, rng, split=None, max_tries=1000):
+    """(State at rest, cue index c) on `split` (default cfg.split). Rejection sampling keeps every task
+    feasible: blocks outside all goals, apart, far enough from the walls to stand behind, with straight
+    block-to-goal paths that cross no other goal and pass no other block; a "colour" cue mark is clear of
+    goals, blocks and agent. The blocks' colours (cfg.palette) are drawn after the layout, from the same
+    stream, so that a palette changes no layout."""
     cue = int(rng.integers(cfg.n_tasks))
     for _ in range(max_tries):
         layout = _try_layout(cfg, rng)
         if layout is None:
             continue
+        colours = _draw_colours(cfg, rng, cfg.split if split is None else split)
         if cfg.cue_kind == "colour":
-            return State(*layout, CUE_COLOURS[cue]), cue
+            return State(*layout, CUE_COLOURS[cue], colours), cue
         agent, blocks, goals, _ = layout  # "goal_block": the mark names the task by its parts
         block, goal = divmod(cue, cfg.n_goals)
-        return State(agent, blocks, goals, goals[goal].copy(), BLOCK_COLOURS[block]), cue
+        colour = BLOCK_COLOURS[block if colours is None else colours[block]]
+        return State(agent, blocks, goals, goals[goal].copy(), colour, colours), cue
     raise ValueError(f"no feasible layout in {max_tries} tries for {cfg}: enlarge the arena or shrink objects")
 
 
@@ -331,13 +399,13 @@ def render(state, cfg, size):
     if state.cue_colour is not None and cfg.cue_strength > 0:
         paint(*state.cue_pos, cfg.cue_radius, disc(cfg.cue_radius), state.cue_colour, cfg.cue_strength)
     h = cfg.block_size / 2
-    for (x, y, angle), colour in zip(state.blocks, BLOCK_COLOURS):
-        paint(x, y, h * math.sqrt(2), square(angle, h), colour)
+    for (x, y, angle), colour in zip(state.blocks, block_colours(state)):
+        paint(x, y, h * math.sqrt(2), square(angle, h), BLOCK_COLOURS[colour])
     paint(*state.agent, cfg.agent_radius, disc(cfg.agent_radius), AGENT_COLOUR)
     return np.rint(img).astype(np.uint8)
 
 def object_features(state, cfg):
-    """(n_objects, OBJECT_DIM) float32, rows: agent, blocks (BLOCK_NAMES order), goals (GOAL_NAMES order),
+    """(n_objects, OBJECT_DIM) float32, rows: agent, blocks (in slot order), goals (GOAL_NAMES order),
     cue mark. Columns: kind one-hot (OBJECT_KINDS), x, y in [-1, 1], cos 4 theta, sin 4 theta (blocks;
     0 otherwise), RGB in [0, 1] as rendered. A cue that is not drawn (ood_nocue, cue_strength 0) is a row
     of zeros: no object there, as no mark is in the image."""
@@ -352,8 +420,8 @@ def object_features(state, cfg):
         f[row, n_kinds + 4:] = np.asarray(colour, np.float64) / 255.0
 
     put(0, 0, state.agent, AGENT_COLOUR)
-    for i, (x, y, angle) in enumerate(state.blocks):
-        put(1 + i, 1, (x, y), BLOCK_COLOURS[i], angle)
+    for i, ((x, y, angle), c) in enumerate(zip(state.blocks, block_colours(state))):
+        put(1 + i, 1, (x, y), BLOCK_COLOURS[c], angle)
     for j, xy in enumerate(state.goals):
         put(1 + cfg.n_blocks + j, 2, xy, GOAL_COLOUR)
     if state.cue_colour is not None and cfg.cue_strength > 0:
@@ -415,6 +483,17 @@ class PushEnv(gymnasium.Env):
             raise RuntimeError("call reset() before reading task_description")
         return detokenize(self.instruction)
 
+    def task_names(self):
+        """This scene's [(block_name, goal_name)] in task-index order (its blocks' colours: cfg.palette)."""
+        return task_names(self.cfg, self.colours)
+
+    @property
+    def colours(self):
+        """This scene's blocks' colours, indices into BLOCK_NAMES."""
+        if not hasattr(self, "scene_colours"):
+            raise RuntimeError("call reset() before reading colours")
+        return tuple(range(self.cfg.n_blocks)) if self.scene_colours is None else self.scene_colours
+
     def _build_space(self, state):
         """A fresh space, bodies always created in the same order (pymunk is deterministic given that)."""
         cfg, A, w = self.cfg, self.cfg.arena, 10.0
@@ -471,7 +550,8 @@ class PushEnv(gymnasium.Env):
 
     def get_state(self):
         blocks = np.array([(b.position.x, b.position.y, b.angle) for b in self.blocks])
-        return State(np.array(self.agent.position), blocks, self.goals, self.cue_pos, self.cue_colour)
+        return State(np.array(self.agent.position), blocks, self.goals, self.cue_pos, self.cue_colour,
+                     self.scene_colours)
 
     def satisfied(self):
         """Task index the scene satisfies (the instructed one first, else the lowest), or -1."""
@@ -518,7 +598,7 @@ class PushEnv(gymnasium.Env):
             replace(cfg, split=split)  # validates the split
         # layout and task from separate streams: a seed fixes the layout whatever the regime and split
         layout_ss, task_ss = np.random.SeedSequence(int(self.np_random.integers(2**63))).spawn(2)
-        state, cue = sample_layout(cfg, np.random.default_rng(layout_ss))
+        state, cue = sample_layout(cfg, np.random.default_rng(layout_ss), split)
         trng = np.random.default_rng(task_ss)
         u, k, para = trng.random(), int(trng.integers(n)), int(trng.integers(len(TEMPLATES)))
         if split == "train":
@@ -526,6 +606,8 @@ class PushEnv(gymnasium.Env):
         elif split.startswith("cf_"):
             cands = _split_candidates(cfg, split, cue)
             drawn = cands[int(trng.integers(len(cands)))]
+        elif split == "held_out_colour":  # the held-out block, the goal uniform
+            drawn = state.colours.index(BLOCK_NAMES.index(cfg.held_out_colour)) * cfg.n_goals + k % cfg.n_goals
         else:
             drawn, state.cue_colour = k, (None if split == "ood_nocue" else NOVEL_CUE_COLOUR)
         if task is not None and not 0 <= task < n:
@@ -534,7 +616,8 @@ class PushEnv(gymnasium.Env):
         self.paraphrase = para if cfg.paraphrase < 0 else cfg.paraphrase
         self.cue_task = cue if state.cue_colour not in (None, NOVEL_CUE_COLOUR) and cfg.cue_strength > 0 else -1
         self.goals, self.cue_pos, self.cue_colour = state.goals, state.cue_pos, state.cue_colour
-        self.instruction = encode_instruction(instruction_text(task_names(cfg)[self.task], self.paraphrase))
+        self.scene_colours = state.colours
+        self.instruction = encode_instruction(instruction_text(self.task_names()[self.task], self.paraphrase))
         self._build_space(state)
         self.steps = 0
         return self._obs(), self._info(-1)

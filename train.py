@@ -1,7 +1,7 @@
 """One policy's training on the toy world, and the command line that trains, evaluates and reports many.
 
     python train.py                  goal-driven data (deterministic regime, H(l|v) = 0)
-    python train.py --ambiguous      ambiguous data (H(l|v) = log #tasks)
+    python train.py --ambiguous      ambiguous data (H(l|v) = log #tasks), a phrasing held out
     python train.py --rho 0.1        graded: a fraction rho of the scenes is ambiguous
     python train.py --quick          the same path on tiny budgets (CI; --help says what it sets)
     python train.py --config runs/x/deterministic_rho0/baseline_s0/metrics.json   repeat a stored run
@@ -300,12 +300,13 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
     other; rank 0 gets the results, the others Nones. A run that diverged is None in the results (it was
     reported); after Ctrl-C, pool.Interrupted says what each run saved."""
     with distributed.rank0_first():  # rank 0 pretrains (or finds the cache), the others read its checkpoint
-        pretrained = pretrain.pretrain_backbone(cfgs[0]) if any(pretrains(c) for c in cfgs) else None
+        # one backbone for every run of a pretrain_seed (the default, -1: one for all)
+        backbones = {c.pretrain_seed: pretrain.pretrain_backbone(c) for c in cfgs if pretrains(c)}
     d = distributed.current()
     if d.main:
         ranks = f" x {d.world} ranks" if d.world > 1 else ""
         print(f"{len(cfgs)} runs on {workers} worker(s){ranks}", flush=True)
-    jobs = [(c, folders.run_folder(c, out_dir), resume, pretrained) for c in cfgs]
+    jobs = [(c, folders.run_folder(c, out_dir), resume, backbones.get(c.pretrain_seed)) for c in cfgs]
     return pool.run_guarded(run_one, jobs, workers, deadline)
 
 
@@ -317,6 +318,9 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
 # pretraining included) on the 2-core machine beside two one-thread jobs (nice does not lower their share here)
 QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce", pretrain_steps=100,
              max_steps=20)  # episodes of a policy that fails run 20 steps, not 80: most of its evaluation time
+# What --ambiguous sets, where a flag (or --config) does not say otherwise: post-training on one template, so
+# that the evaluation can ask for the two others, which the pretraining's language holds (held-out phrasing)
+AMBIGUOUS = dict(paraphrase=0)
 QUICK_SECONDS = "about 50 s (75 s with --workers 1)"  # two runs, of the goal-driven regime: every success 0.00 at this budget
 
 
@@ -330,7 +334,10 @@ def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0], allow_abbrev=False,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--ambiguous", action="store_true", help="train on ambiguous data (--regime ambiguous)")
+    p.add_argument("--ambiguous", action="store_true",
+                   help=f"the main job: ambiguous data (--regime ambiguous), post-trained on instructions in one "
+                        f"template (--paraphrase {AMBIGUOUS['paraphrase']}, unless given) and evaluated on the "
+                        f"others as well (held-out phrasing)")
     p.add_argument("--methods", default="baseline,vision_only,langforce", help=f"comma-separated modes of {MODES}")
     p.add_argument("--seeds", default="0,1", help="comma-separated seeds")
     add_config_flags(p)
@@ -368,9 +375,10 @@ def parse_args(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     p = build_parser()
     args = p.parse_args(argv)
-    if args.config or args.quick:  # their settings as defaults, then parsed again: the flags given still win
-        try:
-            p.set_defaults(**stored_defaults(args.config) if args.config else {}, **QUICK if args.quick else {})
+    if args.config or args.quick or args.ambiguous:  # their settings as defaults, then parsed again: the
+        try:                                               # flags given still win; a stored run's its own
+            p.set_defaults(**(AMBIGUOUS if args.ambiguous and not args.config else {}) | (QUICK if args.quick else {})
+                           | (stored_defaults(args.config) if args.config else {}))
         except ValueError as e:
             p.error(str(e))
         args = p.parse_args(argv)
@@ -393,7 +401,9 @@ def parse_args(argv=None):
     except ValueError as e:
         p.error(str(e))
     args.name = args.base.regime if args.base.regime != "graded" else f"rho{args.base.rho:g}"
-    args.out = args.out or folders.command_folder(args.base, RunConfig(), args.name, QUICK if args.quick else {})
+    main_job = AMBIGUOUS if args.ambiguous and not args.config else {}  # its settings are its folder's defaults
+    args.out = args.out or folders.command_folder(args.base, RunConfig(**main_job), args.name,
+                                                  QUICK if args.quick else {})
     if args.video < 0:
         p.error(f"--video must be an integer >= 0, got {args.video}")
     args.data_dir = args.data_dir or toy_data.data_dir()

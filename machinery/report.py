@@ -111,6 +111,9 @@ TABLE = [("choice_train_words", "ID choice"), ("choice_cf_both_words", "CF choic
          ("ood_nocue_success", "no-cue success"),
          ("blank_success", "blank-l success"), ("fm_post_final", "final FM"), ("nll_post_token", "NLL l|v"),
          ("cmi_frac", "I(l;a|v)/log n")]
+# what post-training held out (evaluate.held_out_measures), shown where a run measured it
+HELD_OUT_TABLE = [("held_out_phrasing_success", "held-out phrasing success"),
+                  ("held_out_colour_success", "held-out colour success")]
 
 
 CMI_FLOOR = -0.1  # I(l; a | v) / log n lies in [0, 1]; below this it is negative beyond the estimator's error
@@ -148,11 +151,12 @@ def summarise(results: list[dict]) -> dict:
 
 def results_table(summary: dict) -> str:
     fmt = lambda mc: num(mc[0]) + ("" if math.isnan(mc[1]) else f" ± {num(mc[1])}")
-    names = [n.replace("|", "\\|") for _, n in TABLE]  # a bare | inside a cell would split it in markdown
-    lines = ["| method | seeds | diverged | " + " | ".join(names) + " |", "|---" * (len(TABLE) + 3) + "|"]
+    table = TABLE[:-5] + [c for c in HELD_OUT_TABLE if any(c[0] in s for s in summary.values())] + TABLE[-5:]
+    names = [n.replace("|", "\\|") for _, n in table]  # a bare | inside a cell would split it in markdown
+    lines = ["| method | seeds | diverged | " + " | ".join(names) + " |", "|---" * (len(table) + 3) + "|"]
     for method, s in summary.items():
         lines.append(f"| {method} | {s['n_seeds'][0]} | {s['n_diverged'][0]} | "
-                     + " | ".join(fmt(s.get(k, (float('nan'),) * 2)) for k, _ in TABLE) + " |")
+                     + " | ".join(fmt(s.get(k, (float('nan'),) * 2)) for k, _ in table) + " |")
     return "\n".join(lines)
 
 

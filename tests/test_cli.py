@@ -14,6 +14,7 @@ import pytest
 from commands import TINY, usage_error
 from machinery import report
 import train
+from runconfig import RunConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 pytestmark = pytest.mark.usefixtures("in_tmp")
@@ -95,6 +96,16 @@ def test_quick_sets_its_budgets_only_where_no_flag_was_given():
     assert runs(q) == [("baseline", 3), ("baseline", 4), ("langforce", 3), ("langforce", 4)]
     q = train.parse_args(["--quick", "--methods", "vision_only", "--n-demos", "7"])
     assert (q.base.steps, q.base.n_demos) == (60, 7) and runs(q) == [("vision_only", 0)]
+
+
+def test_ambiguous_holds_out_two_phrasings_unless_a_flag_says_otherwise():
+    """The main job post-trains on template 0 only (issue 35), so that its evaluation asks for the others."""
+    p = lambda *argv: train.parse_args(list(argv)).base.paraphrase
+    assert p("--ambiguous") == 0 and p("--ambiguous", "--quick") == 0
+    assert p("--ambiguous", "--paraphrase", "-1") == -1 and p("--ambiguous", "--paraphrase", "2") == 2
+    assert p("--quick") == p() == RunConfig().paraphrase == -1
+    out = train.parse_args(["--ambiguous", "--paraphrase", "-1"]).out
+    assert out == os.path.join("runs", "ambiguous_paraphrase--1")  # the folder names what differs from the job
 
 
 def test_default_folders_differ_wherever_the_settings_differ():

@@ -4,13 +4,13 @@ graph that runs one way, read from the source with ast (nothing is imported).
 Layers, top to bottom (a module may import only modules of lower layers, anywhere in its file, function
 bodies and __main__ demos included):
 
-    claims                                   the study
+    claims, generalisation, try_policy       the two studies; a trained policy on the words one types
     ecosystem.lerobot_policy                 the exported policy as a LeRobot policy type (needs LeRobot)
     ecosystem.export                         a trained policy as LeRobot's files and acting interface
     train                                    one policy's training and the command line
     machinery.videos                         the episodes a command shows
     pretrain, machinery.flags,               the stand-in VLM's pretraining; flags generated from RunConfig;
-      machinery.study_report                 the claims study's report
+      machinery.study_report, machinery.study  the claims study's report; what the two studies share
     machinery.report                         statistics, tables, plots
     evaluate                                 every measure and the rollout
     runconfig                                every setting of a run
@@ -28,7 +28,8 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FOLDERS = ("machinery", "ecosystem")
-LAYER = {"claims": 13, "ecosystem.lerobot_policy": 12, "ecosystem.export": 11, "train": 10, "machinery.videos": 9, "pretrain": 8,
+LAYER = {"try_policy": 13, "claims": 13, "generalisation": 13, "ecosystem.lerobot_policy": 12, "ecosystem.export": 11,
+         "train": 10, "machinery.videos": 9, "pretrain": 8, "machinery.study": 8,
          "machinery.flags": 8, "machinery.study_report": 8, "machinery.report": 7, "evaluate": 6, "runconfig": 5, "machinery.checkpoints": 4,
          "machinery.pool": 4, "machinery.folders": 3, "machinery.distributed": 3, "tiny_vlm": 2,
          "ecosystem.qwen3vl": 2, "ecosystem.lerobot_format": 2, "langforce": 1, "toy_data": 1, "queries": 0,
