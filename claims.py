@@ -113,11 +113,11 @@ def pending(runs, results: str = STUDY_DIR) -> list[tuple[str, float, int]]:
 
 def _study_job(job) -> str:
     """One run in its own folder (train.run_one, resumable), then its result file (and its commit)."""
-    arm, rho, seed, runs_dir, results, pretrained, commit = job
+    arm, rho, seed, runs_dir, results, commit = job
     torch.set_num_threads(1)
     cfg, run_dir = run_config(arm, rho, seed), os.path.join(runs_dir, f"{arm}_rho{rho:g}_s{seed}")
     try:
-        metrics = train.run_one((cfg, run_dir, True, pretrained))
+        metrics = train.run_one((cfg, run_dir, True))
     except FloatingPointError as e:  # reported, no file: the run is not a result (a lower lr may train)
         print(f"  {arm} rho {rho:g} seed {seed} DIVERGED: {e}", flush=True)
         return ""
@@ -140,8 +140,9 @@ def run_study(runs, workers: int = 2, runs_dir: str = "runs/study", results: str
           f"(each: {run_seconds(load_results(results))})", flush=True)
     if not todo:
         return []
-    pretrained = pretrain.pretrain_backbone(run_config(*todo[0])) if WORLD["pretrain"] else None
-    jobs = [(arm, rho, seed, runs_dir, results, pretrained, commit) for arm, rho, seed in todo]
+    if WORLD["pretrain"]:  # once, before the workers, which find it in the cache
+        pretrain.pretrain_backbone(run_config(*todo[0]))
+    jobs = [(arm, rho, seed, runs_dir, results, commit) for arm, rho, seed in todo]
     return [p for p in pool.run_parallel(_study_job, jobs, workers) if p]
 
 

@@ -119,7 +119,7 @@ def _study_job(job) -> str:
     cfg = run_config(arm, rho, seed)
     run_dir = os.path.join(runs_dir, f"{arm}_rho{rho:g}_s{seed}")
     try:
-        metrics = train.run_one((cfg, run_dir, True, pretrain.pretrain_backbone(cfg)))
+        metrics = train.run_one((cfg, run_dir, True))
     except FloatingPointError as e:  # reported, no file: the run is not a result
         print(f"  {arm} rho {rho:g} seed {seed} DIVERGED: {e}", flush=True)
         return ""

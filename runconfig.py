@@ -7,9 +7,9 @@ defaults from there (MIRRORED); and the training budget. `method_config`, `vlm_c
 build those configs from a RunConfig, deriving what the world and the backbone fix (vocabulary, object
 rows, action size, condition width). machinery/flags.py makes every field a flag.
 
-A stored run (metrics.json, checkpoint.pt) holds `saved()`: the fields of the first stored format always,
-and every later field only where it differs from its default, so runs stored before a field existed still
-resume, and a run at the defaults writes the same bytes as it did then.
+A stored run (metrics.json, checkpoint.pt) holds `saved()`: the fields of STORED_ALWAYS always, and every
+other field only where it differs from its default, so a run at the defaults writes the same bytes as
+the runs stored before that field existed.
 """
 import dataclasses
 import math
@@ -24,7 +24,6 @@ import toy_data
 import toy_env
 from dit import DiTConfig
 from langforce import MODES, LangForceConfig
-from machinery.folders import FORMER_DEFAULTS, upgrade_config
 from tiny_vlm import VLMConfig
 
 QWEN3VL_PATCH_MERGE = 32  # an image side Qwen3-VL takes is a multiple of patch 16 x merge 2
@@ -196,12 +195,11 @@ class RunConfig(EvalConfig):
                              f"merge 2), or 0 to keep the images' side, got {self.resize_to}")
 
     def saved(self) -> dict:
-        """The config as metrics.json and checkpoints store it and --resume compares it: every field of the
-        first stored format and of FORMER_DEFAULTS (whose absence means their former default), and the later
-        ones where they differ from their defaults, so that runs stored before those existed still resume."""
+        """The config as metrics.json and checkpoints store it and --resume compares it: every field of
+        STORED_ALWAYS, and the others where they differ from their defaults."""
         default = RunConfig()
         return {k: v for k, v in dataclasses.asdict(self).items()
-                if k in FIRST_FORMAT or k in FORMER_DEFAULTS or v != getattr(default, k)}
+                if k in STORED_ALWAYS or v != getattr(default, k)}
 
     @property
     def name(self) -> str:
@@ -210,11 +208,12 @@ class RunConfig(EvalConfig):
         return f"{self.mode}{extra}_s{self.seed}"
 
 
-# the fields that runs stored before RunConfig held every setting; the others are stored only where changed
-FIRST_FORMAT = frozenset(
-    "action backbone batch_size beta cmi_scenes cue_strength d_model device ema eval_episodes eval_every guidance "
-    "head_depth head_repeats horizon lam lr mode model_id n_action_steps n_demos n_layers n_queries obs pretrain "
-    "regime resize_to rho seed steps".split())
+# the fields every stored config holds, whatever their value; the others are stored where they differ from
+# their defaults, so that a stored run names what it changed (the format of every stored run so far)
+STORED_ALWAYS = frozenset(
+    "action backbone backbone_lr batch_size beta cmi_scenes cue_strength d_model device ema eval_episodes "
+    "eval_every guidance head_depth head_repeats horizon lam lr mode model_id n_action_steps n_demos n_layers "
+    "n_queries obs pretrain regime resize_to rho seed steps".split())
 # the configs a run builds from its fields, and the prefix of their fields in RunConfig
 MIRRORED = ((LangForceConfig, ""), (VLMConfig, ""), (DiTConfig, "head_"))
 
@@ -244,12 +243,11 @@ def head_config(cfg: RunConfig, cond_dim: int) -> DiTConfig:
 
 def from_stored(stored: dict, source: str) -> RunConfig:
     """The RunConfig of a stored run (its `saved()` dict, from a checkpoint or metrics.json at `source`).
-    A key this RunConfig does not know (written by another version) is dropped, and a field of the first
-    stored format that is missing takes its default, each with a warning naming the keys; a value this
-    version refuses is a ValueError naming the file. Settings renamed since are read under today's names."""
-    stored = upgrade_config(stored)
+    A key this RunConfig does not know (written by another version) is dropped, and a field of
+    STORED_ALWAYS that is missing takes its default, each with a warning naming the keys; a value this
+    version refuses is a ValueError naming the file."""
     known = {f.name for f in dataclasses.fields(RunConfig)}
-    unknown, missing = sorted(set(stored) - known), sorted(FIRST_FORMAT - set(stored))
+    unknown, missing = sorted(set(stored) - known), sorted(STORED_ALWAYS - set(stored))
     if unknown:
         warnings.warn(f"{source}: ignoring stored settings this version does not know: {', '.join(unknown)}",
                       stacklevel=2)

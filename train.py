@@ -58,6 +58,11 @@ def make_backbone(cfg: RunConfig):
         raise pool.RunFault(str(e)) from None
 
 
+def pretrains(cfg: RunConfig) -> bool:
+    """Whether the run starts from pretrain.py's backbone: the stand-in VLM's; a Qwen3-VL arrives pretrained."""
+    return cfg.pretrain and cfg.backbone == "tiny"
+
+
 def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
     """The run's policy, initialised from cfg.seed, on `device` (default cfg.device)."""
     torch.manual_seed(cfg.seed)
@@ -174,22 +179,17 @@ def check_finite(what: str, value: torch.Tensor, state: TrainingState, terms: di
                                  + ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items()))
 
 
-def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | None = None,
-                 log_every: int = 25, ckpt_every: int = 250, pretrained: str | None = None) -> LangForcePolicy | None:
-    """Post-train one policy. Checkpoints atomically; `resume` continues from the last one and ends exactly
-    where an uninterrupted run ends. `stop_after` stops (and checkpoints) after that many steps, as an
-    interruption would.
-
-    Under torchrun (distributed.py) every rank calls this: each trains on its share of every global batch of
-    cfg.batch_size, rank 0 alone writes and evaluates the curve points, and it alone gets the trained policy
-    (with full weights under FSDP2); the other ranks get None."""
-    d, device = distributed.current(), torch.device(cfg.device)
+def start(cfg: RunConfig, out_dir: str, resume: bool, device: torch.device) -> TrainingState:
+    """The run's training state at step 0, or where its checkpoint left it: the policy (its backbone
+    pretrain.py's where cfg asks for it), the module each step calls (under torchrun wrapped in DDP or
+    FSDP2), AdamW, the EMA copy and the data order's generator."""
+    d = distributed.current()
     distributed.check_divides(cfg.batch_size, d.world)
-    data = training_data(cfg)
+    pretrained = pretrain.pretrain_backbone(cfg) if pretrains(cfg) else None  # cached: found, not made again
     policy = make_policy(cfg, device="cpu" if cfg.fsdp else cfg.device)  # FSDP2 moves each shard to its GPU
     if pretrained:
-        weights = folders.read_checkpoint(pretrained, "delete it to pretrain again", cfg.device)
-        policy.backbone.load_state_dict(weights)
+        policy.backbone.load_state_dict(folders.read_checkpoint(pretrained, "delete it to pretrain again",
+                                                                cfg.device))
     if d.rank:  # rank 0 keeps the stream of one process; every rank draws the noise of its own share
         torch.manual_seed(distributed.rank_seed(cfg.seed, d.rank))
     # only langforce's loss reaches every parameter (its LLR reads the LM head, which Qwen3-VL does not tie)
@@ -202,51 +202,89 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     if resume and os.path.exists(ckpt_path):
         resume_from(state, ckpt_path, device)
-    N, t0 = len(data["task"]), time.time()
+    return state
+
+
+def get_batch(data: dict, others: np.ndarray | None, state: TrainingState) -> tuple:
+    """This rank's share of a global batch of cfg.batch_size demonstrations drawn with replacement: (x, ids,
+    mask, agent, actions, other_ids) on the device, `other_ids` (the contrast's words) None without it."""
+    cfg = state.cfg
+    idx = torch.randint(0, len(data["task"]), (cfg.batch_size,), generator=state.gen).numpy()
+    idx = distributed.share(idx, distributed.current())
+    x, ids, mask, agent = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx], data["agent"][idx],
+                                          cfg.device)
+    actions = torch.as_tensor(data["actions"][idx], device=cfg.device)
+    return x, ids, mask, agent, actions, None if others is None else torch.as_tensor(others[idx], device=cfg.device)
+
+
+def clip_gradients(state: TrainingState, losses: dict, device: torch.device) -> dict:
+    """Clip the gradient to norm 1 (under FSDP2 the norm over every shard); the logged terms, each the mean
+    over the whole global batch, the same on every rank. A loss or a norm that is not finite stops the run
+    here, before the optimizer step: NaN weights would fail far from their cause."""
+    means = distributed.mean_over_ranks(torch.stack([v.detach().float().to(device) for v in losses.values()]))
+    terms = dict(zip(losses, means.unbind()))
+    check_finite("loss", terms["total"], state, terms)
+    grad_norm = torch.nn.utils.clip_grad_norm_(state.policy.parameters(), 1.0)
+    if hasattr(grad_norm, "full_tensor"):  # FSDP2: a replicated DTensor
+        grad_norm = grad_norm.full_tensor()
+    check_finite("gradient norm", grad_norm, state, terms)
+    return terms
+
+
+def after_step(state: TrainingState, terms: dict, out_dir: str, device: torch.device, log_every: int,
+               ckpt_every: int, stop_after: int | None, t0: float) -> None:
+    """What follows an optimizer step: the EMA, the logged sums, a log line (with a curve point every
+    cfg.eval_every steps), the checkpoint, and Ctrl-C, which keeps every step done so far."""
+    cfg, ckpt_path = state.cfg, os.path.join(out_dir, "checkpoint.pt")
+    if state.ema is not None:
+        update_ema(state.ema, state.policy, state.step, cfg.ema)
+    for k, v in terms.items():
+        state.sums[k] = state.sums.get(k, 0.0) + v.item()
+    on_curve = cfg.eval_every and state.step % cfg.eval_every == 0
+    if state.step % log_every == 0 or state.step == cfg.steps or on_curve:
+        n = state.step - (state.log[-1]["step"] if state.log else 0)
+        state.log.append(dict(step=state.step, **{k: v / n for k, v in state.sums.items()}))
+        state.sums = {}
+        if on_curve:  # the learning curve
+            state.log[-1]["id_success"] = curve_point(state, device)
+        if state.step % (log_every * 20) == 0 and distributed.current().main:
+            now = " ".join(f"{k} {v:.3f}" for k, v in state.log[-1].items() if k != "step")
+            print(f"  {cfg.name} step {state.step}/{cfg.steps} {now} ({time.time() - t0:.0f}s)", flush=True)
+    if state.step % ckpt_every == 0 or state.step == cfg.steps or state.step == stop_after:
+        save_checkpoint(state, ckpt_path, device)
+    if pool.stop_requested() and state.step < min(cfg.steps, stop_after or cfg.steps):
+        save_checkpoint(state, ckpt_path, device)
+        raise pool.Interrupted(f"{cfg.name} at step {state.step} of {cfg.steps} ({ckpt_path})")
+
+
+def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | None = None,
+                 log_every: int = 25, ckpt_every: int = 250) -> LangForcePolicy | None:
+    """Post-train one policy, from pretrain.py's backbone where cfg.pretrain says so (pretrained once per
+    backbone and cached). Checkpoints atomically; `resume` continues from the last one and ends exactly
+    where an uninterrupted run ends. `stop_after` stops (and checkpoints) after that many steps, as an
+    interruption would.
+
+    Under torchrun (distributed.py) every rank calls this: each trains on its share of every global batch of
+    cfg.batch_size, rank 0 alone writes and evaluates the curve points, and it alone gets the trained policy
+    (with full weights under FSDP2); the other ranks get None."""
+    device = torch.device(cfg.device)
+    data = training_data(cfg)
     others = other_instructions(data["instruction"], cfg) if cfg.cf_weight else None  # the contrast's words
-    policy.train()
+    state, t0 = start(cfg, out_dir, resume, device), time.time()
+    state.policy.train()
     while state.step < min(cfg.steps, stop_after or cfg.steps):
-        if pool.stop_requested():  # Ctrl-C: keep every step done so far
-            save_checkpoint(state, ckpt_path, device)
-            raise pool.Interrupted(f"{cfg.name} at step {state.step} of {cfg.steps} ({ckpt_path})")
-        idx = distributed.share(torch.randint(0, N, (cfg.batch_size,), generator=state.gen).numpy(), d)
-        x, ids, mask, agent = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx], data["agent"][idx],
-                                              cfg.device)
-        actions = torch.as_tensor(data["actions"][idx], device=cfg.device)
         for g in state.opt.param_groups:
             g["lr"] = lr_at(state.step, cfg, g["peak"])
+        x, ids, mask, agent, actions, other_ids = get_batch(data, others, state)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            losses = model(x, ids, mask, actions, state=agent,
-                           other_ids=None if others is None else torch.as_tensor(others[idx], device=cfg.device))
-        # the logged terms: means over the whole global batch, the same on every rank (so is the check below)
-        means = distributed.mean_over_ranks(torch.stack([v.detach().float().to(device) for v in losses.values()]))
-        terms = dict(zip(losses, means.unbind()))
-        check_finite("loss", terms["total"], state, terms)
+            losses = state.model(x, ids, mask, actions, state=agent, other_ids=other_ids)
         state.opt.zero_grad(set_to_none=True)
         losses["total"].backward()  # DDP and FSDP2 average the gradients over the ranks here
-        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
-        if hasattr(grad_norm, "full_tensor"):  # FSDP2: a replicated DTensor, the norm over all shards
-            grad_norm = grad_norm.full_tensor()
-        check_finite("gradient norm", grad_norm, state, terms)  # before the step: NaN weights fail far from here
+        terms = clip_gradients(state, losses, device)
         state.opt.step()
         state.step += 1
-        if state.ema is not None:
-            update_ema(state.ema, policy, state.step, cfg.ema)
-        for k, v in terms.items():
-            state.sums[k] = state.sums.get(k, 0.0) + v.item()
-        on_curve = cfg.eval_every and state.step % cfg.eval_every == 0
-        if state.step % log_every == 0 or state.step == cfg.steps or on_curve:
-            n = state.step - (state.log[-1]["step"] if state.log else 0)
-            state.log.append(dict(step=state.step, **{k: v / n for k, v in state.sums.items()}))
-            state.sums = {}
-            if on_curve:  # the learning curve
-                state.log[-1]["id_success"] = curve_point(state, device)
-            if state.step % (log_every * 20) == 0 and d.main:
-                terms_now = " ".join(f"{k} {v:.3f}" for k, v in state.log[-1].items() if k != "step")
-                print(f"  {cfg.name} step {state.step}/{cfg.steps} {terms_now} ({time.time() - t0:.0f}s)", flush=True)
-        if state.step % ckpt_every == 0 or state.step == cfg.steps or state.step == stop_after:
-            save_checkpoint(state, ckpt_path, device)
-    policy.eval()
+        after_step(state, terms, out_dir, device, log_every, ckpt_every, stop_after, t0)
+    state.policy.eval()
     trained = policy_to_evaluate(state, device)
     return None if trained is None else trained.eval()
 
@@ -254,14 +292,10 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
 # -----------------------------------------------------------------------------
 # one run, and all the runs of a command
 
-def pretrains(cfg: RunConfig) -> bool:
-    """Whether the run starts from pretrain.py's backbone: the stand-in VLM's; a Qwen3-VL arrives pretrained."""
-    return cfg.pretrain and cfg.backbone == "tiny"
-
-
 def run_one(job: tuple) -> dict | None:
-    """Train (or resume) and evaluate one config in its own directory; returns its metrics."""
-    cfg, out_dir, resume, pretrained = job
+    """Train (or resume) and evaluate one config (job: cfg, out_dir, resume) in its own directory; returns
+    its metrics."""
+    cfg, out_dir, resume = job
     torch.set_num_threads(1)
     metrics_path = os.path.join(out_dir, "metrics.json")
     if resume and os.path.exists(metrics_path):
@@ -270,13 +304,13 @@ def run_one(job: tuple) -> dict | None:
     with distributed.rank0_first():  # rank 0 fills the data cache, the others read it
         training_data(cfg)  # generated (or read from the cache) here, to time it apart
     t_data = time.time()
-    pretrained = pretrained if pretrains(cfg) else None
-    policy = train_policy(cfg, out_dir, resume=resume, pretrained=pretrained)
+    policy = train_policy(cfg, out_dir, resume=resume)
     t_train = time.time()
     if policy is None:  # a rank other than 0 under torchrun: rank 0 evaluates and writes, whatever the world size
         distributed.barrier()
         return None
     log = torch.load(os.path.join(out_dir, "checkpoint.pt"), weights_only=True)["log"]
+    pretrained = pretrain.pretrain_backbone(cfg) if pretrains(cfg) else None  # what kept_measures compares to
     metrics = dict(config=cfg.saved(), log=log, **evaluate.all_measures(policy, cfg, pretrained),
                    fm_post_final=float(np.mean([e["fm_post"] for e in log[-4:]])))
     folders.save_json(metrics, metrics_path)
@@ -300,28 +334,25 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
     other; rank 0 gets the results, the others Nones. A run that diverged is None in the results (it was
     reported); after Ctrl-C, pool.Interrupted says what each run saved."""
     with distributed.rank0_first():  # rank 0 pretrains (or finds the cache), the others read its checkpoint
-        # one backbone for every run of a pretrain_seed (the default, -1: one for all)
-        backbones = {c.pretrain_seed: pretrain.pretrain_backbone(c) for c in cfgs if pretrains(c)}
+        for seed in {c.pretrain_seed for c in cfgs if pretrains(c)}:  # one backbone a pretrain_seed (-1: all)
+            pretrain.pretrain_backbone(next(c for c in cfgs if c.pretrain_seed == seed and pretrains(c)))
     d = distributed.current()
     if d.main:
         ranks = f" x {d.world} ranks" if d.world > 1 else ""
         print(f"{len(cfgs)} runs on {workers} worker(s){ranks}", flush=True)
-    jobs = [(c, folders.run_folder(c, out_dir), resume, backbones.get(c.pretrain_seed)) for c in cfgs]
+    jobs = [(c, folders.run_folder(c, out_dir), resume) for c in cfgs]
     return pool.run_guarded(run_one, jobs, workers, deadline)
 
 
 # -----------------------------------------------------------------------------
 # command line: one flag per RunConfig field, its comment the help
 
-# What --quick sets, where a flag does not say otherwise; QUICK_SECONDS: its wall time, measured with
-# `time python train.py --quick --out /tmp/q --data-dir /tmp/empty` (an empty data folder: data and
-# pretraining included) on the 2-core machine beside two one-thread jobs (nice does not lower their share here)
+# What --quick sets, where a flag does not say otherwise (its wall time: README, "Tests")
 QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce", pretrain_steps=100,
              max_steps=20)  # episodes of a policy that fails run 20 steps, not 80: most of its evaluation time
 # What --ambiguous sets, where a flag (or --config) does not say otherwise: post-training on one template, so
 # that the evaluation can ask for the two others, which the pretraining's language holds (held-out phrasing)
 AMBIGUOUS = dict(paraphrase=0)
-QUICK_SECONDS = "about 50 s (75 s with --workers 1)"  # two runs, of the goal-driven regime: every success 0.00 at this budget
 
 
 def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
@@ -362,8 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
     quick = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items())
     g.add_argument("--quick", action="store_true",
                    help=f"a smoke test of the whole path (CI): sets {quick}, except the flags given explicitly; "
-                        f"takes {QUICK_SECONDS} on a busy 2-core machine; goal-driven data unless --ambiguous, "
-                        f"every success 0.00 at these budgets (it checks the path, not the policy)")
+                        f"goal-driven data unless --ambiguous, every success 0.00 at these budgets (it checks "
+                        f"the path, not the policy)")
     return p
 
 
@@ -390,7 +421,8 @@ def parse_args(argv=None):
     args.regime = "ambiguous" if args.ambiguous else "graded" if "--rho" in given and "--regime" not in given \
         else args.regime
     try:
-        args.workers = distributed.check_command(args.workers, args.batch_size, args.device, args.fsdp)
+        args.workers = distributed.check_command(args.workers, args.batch_size, args.device, args.fsdp,
+                                                 args.shortcut_gate)
     except ValueError as e:
         p.error(str(e))
     check_workers(p, args.workers)

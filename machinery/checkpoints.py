@@ -28,7 +28,7 @@ class TrainingState:
 def resume_from(state: TrainingState, path: str, device: torch.device) -> None:
     """Continue from a checkpoint: weights, optimizer, EMA, this rank's random streams, data order, log."""
     d, ck = distributed.current(), load_stored(path, state.cfg.saved(), state.cfg.device)
-    rngs = ck["rng"] if isinstance(ck["rng"], list) else [dict(cpu=ck["rng"])]  # one process's, before torchrun
+    rngs = ck["rng"]
     if len(rngs) != d.world:
         raise ValueError(f"--resume: {path} was written by {len(rngs)} rank(s), and this run has {d.world}: "
                          f"each rank continues its own random stream, so resume with torchrun --nproc_per_node "
@@ -41,7 +41,7 @@ def resume_from(state: TrainingState, path: str, device: torch.device) -> None:
     if state.ema is not None:
         state.ema.load_state_dict(ck["ema"])
     state.step, state.log = ck["step"], ck["log"]
-    state.sums = ck["sums"] if "sums" in ck else ck["acc"]  # "acc": its name in older checkpoints
+    state.sums = ck["sums"]
     distributed.set_rng_state(rngs[d.rank], device)
     state.gen.set_state(ck["gen"])
 

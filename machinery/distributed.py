@@ -88,10 +88,12 @@ def check_available(device: str) -> None:
         raise ValueError(f"--device mps: torch {torch.__version__} here has no MPS backend: use --device cpu")
 
 
-def check_command(workers: int | None, batch_size: int, device: str, fsdp: bool) -> int:
+def check_command(workers: int | None, batch_size: int, device: str, fsdp: bool,
+                  shortcut_gate: bool = False) -> int:
     """The worker processes of a command (ValueError naming what does not fit): under torchrun 1, the ranks
     being the parallelism, with a global batch they divide and a device each can have; else `workers`, by
-    default 2 or the cores if fewer."""
+    default 2 or the cores if fewer. The shortcut gate is refused under torchrun: its statistic, a running
+    mean of the batch's instruction NLL kept in a buffer, would be each rank's own."""
     if not launched():
         check_available(device)
         if fsdp:
@@ -103,6 +105,9 @@ def check_command(workers: int | None, batch_size: int, device: str, fsdp: bool)
                          f"others, one run after another; give --workers 1 or leave it out")
     check_divides(batch_size, int(os.environ["WORLD_SIZE"]))
     check_device(device)
+    if shortcut_gate:
+        raise ValueError("--shortcut-gate keeps a running mean of the instruction NLL per process, so under "
+                         "torchrun each rank would gate by its own: train it without torchrun")
     return 1
 
 
@@ -250,8 +255,8 @@ def wrap(policy: nn.Module, d: Dist, fsdp: bool = False, find_unused: bool = Fal
         return module
     if d.world == 1:
         return module
-    # no buffer changes in training (the shortcut gate's EMA, the one that would, is not an option of
-    # train.py), so rank 0's need not be copied to the others before every forward
+    # no buffer changes in training (the shortcut gate's running mean, the one that would, is refused under
+    # torchrun: check_command), so rank 0's need not be copied to the others before every forward
     on_gpu = next(policy.parameters()).is_cuda
     return nn.parallel.DistributedDataParallel(module, device_ids=[torch.cuda.current_device()] if on_gpu else None,
                                                forward_sync_buffers=False, find_unused_parameters=find_unused)

@@ -12,9 +12,8 @@ import warnings
 from typing import Annotated
 
 import toy_env
-from runconfig import FIRST_FORMAT, MIRRORED, EvalConfig, RunConfig
+from runconfig import STORED_ALWAYS, MIRRORED, EvalConfig, RunConfig
 from langforce import MODES
-from machinery.folders import upgrade_config
 
 NOT_FLAGS = ("mode", "seed", "split")  # --methods and --seeds give the first two; each measure sets its split
 
@@ -66,11 +65,11 @@ def stored_defaults(path: str) -> dict:
         stored = json.load(open(path))
     except (OSError, ValueError) as e:
         raise ValueError(f"--config {path} cannot be read as JSON: {e}") from e
-    stored = upgrade_config(stored.get("config", stored))
+    stored = stored.get("config", stored)
     unknown = sorted(set(stored) - {f.name for f in dataclasses.fields(RunConfig)})
     if unknown:
         raise ValueError(f"--config {path} holds settings this RunConfig does not know: {', '.join(unknown)}")
-    missing = sorted(FIRST_FORMAT - set(stored))
+    missing = sorted(STORED_ALWAYS - set(stored))
     if missing:
         warnings.warn(f"--config {path} lacks {', '.join(missing)}: those take the flags' defaults", stacklevel=2)
     out = {k: v for k, v in stored.items() if k not in NOT_FLAGS}

@@ -18,31 +18,6 @@ import tempfile
 
 import torch
 
-# names of settings and measures that were renamed since runs were first stored: (old, new)
-RENAMED_SETTINGS = {"cmi_states": "cmi_scenes"}
-RENAMED_PREFIXES = {"intent_": "choice_"}  # the open-loop task choice's measures
-# settings whose default changed after runs had been stored without them (a run stores a setting outside its
-# first format only away from its default): a stored config that lacks one was made at the value here, and
-# RunConfig.saved() now always writes them
-FORMER_DEFAULTS = {"backbone_lr": 0.0}
-
-
-def upgrade_config(cfg: dict) -> dict:
-    """A stored config under today's names; a setting of FORMER_DEFAULTS it lacks, at its former default."""
-    return {**FORMER_DEFAULTS, **{RENAMED_SETTINGS.get(k, k): v for k, v in cfg.items()}}
-
-
-def upgrade_stored(stored: dict) -> dict:
-    """A stored run's dict (metrics.json or a checkpoint) under today's names, its config upgraded."""
-    def new(k):
-        old = next((p for p in RENAMED_PREFIXES if k.startswith(p)), None)
-        return RENAMED_PREFIXES[old] + k[len(old):] if old else k
-    out = {new(k): v for k, v in stored.items()}
-    if isinstance(out.get("config"), dict):
-        out["config"] = upgrade_config(out["config"])
-    return out
-
-
 # -----------------------------------------------------------------------------
 # files
 
@@ -94,7 +69,6 @@ def load_stored(path: str, want: dict, device: str = "cpu"):
                              f"{todo}") from e
     else:
         stored = read_checkpoint(path, todo, device)
-    stored = upgrade_stored(stored)
     diff = config_diff(stored.get("config", {}), want)
     if diff:
         raise ValueError(f"--resume: {path} was made with other settings: {diff}. Give another --out, "
@@ -146,7 +120,7 @@ def other_settings(want: dict, run_dir: str) -> str:
         if os.path.exists(path):
             try:
                 stored = json.load(open(path)) if name.endswith(".json") else read_checkpoint(path, "")
-                diff = config_diff(upgrade_stored(stored).get("config", {}), want)
+                diff = config_diff(stored.get("config", {}), want)
             except (OSError, ValueError, AttributeError):  # unreadable, or not a run's: no result to keep
                 continue
             if diff:

@@ -136,15 +136,16 @@ def test_the_study_skips_what_is_there_and_runs_the_rest(tmp_path, monkeypatch):
     ran = []
 
     def fake_run_one(job):  # what train.run_one returns, without training
-        cfg, run_dir, resume, pretrained = job
-        ran.append((cfg.mode, cfg.seed, cfg.cue_kind, cfg.steps, resume, pretrained))
+        cfg, run_dir, resume = job
+        ran.append((cfg.mode, cfg.seed, cfg.cue_kind, cfg.steps, resume, len(pretrained)))
         return dict(config=cfg.saved(), log=[dict(step=1000, id_success=0.4)], id_success=0.85, cf_both_words=0.3,
                     ood_nocue_success=0.7)
     monkeypatch.setattr(claims.train, "run_one", fake_run_one)
-    monkeypatch.setattr(claims.pretrain, "pretrain_backbone", lambda cfg: "grounded.pt")
+    pretrained = []  # the backbone is made once, before the first run (whose training then finds it cached)
+    monkeypatch.setattr(claims.pretrain, "pretrain_backbone", lambda cfg: pretrained.append(cfg) or "grounded.pt")
     runs = claims.plan(["baseline"], (0.0,), (0, 1, 2))
     written = claims.run_study(runs, workers=1, runs_dir=str(tmp_path / "runs"), results=results)
-    assert ran == [("baseline", s, "goal_block", claims.RunConfig().steps, True, "grounded.pt") for s in (1, 2)]
+    assert ran == [("baseline", s, "goal_block", claims.RunConfig().steps, True, 1) for s in (1, 2)]
     assert written == [claims.result_path("baseline", 0.0, s, results) for s in (1, 2)]
     stored = json.load(open(written[0]))
     assert stored["measures"]["cf_both_words"] == 0.3 and stored["curve"] == [[1000, 0.4]]

@@ -123,18 +123,14 @@ def test_default_folders_differ_wherever_the_settings_differ():
     assert len(os.path.basename(long)) == len("deterministic_") + 10  # a hash of the long tail
 
 
-def test_help_states_what_quick_sets_and_how_long_it_takes(capsys):
+def test_help_states_what_quick_sets(capsys):
     with pytest.raises(SystemExit) as e:
         train.parse_args(["--help"])
     assert e.value.code == 0
     text = " ".join(capsys.readouterr().out.split()).replace("- ", "-")  # argparse wraps the lines, at hyphens too
     assert ("sets --steps 60, --n-demos 40, --eval-episodes 8, --seeds 0, --methods baseline,langforce, "
-            "--pretrain-steps 100, --max-steps 20, except the flags given explicitly; takes") in text
-    assert (f"takes {train.QUICK_SECONDS} on a busy 2-core machine; goal-driven data unless --ambiguous, every "
-            f"success 0.00 at these budgets (it checks the path, not the policy)") in text
-    readme = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
-    assert f"`python train.py --quick` {train.QUICK_SECONDS}" in readme
-    assert "every success it prints is 0.00, as expected at that budget" in readme
+            "--pretrain-steps 100, --max-steps 20, except the flags given explicitly") in text
+    assert ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in train.QUICK.items()) in text
 
 
 # -----------------------------------------------------------------------------

@@ -156,34 +156,3 @@ def test_no_literal_default_of_a_config_field_appears_twice_in_the_code():
 def test_the_scan_finds_a_restated_default(tmp_path, text):
     (tmp_path / "x.py").write_text(text)
     assert restated([str(tmp_path / "x.py")]), text
-
-
-def test_a_run_stored_under_the_old_names_is_read_under_todays(tmp_path):
-    """Runs stored before `cmi_states` became `cmi_scenes` and the task choice's `intent_*` measures became
-    `choice_*` still resume, compare equal to today's config, and report under today's names."""
-    import json
-    from machinery import folders
-    cfg = RunConfig(cmi_scenes=3)
-    old_config = {("cmi_states" if k == "cmi_scenes" else k): v for k, v in cfg.saved().items()}
-    path = tmp_path / "metrics.json"
-    path.write_text(json.dumps({"config": old_config, "intent_train_words": 0.5, "id_success": 0.25}))
-    stored = folders.load_stored(str(path), cfg.saved())  # raises if the configs compared unequal
-    assert stored["choice_train_words"] == 0.5 and stored["id_success"] == 0.25
-    assert "intent_train_words" not in stored and "cmi_states" not in stored["config"]
-    assert runconfig.from_stored(old_config, str(path)) == cfg
-
-
-def test_a_run_stored_before_a_default_changed_reads_as_what_it_was(tmp_path):
-    """backbone_lr was stored only away from its default 0 (= lr) until its default became 3e-4: a stored
-    config without it is a run at 0, not at today's default; today's runs store it, so --resume tells
-    the two apart and names the setting."""
-    import json
-    from machinery import folders
-    old = {k: v for k, v in RunConfig(backbone_lr=0.0).saved().items() if k != "backbone_lr"}
-    assert runconfig.from_stored(old, "old.json").backbone_lr == 0.0 != RunConfig().backbone_lr
-    assert RunConfig().saved()["backbone_lr"] == RunConfig().backbone_lr
-    path = tmp_path / "metrics.json"
-    path.write_text(json.dumps({"config": old}))
-    with pytest.raises(ValueError, match=r"backbone_lr 0.0 there, 0.0003 now"):
-        folders.load_stored(str(path), RunConfig().saved())
-    assert folders.load_stored(str(path), RunConfig(backbone_lr=0.0).saved())["config"]["backbone_lr"] == 0.0

@@ -32,7 +32,7 @@ from toy_data import load_data, to_model_inputs
 
 
 WORLD = 2
-CFG = train.RunConfig(mode="langforce", regime="ambiguous", steps=4, batch_size=8, n_demos=6, eval_episodes=2,
+CFG = train.RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=4, batch_size=8, n_demos=6, eval_episodes=2,
                       cmi_scenes=1, eval_every=0)
 HAS_TRANSFORMERS = __import__("importlib").util.find_spec("transformers") is not None
 
@@ -106,7 +106,7 @@ def two_ranks(tmp_path_factory):
     """One 2-rank job: a whole run through run_one (train, evaluate, write), and a run interrupted after 2
     steps then resumed; returns its folder."""
     cwd = tmp_path_factory.mktemp("ranks")
-    spawn(cwd, [("run_one", ((CFG, "runs/whole", False, None),), {}),
+    spawn(cwd, [("run_one", ((CFG, "runs/whole", False),), {}),
                 ("train_policy", (CFG, "runs/cut"), dict(stop_after=2)),
                 ("train_policy", (CFG, "runs/cut"), dict(resume=True))])
     return cwd
@@ -211,7 +211,7 @@ def test_the_backbone_and_the_queries_and_head_step_at_their_own_rates(tmp_path,
     weight decay lr * 0.01 * w), whatever the gradient's size, and a weight without gradient not at all: the
     step itself tells each weight's rate."""
     monkeypatch.chdir(tmp_path)
-    cfg = train.RunConfig(mode="langforce", regime="ambiguous", steps=1, batch_size=8, n_demos=6, eval_episodes=1,
+    cfg = train.RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=1, batch_size=8, n_demos=6, eval_episodes=1,
                           cmi_scenes=1, eval_every=0, lr=1e-4, backbone_lr=1e-5)
     before, after, _ = first_step(cfg, monkeypatch)
     for prefix, lr in (("backbone.", 1e-5), ("queries.", 1e-4), ("head.", 1e-4)):
@@ -229,7 +229,7 @@ def test_the_backbone_and_the_queries_and_head_step_at_their_own_rates(tmp_path,
 def test_under_bf16_autocast_the_master_weights_stay_float32_and_keep_updates_below_bf16s_resolution(
         tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    cfg = train.RunConfig(mode="langforce", regime="ambiguous", steps=1, batch_size=8, n_demos=6, eval_episodes=1,
+    cfg = train.RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=1, batch_size=8, n_demos=6, eval_episodes=1,
                           cmi_scenes=1, eval_every=0, lr=1e-6, backbone_lr=1e-6, bf16=True)
     before, after, dtypes = first_step(cfg, monkeypatch)
     assert torch.bfloat16 in dtypes  # autocast ran the matmuls in bf16
@@ -266,6 +266,14 @@ def test_workers_beside_torchrun_are_refused(under_torchrun, capsys):
     assert "--workers 2: under torchrun" in usage_error(["--batch-size", "66", "--workers", "2"], capsys)
 
 
+def test_the_shortcut_gate_is_refused_under_torchrun_where_each_rank_would_keep_its_own_statistic(under_torchrun,
+                                                                                                 capsys, monkeypatch):
+    assert "--shortcut-gate keeps a running mean of the instruction NLL per process" in \
+        usage_error(["--batch-size", "66", "--shortcut-gate"], capsys)
+    monkeypatch.delenv("RANK")  # without torchrun: one process, one statistic
+    assert train.parse_args(["--shortcut-gate"]).base.shortcut_gate
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a machine without CUDA")
 def test_a_cuda_device_without_cuda_is_refused_under_torchrun(under_torchrun, capsys):
     assert "device 'cuda' under torchrun needs CUDA for the nccl backend" in \
@@ -282,10 +290,9 @@ def test_fsdp_needs_torchrun_and_a_qwen3vl_backbone(tmp_path, monkeypatch, capsy
 
 
 def test_later_fields_are_stored_only_away_from_their_defaults():
-    # a run at the defaults stores exactly the fields of the first stored format and those whose default
-    # changed since (so older runs still resume, and read as what they were)
-    assert set(train.RunConfig().saved()) == runconfig.FIRST_FORMAT | set(folders.FORMER_DEFAULTS)
+    # a run at the defaults stores exactly the fields stored always (so its metrics.json keeps its bytes)
+    assert set(train.RunConfig().saved()) == runconfig.STORED_ALWAYS
     stored = train.RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32).saved()
-    assert set(stored) - runconfig.FIRST_FORMAT == {"bf16", "backbone_lr", "arena", "head_width"}
+    assert set(stored) - runconfig.STORED_ALWAYS == {"bf16", "arena", "head_width"}
     assert stored["backbone_lr"] == 1e-5 and train.RunConfig(**stored) == \
         train.RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32)

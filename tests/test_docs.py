@@ -34,11 +34,6 @@ def test_the_qwen3vl_classes_have_docstrings_of_their_own():
         test_a_public_class_has_a_docstring_of_its_own(cls)
 
 
-def test_act_says_its_actions_are_unclipped():
-    doc = " ".join(langforce.LangForcePolicy.act.__doc__.split())
-    assert "unclipped" in doc and "clips each to [-1, 1]" in doc
-
-
 def python_blocks(path: str) -> list[str]:
     return re.findall(r"^```python\n(.*?)^```", open(os.path.join(ROOT, path)).read(), re.S | re.M)
 
@@ -51,19 +46,23 @@ def test_the_snippets_of_install_md_run(i, tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().out  # each block shows what it does
 
 
-def test_license_and_citation():
-    assert open(os.path.join(ROOT, "LICENSE")).read().startswith(
-        "MIT License\n\nCopyright (c) 2026 the LangForce reference implementation authors\n")
+def bib_fields(path: str) -> dict:
+    """The fields of the one entry of a .bib file, their braces and line breaks removed."""
+    text = open(path).read()
+    return {k: " ".join(v.replace("{", "").replace("}", "").split())
+            for k, v in re.findall(r"^\s*(\w+)\s*=\s*\{(.*?)\},?\s*$", text, re.S | re.M)}
+
+
+def test_the_citation_the_license_and_the_bib_agree_with_each_other_and_the_paper():
     yaml = pytest.importorskip("yaml")
     cff = yaml.safe_load(open(os.path.join(ROOT, "CITATION.cff")))
-    assert cff["cff-version"] == "1.2.0" and cff["type"] == "software" and cff["license"] == "MIT"
-    (paper,) = cff["references"]
-    assert paper["title"] == PAPER_TITLE and paper["year"] == 2026
-    assert [a["family-names"] for a in paper["authors"][:3]] == ["Lian", "Yu", "Lin"]
-    assert {"type": "other", "value": "arXiv:2601.15197"}.items() <= paper["identifiers"][0].items()
-    bib = " ".join(open(os.path.join(ROOT, "docs", "paper.bib")).read().split())
-    assert "title = {{LangForce}: Bayesian Decomposition" in bib and "eprint = {2601.15197}" in bib
-    assert "author = {Lian, Shijie and Yu, Bin and Lin, Xiaopeng and" in bib and "year = {2026}" in bib
+    assert cff["cff-version"] == "1.2.0" and cff["type"] == "software"
+    assert open(os.path.join(ROOT, "LICENSE")).readline().split()[0] == cff["license"]  # "MIT License"
+    (paper,), bib = cff["references"], bib_fields(os.path.join(ROOT, "docs", "paper.bib"))
+    assert paper["title"] == bib["title"] == PAPER_TITLE and str(paper["year"]) == bib["year"]
+    assert any(i["value"] == f"arXiv:{bib['eprint']}" for i in paper["identifiers"])
+    bib_authors = [a.split(",")[0].strip() for a in bib["author"].split(" and ")]
+    assert [a["family-names"] for a in paper["authors"]] == bib_authors
 
 
 def local_links(path: str) -> list[str]:

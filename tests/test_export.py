@@ -18,8 +18,8 @@ import toy_env
 import train
 from runconfig import RunConfig
 
-CFG = RunConfig(mode="baseline", regime="ambiguous", steps=6, batch_size=8, n_demos=4, eval_episodes=1, cmi_scenes=0,
-                ema=0.9)
+CFG = RunConfig(mode="baseline", regime="ambiguous", pretrain=False, steps=6, batch_size=8, n_demos=4,
+                eval_episodes=1, cmi_scenes=0, ema=0.9)
 
 # LeRobot's literals: configs/types.py (FeatureType, NormalizationMode), configs/policies.py (PreTrainedConfig's
 # fields), utils/constants.py (the pipelines' default names), processor/*.py (the steps' registry names and

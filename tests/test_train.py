@@ -12,7 +12,7 @@ from machinery import report
 import toy_env
 import train
 
-TINY = train.RunConfig(mode="langforce", regime="ambiguous", steps=12, batch_size=8, n_demos=6,
+TINY = train.RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=12, batch_size=8, n_demos=6,
                        eval_episodes=2, cmi_scenes=1)
 
 
@@ -21,11 +21,11 @@ pytestmark = pytest.mark.usefixtures("in_tmp")
 
 @pytest.mark.slow
 def test_same_seed_same_metrics(capsys):
-    a = train.run_one((TINY, "runs/a", False, None))
+    a = train.run_one((TINY, "runs/a", False))
     # the printed words score says what it is, beside its value
     assert f"words score {a['words_score']:.2f} (the task choice with no cue and against the cue, chance 0.5)" \
         in capsys.readouterr().out
-    b = train.run_one((TINY, "runs/b", False, None))
+    b = train.run_one((TINY, "runs/b", False))
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)  # NaN-aware: "NaN" == "NaN"
     assert open("runs/a/metrics.json").read() == open("runs/b/metrics.json").read()
     # every loss term is logged separately, and the LLR is really non-zero

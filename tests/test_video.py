@@ -14,7 +14,7 @@ import toy_data
 import toy_env
 import train
 
-CFG = train.RunConfig(mode="baseline", regime="ambiguous", steps=2, batch_size=8, n_demos=4, eval_episodes=1,
+CFG = train.RunConfig(mode="baseline", regime="ambiguous", pretrain=False, steps=2, batch_size=8, n_demos=4, eval_episodes=1,
                       cmi_scenes=0, render_size=64)
 
 
