@@ -1,4 +1,4 @@
-"""claims.py: the shortcut study on the goal_block world (issue 27), and the cue calibration before it.
+"""claims.py: the shortcut study on the goal_block world, and the cue calibration before it.
 
     python claims.py                       every run of the study not yet in docs/results/study/, then the report
     python claims.py --arms baseline,langforce --rho 0 --seeds 0-7    a subset (the headline)
@@ -43,13 +43,13 @@ import pretrain
 import train
 from machinery import folders, pool, report, study, study_report
 from machinery.study import commit_file, parse_seeds, result_record
-from train import RunConfig
+from runconfig import RunConfig
 
 WORLD = dict(cue_kind="goal_block", pretrain=True)  # the grounded backbone: whatever pretrain.py gives `pretrain`
-# issue 27's budget on the defaults (100 episodes, 1500 steps, issue 26's rates on the grounded backbone)
+# the pre-registered budget: RunConfig's defaults (100 episodes, 1500 steps, the grounded backbone's rates)
 BUDGET = dict(cmi_scenes=0, guidance=True, guided_full=True)
 RHOS = (0.0, 0.1, 0.3)       # graded data, rho 0 first
-SEEDS = tuple(range(8))      # MIN_SEEDS; where a verdict's interval straddles 0, seeds 8-15 follow
+FIRST_SEEDS = tuple(range(8))  # MIN_SEEDS; where a verdict's interval straddles 0, seeds 8-15 follow
 ARMS = {                     # the trained arms, in the run order of the pre-registration
     "baseline": dict(mode="baseline"),
     "langforce": dict(mode="langforce"),                                    # paper settings: lam 0.3, beta 0.1
@@ -103,7 +103,7 @@ def plan(arms=None, rhos=None, seeds=None) -> list[tuple[str, float, int]]:
     """(arm, rho, seed) of every run asked for, in the pre-registered order: rho 0 first, the arms in ARMS'
     order (at rho > 0 SWEEP_ARMS unless `arms` is given), seeds ascending."""
     return [(arm, rho, seed) for rho in (RHOS if rhos is None else rhos)
-            for arm in (arms or (ARMS if rho == 0 else SWEEP_ARMS)) for seed in (SEEDS if seeds is None else seeds)]
+            for arm in (arms or (ARMS if rho == 0 else SWEEP_ARMS)) for seed in (FIRST_SEEDS if seeds is None else seeds)]
 
 
 def pending(runs, results: str = STUDY_DIR) -> list[tuple[str, float, int]]:
@@ -426,7 +426,7 @@ def main(argv=None):
     p.add_argument("--arms", default=None, help=f"comma-separated trained arms of {', '.join(ARMS)} (default: all at "
                                                 f"rho 0, {', '.join(SWEEP_ARMS)} at rho > 0)")
     p.add_argument("--rho", default=None, help=f"comma-separated values of rho (default {', '.join(map(str, RHOS))})")
-    p.add_argument("--seeds", default=None, help=f"seeds, e.g. 0-7 or 0,2 (default {SEEDS[0]}-{SEEDS[-1]})")
+    p.add_argument("--seeds", default=None, help=f"seeds, e.g. 0-7 or 0,2 (default {FIRST_SEEDS[0]}-{FIRST_SEEDS[-1]})")
     p.add_argument("--report", action="store_true", help="only write docs/results/claims.md from the result files")
     p.add_argument("--dry-run", action="store_true", help="list the runs asked for, done or to run, and stop")
     p.add_argument("--commit", action="store_true", help="git-commit each result file as its run finishes")

@@ -49,7 +49,7 @@ sampling noise, so that the same seed gives the same number:
    language (Sec. on language after post-training).
 
 `EvalConfig` holds what the measures need: the world, the chunk length and the evaluation budget;
-train.RunConfig extends it with the model and the training budget. The closed loop itself is `rollout`:
+runconfig.RunConfig extends it with the model and the training budget. The closed loop itself is `rollout`:
 the world's envs in lockstep, driven by a batched policy callable (`policy_fn`). This file imports the
 method's interface and the world, never train.py.
 """

@@ -46,7 +46,7 @@ HELD_OUT = dict(paraphrase=0, palette=4, held_out_colour="red")  # what post-tra
 # twice the default steps: at 1500 the pilot's baseline (seed 100, not a study seed) was below competence
 BUDGET = dict(steps=3000, cmi_scenes=0, guidance=False, pretrain=True)  # and RunConfig's defaults
 RHOS = (1.0, 0.3)            # the ambiguous regime first (only the words tell the task), then graded rho 0.3
-SEEDS = tuple(range(8))      # MIN_SEEDS; where a verdict's interval straddles 0, seeds 8-15 follow
+FIRST_SEEDS = tuple(range(8))  # MIN_SEEDS; where a verdict's interval straddles 0, seeds 8-15 follow
 ARMS = {                     # the run order within a seed
     "baseline": dict(mode="baseline"),                                  # QwenGR00T: the head reads [v, l]
     "langforce": dict(mode="langforce"),                                # the paper's settings
@@ -100,7 +100,7 @@ def plan(arms=None, rhos=None, seeds=None) -> list[tuple[str, float, int]]:
     """(arm, rho, seed) of every run asked for, in the pre-registered order: by rho, then by seed, every arm
     of a seed together, so that a study stopped anywhere has the same seeds in every arm but the last."""
     return [(arm, rho, seed) for rho in (RHOS if rhos is None else rhos)
-            for seed in (SEEDS if seeds is None else seeds) for arm in (arms or ARMS)]
+            for seed in (FIRST_SEEDS if seeds is None else seeds) for arm in (arms or ARMS)]
 
 
 def pending(runs, results: str = STUDY_DIR) -> list[tuple[str, float, int]]:
@@ -300,7 +300,7 @@ def main(argv=None):
     p.add_argument("--arms", default=None, help=f"comma-separated arms of {', '.join(ARMS)} (default: all)")
     p.add_argument("--rho", default=None, help=f"comma-separated values of rho, 1 the ambiguous regime (default "
                                                f"{', '.join(map(str, RHOS))})")
-    p.add_argument("--seeds", default=None, help=f"seeds, e.g. 0-7 or 0,2 (default {SEEDS[0]}-{SEEDS[-1]})")
+    p.add_argument("--seeds", default=None, help=f"seeds, e.g. 0-7 or 0,2 (default {FIRST_SEEDS[0]}-{FIRST_SEEDS[-1]})")
     p.add_argument("--report", action="store_true", help=f"only write {REPORT} from the result files")
     p.add_argument("--dry-run", action="store_true", help="list the runs asked for, done or to run, and stop")
     p.add_argument("--commit", action="store_true", help="git-commit each result file as its run finishes")

@@ -89,8 +89,8 @@ def param_groups(policy: LangForcePolicy, cfg: RunConfig) -> list[dict]:
     cfg.lr. Each group's `peak` is its peak rate, which lr_at scales by the schedule. A pretrained VLM is
     fine-tuned far below the fresh parts' rate (README, "More than one GPU", gives starVLA's values)."""
     backbone = list(policy.backbone.parameters())
-    ours = {id(p) for p in backbone}
-    rest = [p for p in policy.parameters() if id(p) not in ours]
+    in_backbone = {id(p) for p in backbone}
+    rest = [p for p in policy.parameters() if id(p) not in in_backbone]
     peak = cfg.backbone_lr or cfg.lr
     return [dict(params=backbone, lr=peak, peak=peak, name="backbone"),
             dict(params=rest, lr=cfg.lr, peak=cfg.lr, name="queries and head")]
@@ -138,44 +138,45 @@ def lr_at(step: int, cfg: RunConfig, peak: float) -> float:
     return peak * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
 
 
-def policy_to_evaluate(state: TrainingState, device: torch.device) -> LangForcePolicy | None:
+def policy_to_evaluate(training: TrainingState, device: torch.device) -> LangForcePolicy | None:
     """The weights to evaluate, on rank 0 (None on the others): under FSDP2, gathered into a plain policy."""
     d = distributed.current()
-    if not state.cfg.fsdp:
-        return (state.ema or state.policy) if d.main else None
-    weights, _ = distributed.full_state(state.model)
+    if not training.cfg.fsdp:
+        return (training.ema or training.policy) if d.main else None
+    weights, _ = distributed.full_state(training.model)
     if not d.main:
         return None
     rng = distributed.rng_state(device)  # make_policy seeds torch: this rank's stream must go on untouched
-    plain = make_policy(state.cfg)
+    plain = make_policy(training.cfg)
     distributed.set_rng_state(rng, device)
     plain.load_state_dict(weights)
     return plain
 
 
-def curve_point(state: TrainingState, device: torch.device) -> float | None:
+def curve_point(training: TrainingState, device: torch.device) -> float | None:
     """Closed-loop success on the fixed ID scenes, measured on rank 0 and the same in every rank's log."""
-    policy, success = policy_to_evaluate(state, device), [None]
+    policy, success = policy_to_evaluate(training, device), [None]
     if policy is not None:
         policy.eval()
-        success[0] = rate(closed_loop(policy, state.cfg, "train"), lambda e: e["success"])
-        state.policy.train()
+        success[0] = rate(closed_loop(policy, training.cfg, "train"), lambda e: e["success"])
+        training.model.train()
     if distributed.current().world > 1:
         torch.distributed.broadcast_object_list(success)
     return success[0]
 
 
-def update_ema(ema: LangForcePolicy, policy: LangForcePolicy, step: int, max_decay: float) -> None:
-    """Diffusion Policy's schedule: decay 1 - (1 + step)^-0.75, capped at max_decay."""
+def update_ema(ema: LangForcePolicy, model: torch.nn.Module, step: int, max_decay: float) -> None:
+    """Diffusion Policy's schedule: decay 1 - (1 + step)^-0.75, capped at max_decay. `model` is the module
+    the step trains: the policy, maybe wrapped, whose parameters come in the policy's own order."""
     decay = min(max_decay, 1.0 - (1.0 + step) ** -0.75)
     with torch.no_grad():
-        for e, p in zip(ema.parameters(), policy.parameters()):
+        for e, p in zip(ema.parameters(), model.parameters()):
             e.lerp_(p, 1.0 - decay)
 
 
-def check_finite(what: str, value: torch.Tensor, state: TrainingState, terms: dict) -> None:
+def check_finite(what: str, value: torch.Tensor, training: TrainingState, terms: dict) -> None:
     if not torch.isfinite(value):
-        raise FloatingPointError(f"{state.cfg.name}: {what} is {value.item()} at step {state.step}: "
+        raise FloatingPointError(f"{training.cfg.name}: {what} is {value.item()} at step {training.step}: "
                                  + ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items()))
 
 
@@ -194,22 +195,22 @@ def start(cfg: RunConfig, out_dir: str, resume: bool, device: torch.device) -> T
         torch.manual_seed(distributed.rank_seed(cfg.seed, d.rank))
     # only langforce's loss reaches every parameter (its LLR reads the LM head, which Qwen3-VL does not tie)
     model = distributed.wrap(policy, d, fsdp=cfg.fsdp, find_unused=cfg.mode != "langforce", bf16=cfg.bf16)
-    state = TrainingState(
+    training = TrainingState(
         cfg, policy, model,
         opt=torch.optim.AdamW(param_groups(policy, cfg), weight_decay=0.01),  # after wrap: FSDP2's shards
         ema=copy.deepcopy(policy).requires_grad_(False) if cfg.ema else None,
         gen=torch.Generator().manual_seed(cfg.seed))  # the same on every rank: each draws the global batch
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     if resume and os.path.exists(ckpt_path):
-        resume_from(state, ckpt_path, device)
-    return state
+        resume_from(training, ckpt_path, device)
+    return training
 
 
-def get_batch(data: dict, others: np.ndarray | None, state: TrainingState) -> tuple:
+def get_batch(data: dict, others: np.ndarray | None, training: TrainingState) -> tuple:
     """This rank's share of a global batch of cfg.batch_size demonstrations drawn with replacement: (x, ids,
     mask, agent, actions, other_ids) on the device, `other_ids` (the contrast's words) None without it."""
-    cfg = state.cfg
-    idx = torch.randint(0, len(data["task"]), (cfg.batch_size,), generator=state.gen).numpy()
+    cfg = training.cfg
+    idx = torch.randint(0, len(data["task"]), (cfg.batch_size,), generator=training.gen).numpy()
     idx = distributed.share(idx, distributed.current())
     x, ids, mask, agent = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx], data["agent"][idx],
                                           cfg.device)
@@ -217,44 +218,44 @@ def get_batch(data: dict, others: np.ndarray | None, state: TrainingState) -> tu
     return x, ids, mask, agent, actions, None if others is None else torch.as_tensor(others[idx], device=cfg.device)
 
 
-def clip_gradients(state: TrainingState, losses: dict, device: torch.device) -> dict:
+def clip_gradients(training: TrainingState, losses: dict, device: torch.device) -> dict:
     """Clip the gradient to norm 1 (under FSDP2 the norm over every shard); the logged terms, each the mean
     over the whole global batch, the same on every rank. A loss or a norm that is not finite stops the run
     here, before the optimizer step: NaN weights would fail far from their cause."""
     means = distributed.mean_over_ranks(torch.stack([v.detach().float().to(device) for v in losses.values()]))
     terms = dict(zip(losses, means.unbind()))
-    check_finite("loss", terms["total"], state, terms)
-    grad_norm = torch.nn.utils.clip_grad_norm_(state.policy.parameters(), 1.0)
+    check_finite("loss", terms["total"], training, terms)
+    grad_norm = torch.nn.utils.clip_grad_norm_(training.model.parameters(), 1.0)
     if hasattr(grad_norm, "full_tensor"):  # FSDP2: a replicated DTensor
         grad_norm = grad_norm.full_tensor()
-    check_finite("gradient norm", grad_norm, state, terms)
+    check_finite("gradient norm", grad_norm, training, terms)
     return terms
 
 
-def after_step(state: TrainingState, terms: dict, out_dir: str, device: torch.device, log_every: int,
+def after_step(training: TrainingState, terms: dict, out_dir: str, device: torch.device, log_every: int,
                ckpt_every: int, stop_after: int | None, t0: float) -> None:
     """What follows an optimizer step: the EMA, the logged sums, a log line (with a curve point every
     cfg.eval_every steps), the checkpoint, and Ctrl-C, which keeps every step done so far."""
-    cfg, ckpt_path = state.cfg, os.path.join(out_dir, "checkpoint.pt")
-    if state.ema is not None:
-        update_ema(state.ema, state.policy, state.step, cfg.ema)
+    cfg, ckpt_path = training.cfg, os.path.join(out_dir, "checkpoint.pt")
+    if training.ema is not None:
+        update_ema(training.ema, training.model, training.step, cfg.ema)
     for k, v in terms.items():
-        state.sums[k] = state.sums.get(k, 0.0) + v.item()
-    on_curve = cfg.eval_every and state.step % cfg.eval_every == 0
-    if state.step % log_every == 0 or state.step == cfg.steps or on_curve:
-        n = state.step - (state.log[-1]["step"] if state.log else 0)
-        state.log.append(dict(step=state.step, **{k: v / n for k, v in state.sums.items()}))
-        state.sums = {}
+        training.sums[k] = training.sums.get(k, 0.0) + v.item()
+    on_curve = cfg.eval_every and training.step % cfg.eval_every == 0
+    if training.step % log_every == 0 or training.step == cfg.steps or on_curve:
+        n = training.step - (training.log[-1]["step"] if training.log else 0)
+        training.log.append(dict(step=training.step, **{k: v / n for k, v in training.sums.items()}))
+        training.sums = {}
         if on_curve:  # the learning curve
-            state.log[-1]["id_success"] = curve_point(state, device)
-        if state.step % (log_every * 20) == 0 and distributed.current().main:
-            now = " ".join(f"{k} {v:.3f}" for k, v in state.log[-1].items() if k != "step")
-            print(f"  {cfg.name} step {state.step}/{cfg.steps} {now} ({time.time() - t0:.0f}s)", flush=True)
-    if state.step % ckpt_every == 0 or state.step == cfg.steps or state.step == stop_after:
-        save_checkpoint(state, ckpt_path, device)
-    if pool.stop_requested() and state.step < min(cfg.steps, stop_after or cfg.steps):
-        save_checkpoint(state, ckpt_path, device)
-        raise pool.Interrupted(f"{cfg.name} at step {state.step} of {cfg.steps} ({ckpt_path})")
+            training.log[-1]["id_success"] = curve_point(training, device)
+        if training.step % (log_every * 20) == 0 and distributed.current().main:
+            now = " ".join(f"{k} {v:.3f}" for k, v in training.log[-1].items() if k != "step")
+            print(f"  {cfg.name} step {training.step}/{cfg.steps} {now} ({time.time() - t0:.0f}s)", flush=True)
+    if training.step % ckpt_every == 0 or training.step == cfg.steps or training.step == stop_after:
+        save_checkpoint(training, ckpt_path, device)
+    if pool.stop_requested() and training.step < min(cfg.steps, stop_after or cfg.steps):
+        save_checkpoint(training, ckpt_path, device)
+        raise pool.Interrupted(f"{cfg.name} at step {training.step} of {cfg.steps} ({ckpt_path})")
 
 
 def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | None = None,
@@ -270,22 +271,22 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
     device = torch.device(cfg.device)
     data = training_data(cfg)
     others = other_instructions(data["instruction"], cfg) if cfg.cf_weight else None  # the contrast's words
-    state, t0 = start(cfg, out_dir, resume, device), time.time()
-    state.policy.train()
-    while state.step < min(cfg.steps, stop_after or cfg.steps):
-        for g in state.opt.param_groups:
-            g["lr"] = lr_at(state.step, cfg, g["peak"])
-        x, ids, mask, agent, actions, other_ids = get_batch(data, others, state)
+    training, t0 = start(cfg, out_dir, resume, device), time.time()
+    training.model.train()
+    while training.step < min(cfg.steps, stop_after or cfg.steps):
+        for g in training.opt.param_groups:
+            g["lr"] = lr_at(training.step, cfg, g["peak"])
+        x, ids, mask, agent, actions, other_ids = get_batch(data, others, training)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            losses = state.model(x, ids, mask, actions, state=agent, other_ids=other_ids)
-        state.opt.zero_grad(set_to_none=True)
+            losses = training.model(x, ids, mask, actions, state=agent, other_ids=other_ids)
+        training.opt.zero_grad(set_to_none=True)
         losses["total"].backward()  # DDP and FSDP2 average the gradients over the ranks here
-        terms = clip_gradients(state, losses, device)
-        state.opt.step()
-        state.step += 1
-        after_step(state, terms, out_dir, device, log_every, ckpt_every, stop_after, t0)
-    state.policy.eval()
-    trained = policy_to_evaluate(state, device)
+        terms = clip_gradients(training, losses, device)
+        training.opt.step()
+        training.step += 1
+        after_step(training, terms, out_dir, device, log_every, ckpt_every, stop_after, t0)
+    training.model.eval()
+    trained = policy_to_evaluate(training, device)
     return None if trained is None else trained.eval()
 
 

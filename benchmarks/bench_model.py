@@ -4,7 +4,7 @@ fraction of this machine's fp32 matmul peak (prints figures and whether each goa
     python benchmarks/bench_model.py [--threads 1] [--batch 64] [--steps 20] [--skip-processes]
 
 Two configurations, the same random batch for every mode:
-- main  the main job's policy (train.RunConfig defaults: object tokens, N_v = 6, D = 64, 2 layers, batch 64);
+- main  the main job's policy (runconfig.RunConfig defaults: object tokens, N_v = 6, D = 64, 2 layers, batch 64);
 - vlm   a VLM's proportions: N_v = 128 vision tokens against K + L = 8 + 12, and a stand-in VLM (D = 256,
         4 layers) whose FLOPs are many times the head's, as a 4B VLM's are against a 100M head.
 Per mode: the median time of a training step (loss, backward, AdamW) and of `act` (one backbone pass, 4

@@ -172,7 +172,7 @@ def share(idx, d: Dist):
 
 
 def rank_seed(seed: int, rank: int) -> int:
-    """The torch seed of rank > 0 of a run of `seed` (< 1000, train.RunConfig): 1000 * rank + seed, distinct
+    """The torch seed of rank > 0 of a run of `seed` (< 1000, runconfig.RunConfig): 1000 * rank + seed, distinct
     for every (seed, rank) and never the seed of a run, whose stream rank 0 keeps."""
     return 1000 * rank + seed
 

@@ -177,7 +177,7 @@ def test_a_diverging_run_stops_with_train_py_naming_the_step_and_every_term(caps
 
 
 def fake_run(seed, cmi_frac=0.1, fm_final=0.5, fm_first=1.0, **metrics):
-    return dict(config=dataclasses.asdict(train.RunConfig(mode="baseline", seed=seed)), log=[dict(fm_post=fm_first)],
+    return dict(config=dataclasses.asdict(RunConfig(mode="baseline", seed=seed)), log=[dict(fm_post=fm_first)],
                 fm_post_final=fm_final, cmi_frac=cmi_frac, **metrics)
 
 

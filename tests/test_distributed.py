@@ -29,10 +29,11 @@ from machinery import folders
 import train
 from evaluate import all_measures
 from toy_data import load_data, to_model_inputs
+from runconfig import RunConfig
 
 
 WORLD = 2
-CFG = train.RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=4, batch_size=8, n_demos=6, eval_episodes=2,
+CFG = RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=4, batch_size=8, n_demos=6, eval_episodes=2,
                       cmi_scenes=1, eval_every=0)
 HAS_TRANSFORMERS = __import__("importlib").util.find_spec("transformers") is not None
 
@@ -59,7 +60,7 @@ def spawn(cwd, jobs) -> None:
     mp.spawn(_rank, args=(port, str(cwd), jobs), nprocs=WORLD)
 
 
-def one_process(cfg: train.RunConfig, world: int = WORLD) -> tuple[torch.nn.Module, list[float]]:
+def one_process(cfg: RunConfig, world: int = WORLD) -> tuple[torch.nn.Module, list[float]]:
     """cfg.steps steps of one process on each whole global batch, each rank's share run with that rank's stream
     (module docstring); the trained policy and each step's mean total loss over the global batch."""
     data = load_data(cfg, cfg.n_demos, seed=cfg.seed)
@@ -153,7 +154,7 @@ def test_resume_refuses_a_checkpoint_of_another_world_size(two_ranks, tmp_path, 
         train.train_policy(CFG, "runs/whole", resume=True)
 
 
-FSDP_CFG = train.RunConfig(mode="langforce", regime="ambiguous", backbone="qwen3vl-tiny", obs="pixels", steps=3,
+FSDP_CFG = RunConfig(mode="langforce", regime="ambiguous", backbone="qwen3vl-tiny", obs="pixels", steps=3,
                            batch_size=4, n_demos=4, eval_episodes=1, cmi_scenes=1, eval_every=0, fsdp=True)
 
 
@@ -188,7 +189,7 @@ def test_fsdp2_with_bf16_computes_the_layers_in_bf16_and_keeps_float32_weights(t
 # -----------------------------------------------------------------------------
 # the recipe for a real backbone, on the CPU
 
-def first_step(cfg: train.RunConfig, monkeypatch) -> tuple[dict, dict, list]:
+def first_step(cfg: RunConfig, monkeypatch) -> tuple[dict, dict, list]:
     """The weights before and after one step of train.train_policy, and the dtypes that the Linear layers output."""
     before, dtypes, make = {}, [], train.make_policy
 
@@ -211,7 +212,7 @@ def test_the_backbone_and_the_queries_and_head_step_at_their_own_rates(tmp_path,
     weight decay lr * 0.01 * w), whatever the gradient's size, and a weight without gradient not at all: the
     step itself tells each weight's rate."""
     monkeypatch.chdir(tmp_path)
-    cfg = train.RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=1, batch_size=8, n_demos=6, eval_episodes=1,
+    cfg = RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=1, batch_size=8, n_demos=6, eval_episodes=1,
                           cmi_scenes=1, eval_every=0, lr=1e-4, backbone_lr=1e-5)
     before, after, _ = first_step(cfg, monkeypatch)
     for prefix, lr in (("backbone.", 1e-5), ("queries.", 1e-4), ("head.", 1e-4)):
@@ -229,7 +230,7 @@ def test_the_backbone_and_the_queries_and_head_step_at_their_own_rates(tmp_path,
 def test_under_bf16_autocast_the_master_weights_stay_float32_and_keep_updates_below_bf16s_resolution(
         tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    cfg = train.RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=1, batch_size=8, n_demos=6, eval_episodes=1,
+    cfg = RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=1, batch_size=8, n_demos=6, eval_episodes=1,
                           cmi_scenes=1, eval_every=0, lr=1e-6, backbone_lr=1e-6, bf16=True)
     before, after, dtypes = first_step(cfg, monkeypatch)
     assert torch.bfloat16 in dtypes  # autocast ran the matmuls in bf16
@@ -284,15 +285,15 @@ def test_fsdp_needs_torchrun_and_a_qwen3vl_backbone(tmp_path, monkeypatch, capsy
     monkeypatch.chdir(tmp_path)
     assert "--fsdp shards the model over the ranks of torchrun" in usage_error(["--fsdp"], capsys)
     with pytest.raises(ValueError, match="backbone 'tiny' has none"):
-        train.RunConfig(fsdp=True)
+        RunConfig(fsdp=True)
     with pytest.raises(ValueError, match="backbone_lr must be finite and >= 0 .*-1"):
-        train.RunConfig(backbone_lr=-1)
+        RunConfig(backbone_lr=-1)
 
 
 def test_later_fields_are_stored_only_away_from_their_defaults():
     # a run at the defaults stores exactly the fields stored always (so its metrics.json keeps its bytes)
-    assert set(train.RunConfig().saved()) == runconfig.STORED_ALWAYS
-    stored = train.RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32).saved()
+    assert set(RunConfig().saved()) == runconfig.STORED_ALWAYS
+    stored = RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32).saved()
     assert set(stored) - runconfig.STORED_ALWAYS == {"bf16", "arena", "head_width"}
-    assert stored["backbone_lr"] == 1e-5 and train.RunConfig(**stored) == \
-        train.RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32)
+    assert stored["backbone_lr"] == 1e-5 and RunConfig(**stored) == \
+        RunConfig(bf16=True, backbone_lr=1e-5, arena=300.0, head_width=32)

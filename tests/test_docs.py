@@ -12,12 +12,13 @@ import langforce
 import queries
 import tiny_vlm
 import train
+from runconfig import RunConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER_TITLE = "LangForce: Bayesian Decomposition of Vision Language Action Models via Latent Action Queries"
 PUBLIC = [langforce.LangForcePolicy, langforce.LangForceConfig, langforce.Backbone, langforce.BranchOutput,
           tiny_vlm.TinyVLM, tiny_vlm.VLMConfig, dit.DiTConfig, dit.FlowMatchingHead, runconfig.EvalConfig,
-          train.RunConfig, queries.LatentActionQueries]
+          RunConfig, queries.LatentActionQueries]
 
 
 @pytest.mark.parametrize("cls", PUBLIC, ids=lambda c: c.__name__)
@@ -87,12 +88,12 @@ def test_install_md_says_where_to_stand():
     assert "export PYTHONPATH=/path/to/the/repository" in text
 
 
-def test_the_readme_quotes_the_claims_studys_constants():
+def test_the_results_quote_the_claims_studys_constants():
     import claims
-    text = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
+    text = " ".join(open(os.path.join(ROOT, "docs", "results", "README.md")).read().split())
     assert f"`BUDGET`: {claims.RunConfig().steps} steps a run" in text
     assert f"`RHOS` = {', '.join(f'{r:g}' for r in claims.RHOS)}," in text
-    assert f"`SEEDS` = {len(claims.SEEDS)} seeds to start with" in text
+    assert f"`FIRST_SEEDS` = {len(claims.FIRST_SEEDS)} seeds to start with" in text
 
 
 def test_ci_runs_every_tier_of_the_tests():
@@ -121,7 +122,7 @@ def test_the_starvla_mapping_gives_todays_defaults():
     """docs/starvla.md maps each run setting to starVLA's key, beside its value here: a number in that
     column is the RunConfig default (or the stand-in VLM's / the head's, for the fields RunConfig mirrors)."""
     text = open(os.path.join(ROOT, "docs", "starvla.md")).read()
-    default = train.RunConfig()
+    default = RunConfig()
     rows = re.findall(r"^\| `(\w+)`[^|]* \| ([-+.\deE]+) \|", text, flags=re.M)
     checked = [(name, value) for name, value in rows if hasattr(default, name)]
     assert len(checked) >= 10, checked  # the table is there and parsed

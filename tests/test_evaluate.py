@@ -4,7 +4,7 @@ import pytest
 
 import toy_data
 import toy_env
-from runconfig import EvalConfig
+from runconfig import EvalConfig, RunConfig
 from evaluate import expert_chunk, rollout, task_choice
 from toy_data import eval_seeds, expert_action
 from toy_env import PAD_ID, EnvConfig, PushEnv, parse_instruction
@@ -118,7 +118,7 @@ def test_the_fixed_scene_seeds_are_pairwise_disjoint_and_the_measures_use_them(m
                         real_eval_seeds(seed, n))
     monkeypatch.setattr(evaluate, "load_data", lambda cfg, n_demos, seed: asked.append(("demo_seeds", seed)) or
                         real_load(cfg, 2, seed))
-    cfg = train.RunConfig(mode="langforce", regime="ambiguous", eval_episodes=2, cmi_scenes=2, guidance=False)
+    cfg = RunConfig(mode="langforce", regime="ambiguous", eval_episodes=2, cmi_scenes=2, guidance=False)
     evaluate.all_measures(train.make_policy(cfg).eval(), cfg)
     scene = {k: v for k, v in toy_data.SEEDS.items() if not k.endswith("noise") and not k.startswith("pretrain")}
     used = {(space, base) for space, base in asked}

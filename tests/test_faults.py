@@ -15,6 +15,7 @@ import pretrain
 import toy_data
 import train
 from machinery import folders
+from runconfig import RunConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RUN = "x/scratch_deterministic_rho0/baseline_s0"
@@ -176,11 +177,11 @@ def test_an_unreadable_checkpoint_is_named_with_what_to_do(content, said, capsys
 
 def test_a_stored_config_with_unknown_or_missing_keys_loads_with_a_warning_naming_them():
     import runconfig
-    stored = train.RunConfig(lr=0.002).saved()
+    stored = RunConfig(lr=0.002).saved()
     del stored["ema"]
     with pytest.warns(UserWarning) as seen:
         cfg = runconfig.from_stored(stored | dict(old_knob=3), "r/checkpoint.pt")
-    assert cfg == train.RunConfig(lr=0.002)
+    assert cfg == RunConfig(lr=0.002)
     assert [str(w.message) for w in seen] == [
         "r/checkpoint.pt: ignoring stored settings this version does not know: old_knob",
         "r/checkpoint.pt: stored config lacks ema: taking the defaults"]
@@ -189,7 +190,7 @@ def test_a_stored_config_with_unknown_or_missing_keys_loads_with_a_warning_namin
         runconfig.from_stored(stored | dict(lr=-1.0), "r/checkpoint.pt")
     json.dump(dict(config=stored), open("m.json", "w"))
     with pytest.warns(UserWarning, match="^--config m.json lacks ema: those take the flags' defaults$"):
-        assert train.parse_args(["--config", "m.json"]).base == train.RunConfig(lr=0.002)
+        assert train.parse_args(["--config", "m.json"]).base == RunConfig(lr=0.002)
 
 
 # -----------------------------------------------------------------------------
@@ -311,7 +312,7 @@ def test_a_hub_id_that_cannot_be_reached_offline_says_so_in_one_line():
 
 
 def test_an_unreadable_pretraining_cache_is_made_again_with_a_warning(monkeypatch):
-    cfg = train.RunConfig(pretrain=True)
+    cfg = RunConfig(pretrain=True)
     monkeypatch.setenv("LANGFORCE_DATA_DIR", "dd")
     path = pretrain.pretrain_backbone(cfg, steps=1, n_scenes=4)
     assert path.startswith(os.path.join("dd", "pretrained", "pretrain_"))  # the data folder holds it

@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.figure  # noqa: E402
 
 from machinery import report  # noqa: E402
+from runconfig import RunConfig
 import toy_env  # noqa: E402
 
 SPLITS = ("cf_block", "cf_goal", "cf_both")
@@ -122,7 +123,7 @@ def mirrored(cfg, split, task_of):
 def test_record_episode_says_which_task_was_done(follows, monkeypatch):
     import evaluate
     import train
-    cfg = train.RunConfig(mode="baseline")
+    cfg = RunConfig(mode="baseline")
     task_of = dict(words=lambda env: env.task, cue=lambda env: env.cue_task, nothing=lambda env: None)[follows]
     monkeypatch.setattr(evaluate, "policy_fn", lambda policy, seed: mirrored(cfg, "cf_both", task_of))
     ep = evaluate.record_episode(None, cfg, "cf_both")
@@ -135,7 +136,7 @@ def test_record_episode_says_which_task_was_done(follows, monkeypatch):
 
 def test_record_episode_says_where_the_goals_are():
     import train
-    cfg = train.RunConfig(mode="baseline")
+    cfg = RunConfig(mode="baseline")
     ep = evaluate_episode(cfg)
     assert [g for g, _, _ in ep["key"]["goals"]] == toy_env.GOAL_NAMES[:cfg.n_goals]
     assert all(0 < x < 1 and 0 < y < 1 for _, x, y in ep["key"]["goals"])

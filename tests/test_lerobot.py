@@ -18,6 +18,7 @@ import toy_data
 import toy_env
 import train
 from toy_env import EnvConfig
+from runconfig import RunConfig
 
 # LeRobot's own v3 definitions (utils.py): path templates and the five features every frame has
 LEROBOT_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -131,7 +132,7 @@ def test_bad_folders_are_refused_naming_the_fault(exported, tmp_path):
 def test_train_py_trains_from_the_folder_as_from_the_cache(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     torch.set_num_threads(1)
-    cfg = train.RunConfig(mode="baseline", regime="ambiguous", pretrain=False, steps=3, batch_size=8, n_demos=4, eval_episodes=1,
+    cfg = RunConfig(mode="baseline", regime="ambiguous", pretrain=False, steps=3, batch_size=8, n_demos=4, eval_episodes=1,
                           cmi_scenes=0)
     lerobot_format.write_dataset(train.load_data(cfg, cfg.n_demos, cfg.seed), cfg.env_config(), "ds")
     a = train.train_policy(cfg, "runs/a")

@@ -11,8 +11,9 @@ import torch
 from machinery import report
 import toy_env
 import train
+from runconfig import RunConfig
 
-TINY = train.RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=12, batch_size=8, n_demos=6,
+TINY = RunConfig(mode="langforce", regime="ambiguous", pretrain=False, steps=12, batch_size=8, n_demos=6,
                        eval_episodes=2, cmi_scenes=1)
 
 
@@ -47,7 +48,7 @@ def test_resume_ends_where_an_uninterrupted_run_ends():
 
 
 def test_other_instructions_are_the_scenes_other_tasks_in_the_same_words():
-    cfg = train.RunConfig()
+    cfg = RunConfig()
     names = toy_env.task_names(cfg)
     instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(names[task], paraphrase))
                       for task in range(len(names)) for paraphrase in range(len(toy_env.TEMPLATES))])
@@ -108,11 +109,11 @@ def test_bad_flags_name_the_bad_value(argv, needle, capsys):
 
 def test_bad_config_names_the_bad_value():
     with pytest.raises(ValueError, match="teleport"):
-        train.RunConfig(mode="teleport")
+        RunConfig(mode="teleport")
     with pytest.raises(ValueError, match="model-id"):
-        train.RunConfig(backbone="qwen3vl")
+        RunConfig(backbone="qwen3vl")
     with pytest.raises(ValueError, match="n_action_steps 9"):
-        train.RunConfig(n_action_steps=9)
+        RunConfig(n_action_steps=9)
 
 
 def test_a_nan_loss_stops_training_with_the_terms_named(monkeypatch):

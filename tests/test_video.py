@@ -13,8 +13,9 @@ from machinery import folders, report, videos
 import toy_data
 import toy_env
 import train
+from runconfig import RunConfig
 
-CFG = train.RunConfig(mode="baseline", regime="ambiguous", pretrain=False, steps=2, batch_size=8, n_demos=4, eval_episodes=1,
+CFG = RunConfig(mode="baseline", regime="ambiguous", pretrain=False, steps=2, batch_size=8, n_demos=4, eval_episodes=1,
                       cmi_scenes=0, render_size=64)
 
 
