@@ -19,7 +19,8 @@ one action per environment from a queue of `n_action_steps` actions, refilled by
 training loss, (loss, {term: float}); `get_optim_params()` train.py's parameter groups. A batch holds
 LeRobot's keys: `observation.state` (B, 2), `observation.environment_state` (B, n_objects * OBJECT_DIM)
 or one camera, `observation.image` or `observation.images.<camera>` (B, 3, H, W) float in [0, 1],
-`task`, a list of B instruction strings, and for `forward` `action` (B, T, 2) with `action_is_pad`.
+`task`, a list of B instruction strings (a blank or unknown one refused, naming it: the policy would
+act on the scene alone), and for `forward` `action` (B, T, 2) with `action_is_pad`.
 `lerobot_batch` makes one from an observation of PushEnv(obs_type=...) and its task_description, as
 LeRobot's preprocess_observation would. The sampling noise comes from the wrapper's own generator, seeded
 like evaluate.closed_loop's. ecosystem/lerobot_policy.py registers the type with LeRobot itself.
@@ -171,7 +172,7 @@ class LeRobotPolicy(torch.nn.Module):
                            f"the batch holds {sorted(batch)}")
         return batch[cams[0]]
 
-    def _inputs(self, batch: dict):
+    def _inputs(self, batch: dict, acting: bool = True):
         cfg = self.cfg
         if cfg.obs == "objects":
             if "observation.environment_state" not in batch:
@@ -180,15 +181,37 @@ class LeRobotPolicy(torch.nn.Module):
             x = batch["observation.environment_state"].float().reshape(-1, cfg.n_objects, toy_env.OBJECT_DIM)
         else:
             x = self._image(batch).float()
-        ids = torch.as_tensor(np.stack([lerobot_format.encode_task(t) for t in batch["task"]]), dtype=torch.long)
+        ids = torch.as_tensor(np.stack([self._task_ids(t, acting) for t in self._tasks(batch)]), dtype=torch.long)
         return (x.to(self.device), ids.to(self.device), (ids != toy_env.PAD_ID).to(self.device),
                 batch["observation.state"].float().to(self.device))
+
+    @staticmethod
+    def _tasks(batch: dict) -> list:
+        if "task" not in batch:
+            raise KeyError(f"the policy reads the instruction: the batch needs 'task', it holds {sorted(batch)}")
+        return batch["task"]
+
+    @staticmethod
+    def _task_ids(text, acting: bool) -> np.ndarray:
+        """One task string's token ids; refused, naming it, where it is no instruction: not a string, blank
+        (LeRobot's eval loop passes '' for an env whose wrapper shows no task_description), a word outside
+        the vocabulary, or, when acting, words that follow none of the world's TEMPLATES (the policy was
+        trained on those; a blank or unknown one would make it act on the scene alone)."""
+        if not isinstance(text, str) or not text.strip():
+            raise ValueError(f"the task {text!r} is no instruction: the policy acts on the words of "
+                             f"env.task_description (LeRobot's add_envs_task passes '' for an env without it; "
+                             f"gym_langforce's registration has it)")
+        ids = lerobot_format.encode_task(text)
+        if acting and toy_env.template_of(ids) < 0:
+            raise ValueError(f"the task {text!r} is no instruction of the world: it follows none of "
+                             f"{toy_env.TEMPLATES}")
+        return ids
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """The training loss of a LeRobot batch, (total, {term: float}) with the terms the mode computes.
         NOTE: LeRobot's loader pads an action chunk past the episode's end with its last frame; for steps
         (dx, dy) the toy's "stand still" is a zero step, so padded steps are zeroed, as the toy's data are."""
-        x, ids, mask, state = self._inputs(batch)
+        x, ids, mask, state = self._inputs(batch, acting=False)
         actions = batch["action"].float().to(self.device)                                  # (B, T, 2)
         if self.cfg.action == "delta" and "action_is_pad" in batch:
             actions = actions.masked_fill(batch["action_is_pad"].to(self.device)[..., None], 0.0)
@@ -203,7 +226,10 @@ class LeRobotPolicy(torch.nn.Module):
 
     @torch.no_grad()
     def select_action(self, batch: dict, **kwargs) -> torch.Tensor:
-        """(B, 2): the next action of the queue, refilled with the first n_action_steps of a new chunk."""
+        """(B, 2): the next action of the queue, refilled with the first n_action_steps of a new chunk. The
+        batch's instructions are checked at every call, a queued action's too."""
+        for text in self._tasks(batch):
+            self._task_ids(text, acting=True)
         if not self.queue:
             self.queue.extend(self.predict_action_chunk(batch)[:, :self.cfg.n_action_steps].transpose(0, 1))
         return self.queue.popleft()

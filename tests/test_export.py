@@ -218,6 +218,7 @@ def test_forward_is_the_training_loss_of_a_lerobot_batch(action):
     torch.optim.AdamW(groups)  # takes them as LeRobot's optimiser preset does
 
 
+@pytest.mark.slow  # as every test that needs LeRobot (tests/test_lerobot_installed.py)
 def test_the_lerobot_registration_needs_lerobot_itself():
     pytest.importorskip("lerobot.configs.policies", reason="LeRobot is not installed")
     import ecosystem.lerobot_policy  # noqa: F401  (registers the type)
