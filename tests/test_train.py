@@ -10,6 +10,7 @@ import torch
 
 from machinery import report
 import toy_env
+import pretrain
 import train
 from runconfig import RunConfig
 
@@ -160,3 +161,21 @@ def test_eval_every_gives_a_curve_point_at_each_multiple_whatever_log_every():
     spans = [(0, 2), (2, 3), (3, 4), (4, 6)]
     for e, (a, b) in zip(log, spans):
         assert e["fm_post"] == pytest.approx(np.mean(per_step[a:b]), rel=1e-6)
+
+
+@pytest.mark.slow  # the pretraining draws its 4096 scenes
+def test_train_policy_starts_from_the_pretrained_backbone_whenever_the_config_says_so():
+    """cfg.pretrain alone decides (issue 36): the backbone after one step at a negligible rate is the cached
+    pretrained one, read back from its file here; with pretrain=False it is the seed's fresh init."""
+    cfg = dataclasses.replace(TINY, mode="baseline", pretrain=True, pretrain_steps=3, steps=1,
+                              backbone_lr=1e-12, ema=0.0)
+    trained = train.train_policy(cfg, "runs/grounded").backbone.state_dict()
+    pretrained = torch.load(pretrain.pretrain_backbone(cfg), weights_only=True)  # the cache: found, not redone
+    fresh = train.make_policy(dataclasses.replace(cfg, pretrain=False)).backbone.state_dict()
+    assert trained.keys() == pretrained.keys()
+    moved = [k for k in pretrained if pretrained[k].is_floating_point() and not torch.equal(pretrained[k], fresh[k])]
+    assert moved  # the pretraining changed the weights, so the comparison below can tell the two apart
+    for k, v in pretrained.items():
+        torch.testing.assert_close(trained[k], v, rtol=0, atol=1e-9, msg=k)
+    scratch = train.train_policy(dataclasses.replace(cfg, pretrain=False), "runs/scratch").backbone.state_dict()
+    assert not all(torch.allclose(scratch[k], pretrained[k]) for k in moved)
