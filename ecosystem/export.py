@@ -181,30 +181,33 @@ class LeRobotPolicy(torch.nn.Module):
             x = batch["observation.environment_state"].float().reshape(-1, cfg.n_objects, toy_env.OBJECT_DIM)
         else:
             x = self._image(batch).float()
-        ids = torch.as_tensor(np.stack([self._task_ids(t, acting) for t in self._tasks(batch)]), dtype=torch.long)
+        ids = np.stack([self._task_ids(t, acting) for t in self._tasks(batch)])
+        ids = torch.as_tensor(ids, dtype=torch.long)
         return (x.to(self.device), ids.to(self.device), (ids != toy_env.PAD_ID).to(self.device),
                 batch["observation.state"].float().to(self.device))
 
     @staticmethod
     def _tasks(batch: dict) -> list:
         if "task" not in batch:
-            raise KeyError(f"the policy reads the instruction: the batch needs 'task', it holds {sorted(batch)}")
+            raise KeyError(f"the policy reads the instruction: the batch needs 'task', "
+                           f"it holds {sorted(batch)}")
         return batch["task"]
 
     @staticmethod
     def _task_ids(text, acting: bool) -> np.ndarray:
-        """One task string's token ids; refused, naming it, where it is no instruction: not a string, blank
-        (LeRobot's eval loop passes '' for an env whose wrapper shows no task_description), a word outside
-        the vocabulary, or, when acting, words that follow none of the world's TEMPLATES (the policy was
-        trained on those; a blank or unknown one would make it act on the scene alone)."""
+        """One task string's token ids; refused, naming it, where it is no instruction: not a
+        string, blank (LeRobot's eval loop passes '' for an env whose wrapper shows no
+        task_description), a word outside the vocabulary, or, when acting, words that follow none of
+        the world's TEMPLATES (the policy was trained on those; a blank or unknown one would make it
+        act on the scene alone)."""
         if not isinstance(text, str) or not text.strip():
             raise ValueError(f"the task {text!r} is no instruction: the policy acts on the words of "
-                             f"env.task_description (LeRobot's add_envs_task passes '' for an env without it; "
-                             f"gym_langforce's registration has it)")
+                             f"env.task_description (LeRobot's add_envs_task passes '' for an env "
+                             f"without it; gym_langforce's registration has it)")
         ids = lerobot_format.encode_task(text)
         if acting and toy_env.template_of(ids) < 0:
-            raise ValueError(f"the task {text!r} is no instruction of the world: it follows none of "
-                             f"{toy_env.TEMPLATES}")
+            raise ValueError(f"the task {text!r} is no instruction of the world: it follows none "
+                             f"of {toy_env.TEMPLATES}")
         return ids
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
@@ -226,8 +229,8 @@ class LeRobotPolicy(torch.nn.Module):
 
     @torch.no_grad()
     def select_action(self, batch: dict, **kwargs) -> torch.Tensor:
-        """(B, 2): the next action of the queue, refilled with the first n_action_steps of a new chunk. The
-        batch's instructions are checked at every call, a queued action's too."""
+        """(B, 2): the next action of the queue, refilled with the first n_action_steps of a new
+        chunk. The batch's instructions are checked at every call, a queued action's too."""
         for text in self._tasks(batch):
             self._task_ids(text, acting=True)
         if not self.queue:

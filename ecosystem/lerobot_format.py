@@ -84,10 +84,12 @@ def features(cfg: "toy_env.EnvConfig", video: str | None = None) -> dict:
 
 def _stats(x: np.ndarray, image: bool = False) -> dict:
     """LeRobot's per-feature statistics: over frames (and, for images, pixels, in [0, 1], shaped (3, 1, 1)).
-    NOTE: the quantiles are numpy's exact ones over the whole dataset; LeRobot 0.4.4 estimates each episode's
-    from a 5000-bin histogram and pools episodes by the count-weighted mean of their quantiles
-    (aggregate_feature_stats), which is not the dataset's quantile. The image std is numpy's over the pixels;
-    LeRobot 0.4.4's own writer squares uint8 frames, which wrap, and so stores a wrong one (docs/lerobot.md)."""
+    NOTE: the quantiles are numpy's exact ones over the whole dataset; LeRobot 0.4.4 estimates each
+    episode's from a 5000-bin histogram and pools episodes by the count-weighted mean of their
+    quantiles (aggregate_feature_stats), which is not the dataset's quantile. The std is numpy's in
+    float64; LeRobot 0.4.4's own writer takes E[x^2] - E[x]^2 in the frames' dtype, so its image
+    std (uint8 squares wrap) is wrong, and a constant float32 column gets up to 4e-4
+    (docs/lerobot.md)."""
     n, x = len(x), x.astype(np.float64)
     if image:  # (N, H, W, 3): every pixel of every frame, per channel
         x, keep = (x / 255.0).reshape(-1, 3), lambda v: v.reshape(3, 1, 1).tolist()

@@ -1,14 +1,14 @@
 """torchvision from PyPI beside the CPU build of torch 2.13 (docs/lerobot.md, the install recipe).
 
-PyPI's torchvision wheels are CUDA builds: beside a CPU torch their compiled ops (_C.so) do not load,
-which torchvision tolerates, except that its _meta_registrations registers fake kernels for
+PyPI's torchvision wheels are CUDA builds: beside a CPU torch their compiled ops (_C.so) do not
+load, which torchvision tolerates, except that its _meta_registrations registers fake kernels for
 torchvision::nms and torchvision::qnms without checking, and fails the import with "operator
 torchvision::nms does not exist". LeRobot imports torchvision at start (datasets/transforms.py) and
-uses only its Python transforms. This module, imported at interpreter start by a .pth file the recipe
-writes, declares the two operators' schemas (no kernels) the first time anything imports torchvision, so
-the import goes through; calling nms still fails, as it would without the ops. NOTE: a workaround for a
-machine without PyTorch's CPU wheel index; where that index is reachable, its torchvision CPU build
-needs none of this.
+uses only its Python transforms. This module, imported at interpreter start by a .pth file the
+recipe writes, declares the two operators' schemas (no kernels) the first time anything imports
+torchvision, so the import goes through; calling nms still fails, as it would without the ops.
+NOTE: a workaround for a machine without PyTorch's CPU wheel index; with that index, its
+torchvision CPU build should need none of this.
 """
 import sys
 
@@ -16,8 +16,8 @@ SCHEMA = "(Tensor dets, Tensor scores, float iou_threshold) -> Tensor"  # torchv
 
 
 class TorchvisionCpuOps:
-    """A meta path finder that finds nothing: on the first import of torchvision it declares the ops,
-    removes itself and lets the usual finders import the package."""
+    """A meta path finder that finds nothing: on the first import of torchvision it declares the
+    ops, removes itself and lets the usual finders import the package."""
 
     @classmethod
     def find_spec(cls, name, path=None, target=None):
