@@ -1,16 +1,21 @@
-"""The stand-in VLM: a small causal transformer that implements langforce.Backbone (paper Sec. 3.2-3.3, Eq. 5-7).
+"""The stand-in VLM: a small causal transformer that implements langforce.Backbone (paper
+Sec. 3.2-3.3, Eq. 5-7).
 
-`TinyVLM` stands in for Qwen3-VL (ecosystem/qwen3vl.py) on a CPU. One branch is one pass over the sequence that
-queries.build_layout lays out, prior [v, Q, l] (Eq. 5), posterior [v, l, Q] (Eq. 6) or plain [v, l], returning the
-last-layer hidden states, H_Q and log p(l_j | what precedes l_j) (Eq. 7); `forward_branches` runs several branches
-in one pass over [v | suffix_1 | suffix_2 ..], v computed once (shared_prefix_mask).
-v comes from one of two towers (VLMConfig.obs): "pixels" cuts images (B, 3, H, W) in [0, 1] into patches, one
-token each; "objects" embeds each object row (B, N_v, F) as a token, a perfect detector (the transformer must still
-bind the words to the objects). l: right-padded word ids, pad 0, embeddings tied to the LM head as in GPT-2.
-Positions: a learned absolute table indexed by role (queries.py). Pre-LN blocks obey the layout's (B, S, S) mask.
+`TinyVLM` stands in for Qwen3-VL (ecosystem/qwen3vl.py) on a CPU. One branch is one pass over the
+sequence that queries.build_layout lays out, prior [v, Q, l] (Eq. 5), posterior [v, l, Q] (Eq. 6) or
+plain [v, l], returning the last-layer hidden states, H_Q and, unless the pass is unscored (acting),
+log p(l_j | what precedes l_j) (Eq. 7); `forward_branches` runs several branches in one pass over
+[v | suffix_1 | suffix_2 ..], v computed once (shared_prefix_mask). The inputs are checked once, at
+the top of each pass (`check_inputs`).
+v comes from one of two towers (VLMConfig.obs): "pixels" cuts images (B, 3, H, W) in [0, 1] into
+patches, one token each; "objects" embeds each object row (B, N_v, F) as a token, a perfect detector
+(the transformer must still bind the words to the objects). l: right-padded word ids, pad 0,
+embeddings tied to the LM head as in GPT-2. Positions: a learned absolute table indexed by role
+(queries.py). Pre-LN blocks obey the layout's (B, S, S) mask.
 NOTE: each image is standardised per channel before the patch embedding (embed_vision says why).
-NOTE: the output projection of every residual branch (attention and MLP) starts at zero, so each block starts as
-the identity (as DiT's adaLN-Zero, or the zero-init residuals of Goyal et al. 2017), not GPT-2's N(0, 0.02).
+NOTE: the output projection of every residual branch (attention and MLP) starts at zero, so each
+block starts as the identity (as DiT's adaLN-Zero, or the zero-init residuals of Goyal et al. 2017),
+not GPT-2's N(0, 0.02).
 """
 
 from dataclasses import dataclass
@@ -22,7 +27,8 @@ import torch.nn.functional as F
 
 from dit import DiTConfig
 from langforce import MODES, Backbone, BranchOutput, LangForceConfig, LangForcePolicy, check_vision
-from queries import Layout, assemble, build_layout, check_instruction, gather_queries, instruction_logprobs
+from queries import (Layout, assemble, build_layout, check_instruction, gather_queries,
+                     instruction_logprobs)
 
 
 # -----------------------------------------------------------------------------
@@ -36,8 +42,8 @@ class VLMConfig:
     obs: Annotated[str, "what v is, hence the vision tower: 'pixels' (image patches) or 'objects' "
                         "(a token per object)"] = "pixels"
     n_objects: Annotated[int, "'objects': N_v, rows per observation"] = 6
-    object_dim: Annotated[int, "'objects': F, features per row (toy_env.object_features: kind, position, angle, "
-                               "colour)"] = 11
+    object_dim: Annotated[int, "'objects': F, features per row (toy_env.object_features: kind, "
+                               "position, angle, colour)"] = 11
     vocab_size: Annotated[int, "instruction vocabulary, pad (id 0) included"] = 32
     max_instr_len: Annotated[int, "L, the longest instruction the position table holds"] = 16
     max_queries: Annotated[int, "the largest K the position table holds"] = 64
@@ -45,22 +51,27 @@ class VLMConfig:
     n_layers: Annotated[int, "transformer blocks"] = 2
     n_heads: Annotated[int, "attention heads"] = 4
     mlp_ratio: Annotated[float, "MLP width / D"] = 4.0
-    zero_init: Annotated[bool, "residual branches' output projections start at 0 (NOTE in the module docstring)"] = True
+    zero_init: Annotated[bool, "residual branches' output projections start at 0 (NOTE in the "
+                               "module docstring)"] = True
 
     def __post_init__(self):
         if self.obs not in ("pixels", "objects"):
             raise ValueError(f"obs must be 'pixels' or 'objects', got {self.obs!r}")
         if self.image_size % self.patch_size:
-            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size "
+                             f"{self.patch_size}")
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model {self.d_model} is not divisible by n_heads {self.n_heads}")
-        for name in ("vocab_size", "max_instr_len", "max_queries", "n_layers", "n_objects", "object_dim"):
+        for name in ("vocab_size", "max_instr_len", "max_queries", "n_layers", "n_objects",
+                     "object_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
     @property
     def n_vision(self) -> int:  # N_v
-        return self.n_objects if self.obs == "objects" else (self.image_size // self.patch_size) ** 2
+        if self.obs == "objects":
+            return self.n_objects
+        return (self.image_size // self.patch_size) ** 2
 
 
 # -----------------------------------------------------------------------------
@@ -80,15 +91,18 @@ class Block(nn.Module):
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor) -> torch.Tensor:
         B, S, D = x.shape
-        q, k, v = self.qkv(self.ln1(x)).view(B, S, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
+        H = self.n_heads
+        qkv = self.qkv(self.ln1(x)).view(B, S, 3, H, D // H).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv  # each (B, H, S, D/H); v here the attention's values, not the observation
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask[:, None])  # (B, H, S, D/H)
         x = x + self.proj(a.transpose(1, 2).reshape(B, S, D))
         return x + self.mlp(self.ln2(x))
 
 
 def shared_prefix_mask(layouts: list[Layout], n_vision: int) -> torch.Tensor:
-    """The (B, S', S') mask of [v | suffix_1 | suffix_2 ..], S' = N_v + the suffixes' lengths: v sees v as in
-    every branch, and each branch's suffix sees v and itself exactly as in its own layout, nothing else."""
+    """The (B, S', S') mask of [v | suffix_1 | suffix_2 ..], S' = N_v + the suffixes' lengths: v
+    sees v as in every branch, and each branch's suffix sees v and itself exactly as in its own
+    layout, nothing else."""
     N_v = n_vision
     spans = [lay.attn_mask.shape[1] - N_v for lay in layouts]
     B, S = layouts[0].attn_mask.shape[0], N_v + sum(spans)
@@ -107,8 +121,9 @@ def shared_prefix_mask(layouts: list[Layout], n_vision: int) -> torch.Tensor:
 # the stand-in VLM
 
 class TinyVLM(Backbone):
-    """A small causal transformer VLM (vision tower, word embeddings, pre-LN blocks, tied LM head) that runs
-    the three branch orders of queries.build_layout; see the module docstring for its conventions."""
+    """A small causal transformer VLM (vision tower, word embeddings, pre-LN blocks, tied LM head)
+    that runs the three branch orders of queries.build_layout; see the module docstring for its
+    conventions."""
 
     def __init__(self, cfg: VLMConfig):
         super().__init__()
@@ -125,7 +140,7 @@ class TinyVLM(Backbone):
         self.lm_head = nn.Linear(D, cfg.vocab_size, bias=False)
         self.lm_head.weight = self.words.weight  # tied, as in GPT-2
         self.apply(self._init_weights)
-        for block in self.blocks if cfg.zero_init else ():  # NOTE: zero-init residual branches (docstring)
+        for block in self.blocks if cfg.zero_init else ():  # NOTE: zero-init residual branches
             nn.init.zeros_(block.proj.weight)
             nn.init.zeros_(block.mlp[-1].weight)
 
@@ -136,84 +151,96 @@ class TinyVLM(Backbone):
             if getattr(m, "bias", None) is not None:
                 nn.init.zeros_(m.bias)
 
-    def embed_vision(self, v: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) images, or (B, N_v, F) object rows, -> (B, N_v, D) vision token embeddings."""
+    def check_inputs(self, v, instr_ids, instr_mask, queries) -> torch.Tensor:
+        """Refuse (ValueError naming the value), once per pass, what this VLM cannot read: v not of
+        its tower's shape, empty or not finite (check_vision), l not a right-padded batch of B rows
+        in its vocabulary (queries.check_instruction; its length build_layout checks), queries not
+        (K, D) or more than its position table holds. Returns instr_ids with every pad slot set to
+        id 0: pads are ignored everywhere, their ids too (any id of the vocabulary serves the
+        embedding lookup and the log-prob gather, and both are masked out: attention,
+        instr_logp)."""
         if self.cfg.obs == "objects":
             shape = (self.cfg.n_objects, self.cfg.object_dim)
             if v.dim() != 3 or tuple(v.shape[1:]) != shape or not v.is_floating_point():
-                raise ValueError(f"object rows must be a float tensor of shape (B, {shape[0]}, {shape[1]}), got "
+                raise ValueError(f"object rows must be a float tensor of shape (B, {shape[0]}, "
+                                 f"{shape[1]}), got shape {tuple(v.shape)} dtype {v.dtype}")
+        else:
+            s = self.cfg.image_size
+            if v.dim() != 4 or tuple(v.shape[1:]) != (3, s, s) or not v.is_floating_point():
+                raise ValueError(f"images must be a float tensor of shape (B, 3, {s}, {s}), got "
                                  f"shape {tuple(v.shape)} dtype {v.dtype}")
-            check_vision(v)
-            return self.objects(v.to(self.objects[0].weight.dtype))
-        s = self.cfg.image_size
-        if v.dim() != 4 or tuple(v.shape[1:]) != (3, s, s) or not v.is_floating_point():
-            raise ValueError(f"images must be a float tensor of shape (B, 3, {s}, {s}), got shape "
-                             f"{tuple(v.shape)} dtype {v.dtype}")
         check_vision(v)
+        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
+        if instr_ids.shape[0] != v.shape[0]:
+            raise ValueError(f"batch of {v.shape[0]} images but {instr_ids.shape[0]} instructions")
+        if queries is not None and (queries.dim() != 2 or queries.shape[1] != self.d_model):
+            raise ValueError(f"queries must be (K, {self.d_model}), got {tuple(queries.shape)}")
+        if queries is not None and len(queries) > self.cfg.max_queries:
+            raise ValueError(f"K = {len(queries)} queries exceed max_queries "
+                             f"{self.cfg.max_queries}")
+        return instr_ids.masked_fill(~instr_mask, 0)
+
+    def embed_vision(self, v: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) images, or (B, N_v, F) object rows, -> (B, N_v, D) vision tokens."""
+        if self.cfg.obs == "objects":
+            return self.objects(v.to(self.objects[0].weight.dtype))
         v = v.to(self.patch.weight.dtype)  # any float precision: the convolution needs the weights'
-        # NOTE: each image is standardised per channel first. A uniform background fills most of every
-        # patch; unnormalised, its constant colour swamped the vision tokens and the toy's policies
-        # learned to ignore the image (docs/notes.md, section 8).
+        # NOTE: each image is standardised per channel first. A uniform background fills most of
+        # every patch; unnormalised, its constant colour swamped the vision tokens and the toy's
+        # policies learned to ignore the image (docs/notes.md, section 8).
         x = (v - v.mean((2, 3), keepdim=True)) / (v.std((2, 3), keepdim=True) + 1e-2)
         return self.patch(x).flatten(2).transpose(1, 2)
 
-    def instruction(self, instr_ids: torch.Tensor, instr_mask: torch.Tensor) -> torch.Tensor:
-        """The checked instruction ids (queries.check_instruction) with every pad slot set to id 0."""
-        check_instruction(instr_ids, instr_mask, self.cfg.vocab_size)
-        # pads are ignored everywhere, their ids too: any id of the vocabulary serves the embedding lookup and
-        # the log-prob gather, and both are masked out (attention, instr_logp)
-        return instr_ids.masked_fill(~instr_mask, 0)
-
     def embed(self, vision, instr_ids, instr_mask, queries, order):
-        """The layout of one branch and its input embeddings (B, S, D), positions added, from the vision
-        token embeddings (B, N_v, D) and the ids that `instruction` returns."""
+        """The layout of one branch and its input embeddings (B, S, D), positions added, from the
+        vision token embeddings (B, N_v, D) and the ids that `check_inputs` returns."""
         B, N_v, D = vision.shape
-        if instr_ids.shape[0] != B:
-            raise ValueError(f"batch of {B} images but {instr_ids.shape[0]} instructions")
-        if instr_ids.shape[1] > self.cfg.max_instr_len:
-            raise ValueError(f"instruction length {instr_ids.shape[1]} exceeds max_instr_len "
-                             f"{self.cfg.max_instr_len}")
         K = 0 if queries is None else queries.shape[0]
-        if K > self.cfg.max_queries:
-            raise ValueError(f"K = {K} queries exceed max_queries {self.cfg.max_queries}")
         layout = build_layout(N_v, instr_mask, K, order, self.cfg.max_instr_len)
-        x = assemble(layout, vision, self.words(instr_ids), queries) + self.pos(layout.position_ids)  # (B, S, D)
-        return layout, x
+        x = assemble(layout, vision, self.words(instr_ids), queries)       # (B, S, D)
+        return layout, x + self.pos(layout.position_ids)
 
-    def output(self, x: torch.Tensor, layout: Layout, instr_ids: torch.Tensor) -> BranchOutput:
-        """What the method reads from the last block's output x (B, S, D)."""
+    def output(self, x: torch.Tensor, layout: Layout, instr_ids: torch.Tensor,
+               score: bool) -> BranchOutput:
+        """What the method reads from the last block's output x (B, S, D); the LM head runs only if
+        l is to be scored."""
         hidden = self.ln_f(x)
         return BranchOutput(
             hidden=hidden, valid=layout.valid, vision=hidden[:, layout.vision_pos],
             h_q=gather_queries(hidden, layout) if len(layout.query_pos) else None,
-            instr_logp=instruction_logprobs(hidden, layout, instr_ids, self.lm_head),
+            instr_logp=instruction_logprobs(hidden, layout, instr_ids, self.lm_head) if score
+            else None,
             instr_mask=layout.instr_mask)
 
-    def forward_branch(self, v, instr_ids, instr_mask, queries, order) -> BranchOutput:
-        instr_ids = self.instruction(instr_ids, instr_mask)
+    def forward_branch(self, v, instr_ids, instr_mask, queries, order, score=True) -> BranchOutput:
+        instr_ids = self.check_inputs(v, instr_ids, instr_mask, queries)
         layout, x = self.embed(self.embed_vision(v), instr_ids, instr_mask, queries, order)
         for block in self.blocks:
             x = block(x, layout.attn_mask)
-        return self.output(x, layout, instr_ids)
+        return self.output(x, layout, instr_ids, score)
 
-    def forward_branches(self, v, instr_ids, instr_mask, queries, orders) -> tuple[BranchOutput, ...]:
-        """The branches of `orders` in one pass over one sequence, [v | Q l | l Q] for (prior, posterior):
-        v once, then each branch's suffix, under shared_prefix_mask (Backbone.forward_branches says why that
-        is exact). NOTE: chosen over caching v's keys and values and running the suffixes against them (the
-        same FLOPs): one pass over the longer sequence launches half the small ops (timing: docs/notes.md, 8)."""
-        instr_ids = self.instruction(instr_ids, instr_mask)
-        vision = self.embed_vision(v)  # (B, N_v, D), once
+    def forward_branches(self, v, instr_ids, instr_mask, queries, orders,
+                         score=True) -> tuple[BranchOutput, ...]:
+        """The branches of `orders` in one pass over one sequence, [v | Q l | l Q] for (prior,
+        posterior): v once, then each branch's suffix, under shared_prefix_mask
+        (Backbone.forward_branches says why that is exact). NOTE: chosen over caching v's keys and
+        values and running the suffixes against them (the same FLOPs): one pass over the longer
+        sequence launches half the small ops (timing: docs/notes.md, 8)."""
+        instr_ids = self.check_inputs(v, instr_ids, instr_mask, queries)
+        vision = self.embed_vision(v)                                      # (B, N_v, D), once
         N_v = vision.shape[1]
-        embedded = [self.embed(vision, instr_ids, instr_mask, None if o == "plain" else queries, o) for o in orders]
+        embedded = [self.embed(vision, instr_ids, instr_mask, None if o == "plain" else queries, o)
+                    for o in orders]
         layouts = [lay for lay, _ in embedded]
-        x = torch.cat([embedded[0][1][:, :N_v]] + [x[:, N_v:] for _, x in embedded], dim=1)  # (B, S', D)
-        mask = shared_prefix_mask(layouts, N_v)
+        x = torch.cat([embedded[0][1][:, :N_v]] + [x[:, N_v:] for _, x in embedded], dim=1)
+        mask = shared_prefix_mask(layouts, N_v)                            # x: (B, S', D)
         for block in self.blocks:
             x = block(x, mask)
         outs, start = [], N_v
         for lay in layouts:
             n = lay.attn_mask.shape[1] - N_v
-            outs.append(self.output(torch.cat([x[:, :N_v], x[:, start:start + n]], dim=1), lay, instr_ids))
+            branch = torch.cat([x[:, :N_v], x[:, start:start + n]], dim=1)  # (B, N_v + n, D)
+            outs.append(self.output(branch, lay, instr_ids, score))
             start += n
         return tuple(outs)
 
@@ -250,5 +277,6 @@ if __name__ == "__main__":
             if step % 30 == 0:
                 print(f"{mode:12s} ({n_params / 1e3:.0f}k params) step {step:3d} "
                       + " ".join(f"{k} {v.item():7.4f}" for k, v in terms.items()))
-        chunk = policy.act(images[:2], instr_ids[:2], instr_mask[:2], generator=torch.Generator().manual_seed(0))
+        chunk = policy.act(images[:2], instr_ids[:2], instr_mask[:2],
+                           generator=torch.Generator().manual_seed(0))
         print(f"{mode:12s} act -> chunk of shape {tuple(chunk.shape)}")

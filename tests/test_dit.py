@@ -183,13 +183,15 @@ def test_guidance():
     gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
     pos = head.sample(cond, generator=gen())
     neg = head.sample(cond_neg, generator=gen())
-    assert torch.allclose(head.sample(cond, generator=gen(), cond_neg=cond_neg, w=1.0), pos, atol=1e-6)
-    assert torch.allclose(head.sample(cond, generator=gen(), cond_neg=cond_neg, w=0.0), neg, atol=1e-6)
+    assert torch.allclose(head.sample(cond, generator=gen(), cond_neg=cond_neg, guidance=1.0), pos,
+                          atol=1e-6)
+    assert torch.allclose(head.sample(cond, generator=gen(), cond_neg=cond_neg, guidance=0.0), neg,
+                          atol=1e-6)
     # one Euler step from eps: x_1 = eps + v(C_neg) + w (v(C) - v(C_neg)) at t = 0
     eps = torch.randn(4, 3, 2, generator=gen())
     t0 = torch.zeros(4)
     v_pos, v_neg = head.velocity(eps, t0, cond), head.velocity(eps, t0, cond_neg)
-    got = head.sample(cond, steps=1, generator=gen(), cond_neg=cond_neg, w=3.0)
+    got = head.sample(cond, steps=1, generator=gen(), cond_neg=cond_neg, guidance=3.0)
     assert torch.allclose(got, eps + v_neg + 3.0 * (v_pos - v_neg), atol=1e-5)
     assert not torch.allclose(got, head.sample(cond, steps=1, generator=gen()), atol=1e-3)
 
@@ -248,7 +250,7 @@ def test_bad_input_raises_value_error_naming_the_value():
     with pytest.raises(ValueError, match="cond_neg batch 3 != cond batch 2"):
         head.sample(cond, cond_neg=torch.randn(3, 4, 8))
     with pytest.raises(ValueError, match="w must be finite, got nan"):
-        head.sample(cond, cond_neg=cond, w=float("nan"))
+        head.sample(cond, cond_neg=cond, guidance=float("nan"))
     with pytest.raises(ValueError, match="cond_neg_mask given without cond_neg"):
         head.sample(cond, cond_neg_mask=torch.ones(2, 4, dtype=torch.bool))
     with pytest.raises(ValueError, match="cond contains NaN or inf"):

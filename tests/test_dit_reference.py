@@ -63,7 +63,8 @@ def naive_loss(head, actions, cond, cond_mask=None, state=None, generator=None):
     return F.mse_loss(naive_velocity(head, x_t, t, cond, cond_mask, state), a - eps)
 
 
-def naive_sample(head, cond, cond_mask=None, state=None, steps=4, generator=None, cond_neg=None, w=1.0):
+def naive_sample(head, cond, cond_mask=None, state=None, steps=4, generator=None, cond_neg=None,
+                 guidance=1.0):
     B = cond.shape[0]
     x = torch.randn(B, head.cfg.horizon, head.cfg.action_dim, generator=generator, dtype=cond.dtype)
     for i in range(steps):
@@ -71,7 +72,7 @@ def naive_sample(head, cond, cond_mask=None, state=None, steps=4, generator=None
         v = naive_velocity(head, x, t, cond, cond_mask, state)
         if cond_neg is not None:
             v_neg = naive_velocity(head, x, t, cond_neg, None, state)
-            v = v_neg + w * (v - v_neg)
+            v = v_neg + guidance * (v - v_neg)
         x = x + v / steps
     return x
 
@@ -124,7 +125,7 @@ def test_sample_matches_the_naive_reference(dtype, guided):
     head = random_head(dtype)
     _, cond, mask, state = batch(head, dtype)
     cond = cond.detach()
-    kw = dict(cond_neg=cond.flip(0), w=2.0) if guided else {}
+    kw = dict(cond_neg=cond.flip(0), guidance=2.0) if guided else {}
     mask = None if guided else mask
     got = head.sample(cond, mask, state, generator=torch.Generator().manual_seed(3), **kw)
     want = naive_sample(head, cond, mask, state, generator=torch.Generator().manual_seed(3), **kw)

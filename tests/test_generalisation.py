@@ -17,8 +17,7 @@ import pretrain
 import toy_data
 import toy_env
 import train
-from langforce import LangForceConfig
-from queries import mean_token
+from langforce import LangForceConfig, mean_token
 from runconfig import RunConfig
 from toy_env import BLOCK_COLOURS, BLOCK_NAMES, EnvConfig, PushEnv
 

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 
 from backbones import BOTH, TINY
 from dit import DiTConfig, sample_time
-from langforce import MODES, LangForceConfig, LangForcePolicy
+from langforce import MODES, LangForceConfig, LangForcePolicy, mean_token
 
 HEAD = TINY.head
 
@@ -246,7 +246,8 @@ def test_acting_runs_the_backbone_once(mode, monkeypatch):
     images, ids, mask, _ = TINY.batch()
     orders = []
     original = policy.backbone.forward_branch
-    monkeypatch.setattr(policy.backbone, "forward_branch", lambda *a: orders.append(a[-1]) or original(*a))
+    monkeypatch.setattr(policy.backbone, "forward_branch",
+                        lambda *a, **kw: orders.append(a[-1]) or original(*a, **kw))
     chunk = policy.act(images, ids, mask, generator=torch.Generator().manual_seed(0))
     assert len(orders) == 1 and chunk.shape == (4, HEAD.horizon, HEAD.action_dim)
     assert orders[0] == ("posterior" if mode in ("langforce", "queries") else "plain")
@@ -308,6 +309,12 @@ def test_bad_input_raises_value_error_naming_the_value(case):
         policy.loss(images, ids.masked_fill(mask, case.vocab_size), mask, actions)
     with pytest.raises(ValueError, match="uint8"):
         policy.loss((images * 255).to(torch.uint8), ids, mask, actions)
+
+
+def test_mean_token_ignores_pads():
+    mask = torch.tensor([[True, True, True], [True, False, False]])
+    logp = torch.tensor([[-1.0, -2.0, -3.0], [-4.0, -99.0, -99.0]])
+    assert torch.allclose(mean_token(logp, mask), torch.tensor([-2.0, -4.0]))
 
 
 @pytest.mark.parametrize("mode", ["langforce", "baseline"])

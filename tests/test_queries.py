@@ -4,7 +4,7 @@ import torch
 import torch.nn as nn
 
 from queries import (LatentActionQueries, assemble, build_layout, check_instruction, gather_queries,
-                     instruction_logprobs, mean_token)
+                     instruction_logprobs)
 
 # N_v = 2, K = 2, L = 3; sample 0 has 3 real tokens, sample 1 has 1.
 MASK = torch.tensor([[True, True, True], [True, False, False]])
@@ -76,11 +76,6 @@ def test_instruction_logprobs_equal_naive_loop():
                 logits = head(hidden[b, first_pred + j])
                 want = logits[ids[b, j]] - torch.logsumexp(logits, 0)
                 assert torch.allclose(got[b, j], want, atol=1e-6), (order, b, j)
-
-
-def test_mean_token_ignores_pads():
-    logp = torch.tensor([[-1.0, -2.0, -3.0], [-4.0, -99.0, -99.0]])
-    assert torch.allclose(mean_token(logp, MASK), torch.tensor([-2.0, -4.0]))
 
 
 @pytest.mark.parametrize("k", [0, -1, 2.5])

@@ -75,8 +75,10 @@ def test_the_other_modes_train_on_one_backbone_pass(case, mode, monkeypatch):
     policy = case.policy(mode)
     calls = []
     one, many = policy.backbone.forward_branch, policy.backbone.forward_branches
-    monkeypatch.setattr(policy.backbone, "forward_branch", lambda *a: calls.append(a[-1]) or one(*a))
-    monkeypatch.setattr(policy.backbone, "forward_branches", lambda *a: calls.append(a[-1]) or many(*a))
+    monkeypatch.setattr(policy.backbone, "forward_branch",
+                        lambda *a, **kw: calls.append(a[-1]) or one(*a, **kw))
+    monkeypatch.setattr(policy.backbone, "forward_branches",
+                        lambda *a, **kw: calls.append(a[-1]) or many(*a, **kw))
     policy.loss(*case.batch())
     assert calls == [policy.acting_order]
 
@@ -85,7 +87,8 @@ def test_guided_acting_runs_the_shared_branches(case, monkeypatch):
     policy = case.policy("langforce")
     images, ids, mask, _ = case.batch()
     shared_calls, shared_path = [], policy.backbone.forward_branches
-    monkeypatch.setattr(policy.backbone, "forward_branches", lambda *a: shared_calls.append(a[-1]) or shared_path(*a))
+    monkeypatch.setattr(policy.backbone, "forward_branches",
+                        lambda *a, **kw: shared_calls.append(a[-1]) or shared_path(*a, **kw))
     chunks = []
     for shared in (True, False):
         policy.cfg.shared_prefix = shared
