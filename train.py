@@ -1,17 +1,18 @@
-"""One policy's training on the toy world, and the command line that trains, evaluates and reports many.
+"""One policy's training on the toy world, and the command line that trains, evaluates and reports
+many.
 
     python train.py                  goal-driven data (deterministic regime, H(l|v) = 0)
     python train.py --ambiguous      ambiguous data (H(l|v) = log #tasks), a phrasing held out
     python train.py --rho 0.1        graded: a fraction rho of the scenes is ambiguous
     python train.py --quick          the same path on tiny budgets (CI; --help says what it sets)
-    python train.py --config runs/x/deterministic_rho0/baseline_s0/metrics.json   repeat a stored run
+    python train.py --config runs/x/deterministic_rho0/baseline_s0/metrics.json  repeat a stored run
     torchrun --nproc_per_node N train.py ...   each run as one policy across N processes
 
-Stages: expert data (toy_data.py, or a LeRobot folder); the stand-in VLM's pretraining, one backbone for
-every method (pretrain.py; --no-pretrain starts from scratch); post-training in one of the modes of
-langforce.py (`train_policy`); every measure of evaluate.py (`run_one`). Every setting is a field of
-runconfig.RunConfig and a flag (machinery/flags.py). Under torchrun `--batch-size` is the global batch, split
-over the ranks; rank 0 alone writes and evaluates.
+Stages: expert data (toy_data.py, or a LeRobot folder); the stand-in VLM's pretraining, one backbone
+for every method (pretrain.py; --no-pretrain starts from scratch); post-training in one of the modes
+of langforce.py (`train_policy`); every measure of evaluate.py (`run_one`). Every setting is a field
+of runconfig.RunConfig and a flag (machinery/flags.py). Under torchrun `--batch-size` is the global
+batch, split over the ranks; rank 0 alone writes and evaluates.
 """
 
 import argparse
@@ -48,18 +49,22 @@ def make_backbone(cfg: RunConfig):
         return TinyVLM(vlm_config(cfg))
     from ecosystem.qwen3vl import Qwen3VLBackbone  # optional dependency: transformers
     if cfg.backbone == "qwen3vl-tiny":
-        return Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=cfg.image_size, seed=cfg.seed)
-    # float32 weights on every device: the optimizer's updates of a fine-tuning rate are far below bf16's
-    # resolution (8 bits of mantissa) and would round away; cfg.bf16 runs the matmuls in bf16 (autocast)
+        return Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=cfg.image_size,
+                                           seed=cfg.seed)
+    # float32 weights on every device: the optimizer's updates of a fine-tuning rate are far below
+    # bf16's resolution (8 bits of mantissa) and would round away; cfg.bf16 runs the matmuls in bf16
+    # (autocast)
     try:
-        return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_env.VOCAB), resize_to=cfg.resize_to or None,
-                                               dtype=torch.float32)
-    except ValueError as e:  # a model that cannot be had, or that does not fit: the same for every run
+        return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_env.VOCAB),
+                                               resize_to=cfg.resize_to or None, dtype=torch.float32)
+    # a model that cannot be had, or that does not fit: the same for every run
+    except ValueError as e:
         raise pool.RunFault(str(e)) from None
 
 
 def pretrains(cfg: RunConfig) -> bool:
-    """Whether the run starts from pretrain.py's backbone: the stand-in VLM's; a Qwen3-VL arrives pretrained."""
+    """Whether the run starts from pretrain.py's backbone: the stand-in VLM's; a Qwen3-VL arrives
+    pretrained."""
     return cfg.pretrain and cfg.backbone == "tiny"
 
 
@@ -67,11 +72,13 @@ def make_policy(cfg: RunConfig, device: str | None = None) -> LangForcePolicy:
     """The run's policy, initialised from cfg.seed, on `device` (default cfg.device)."""
     torch.manual_seed(cfg.seed)
     backbone = make_backbone(cfg)
-    return LangForcePolicy(backbone, method_config(cfg), head_config(cfg, backbone.d_model)).to(device or cfg.device)
+    return LangForcePolicy(backbone, method_config(cfg),
+                           head_config(cfg, backbone.d_model)).to(device or cfg.device)
 
 
 def load_policy(path: str) -> tuple[LangForcePolicy, RunConfig]:
-    """The trained policy of a run's checkpoint.pt (its EMA weights where it kept one), in eval mode."""
+    """The trained policy of a run's checkpoint.pt (its EMA weights where it kept one), in eval
+    mode."""
     ck = folders.read_checkpoint(path, "train that run again, or give the checkpoint.pt of another",
                               keys=("config", "model"))
     cfg = from_stored(ck["config"], path)
@@ -85,9 +92,10 @@ def load_policy(path: str) -> tuple[LangForcePolicy, RunConfig]:
 
 
 def param_groups(policy: LangForcePolicy, cfg: RunConfig) -> list[dict]:
-    """AdamW's parameter groups: the backbone at cfg.backbone_lr (cfg.lr if 0), the queries and the head at
-    cfg.lr. Each group's `peak` is its peak rate, which lr_at scales by the schedule. A pretrained VLM is
-    fine-tuned far below the fresh parts' rate (README, "More than one GPU", gives starVLA's values)."""
+    """AdamW's parameter groups: the backbone at cfg.backbone_lr (cfg.lr if 0), the queries and the
+    head at cfg.lr. Each group's `peak` is its peak rate, which lr_at scales by the schedule. A
+    pretrained VLM is fine-tuned far below the fresh parts' rate (README, "More than one GPU", gives
+    starVLA's values)."""
     backbone = list(policy.backbone.parameters())
     in_backbone = {id(p) for p in backbone}
     rest = [p for p in policy.parameters() if id(p) not in in_backbone]
@@ -100,12 +108,14 @@ def param_groups(policy: LangForcePolicy, cfg: RunConfig) -> list[dict]:
 # stage 2: post-training
 
 def training_data(cfg: RunConfig) -> dict:
-    """The demonstrations a run trains on: the toy expert's (evaluate.load_data), or those of the LeRobot v3
-    folder cfg.dataset, read into the same arrays (lerobot_format.read_dataset: chunked to the horizon, frames
-    resized to the world's image_size). ValueError if the folder's actions or objects are not the world's."""
+    """The demonstrations a run trains on: the toy expert's (evaluate.load_data), or those of the
+    LeRobot v3 folder cfg.dataset, read into the same arrays (lerobot_format.read_dataset: chunked
+    to the horizon, frames resized to the world's image_size). ValueError if the folder's actions or
+    objects are not the world's."""
     if not cfg.dataset:
         return load_data(cfg, cfg.n_demos, seed=cfg.seed)
-    data = lerobot_format.read_dataset(cfg.dataset, cfg.horizon, image_size=cfg.image_size, action=cfg.action)
+    data = lerobot_format.read_dataset(cfg.dataset, cfg.horizon, image_size=cfg.image_size,
+                                       action=cfg.action)
     rows = data["objects"].shape[1:] if "objects" in data else "none"
     if cfg.obs == "objects" and rows != (cfg.n_objects, toy_env.OBJECT_DIM):
         raise ValueError(f"dataset {cfg.dataset}: the policy reads {cfg.n_objects} object rows of "
@@ -114,8 +124,9 @@ def training_data(cfg: RunConfig) -> dict:
 
 
 def other_instructions(instr: np.ndarray, cfg: RunConfig) -> np.ndarray:
-    """(N, M, L): for each instruction (N, L), the scene's M = n_tasks - 1 other instructions, its own
-    words with the block and goal names of every other task (the counterfactual contrast, cf_weight)."""
+    """(N, M, L): for each instruction (N, L), the scene's M = n_tasks - 1 other instructions, its
+    own words with the block and goal names of every other task (the counterfactual contrast,
+    cf_weight)."""
     names = toy_env.task_names(cfg)
     word = {w: i for i, w in enumerate(toy_env.VOCAB)}
     out = np.repeat(instr[:, None], len(names) - 1, axis=1)                          # (N, M, L)
@@ -139,14 +150,16 @@ def lr_at(step: int, cfg: RunConfig, peak: float) -> float:
 
 
 def policy_to_evaluate(training: TrainingState, device: torch.device) -> LangForcePolicy | None:
-    """The weights to evaluate, on rank 0 (None on the others): under FSDP2, gathered into a plain policy."""
+    """The weights to evaluate, on rank 0 (None on the others): under FSDP2, gathered into a plain
+    policy."""
     d = distributed.current()
     if not training.cfg.fsdp:
         return (training.ema or training.policy) if d.main else None
     weights, _ = distributed.full_state(training.model)
     if not d.main:
         return None
-    rng = distributed.rng_state(device)  # make_policy seeds torch: this rank's stream must go on untouched
+    # make_policy seeds torch: this rank's stream must go on untouched
+    rng = distributed.rng_state(device)
     plain = make_policy(training.cfg)
     distributed.set_rng_state(rng, device)
     plain.load_state_dict(weights)
@@ -154,7 +167,8 @@ def policy_to_evaluate(training: TrainingState, device: torch.device) -> LangFor
 
 
 def curve_point(training: TrainingState, device: torch.device) -> float | None:
-    """Closed-loop success on the fixed ID scenes, measured on rank 0 and the same in every rank's log."""
+    """Closed-loop success on the fixed ID scenes, measured on rank 0 and the same in every rank's
+    log."""
     policy, success = policy_to_evaluate(training, device), [None]
     if policy is not None:
         policy.eval()
@@ -166,8 +180,9 @@ def curve_point(training: TrainingState, device: torch.device) -> float | None:
 
 
 def update_ema(ema: LangForcePolicy, model: torch.nn.Module, step: int, max_decay: float) -> None:
-    """Diffusion Policy's schedule: decay 1 - (1 + step)^-0.75, capped at max_decay. `model` is the module
-    the step trains: the policy, maybe wrapped, whose parameters come in the policy's own order."""
+    """Diffusion Policy's schedule: decay 1 - (1 + step)^-0.75, capped at max_decay. `model` is the
+    module the step trains: the policy, maybe wrapped, whose parameters come in the policy's own
+    order."""
     decay = min(max_decay, 1.0 - (1.0 + step) ** -0.75)
     with torch.no_grad():
         for e, p in zip(ema.parameters(), model.parameters()):
@@ -176,30 +191,39 @@ def update_ema(ema: LangForcePolicy, model: torch.nn.Module, step: int, max_deca
 
 def check_finite(what: str, value: torch.Tensor, training: TrainingState, terms: dict) -> None:
     if not torch.isfinite(value):
-        raise FloatingPointError(f"{training.cfg.name}: {what} is {value.item()} at step {training.step}: "
+        raise FloatingPointError(f"{training.cfg.name}: {what} is {value.item()} at step "
+                                 f"{training.step}: "
                                  + ", ".join(f"{k}={v.item():.4g}" for k, v in terms.items()))
 
 
 def start(cfg: RunConfig, out_dir: str, resume: bool, device: torch.device) -> TrainingState:
     """The run's training state at step 0, or where its checkpoint left it: the policy (its backbone
-    pretrain.py's where cfg asks for it), the module each step calls (under torchrun wrapped in DDP or
-    FSDP2), AdamW, the EMA copy and the data order's generator."""
+    pretrain.py's where cfg asks for it), the module each step calls (under torchrun wrapped in DDP
+    or FSDP2), AdamW, the EMA copy and the data order's generator."""
     d = distributed.current()
     distributed.check_divides(cfg.batch_size, d.world)
-    pretrained = pretrain.pretrain_backbone(cfg) if pretrains(cfg) else None  # cached: found, not made again
-    policy = make_policy(cfg, device="cpu" if cfg.fsdp else cfg.device)  # FSDP2 moves each shard to its GPU
+    # cached: found, not made again
+    pretrained = pretrain.pretrain_backbone(cfg) if pretrains(cfg) else None
+    # FSDP2 moves each shard to its GPU
+    policy = make_policy(cfg, device="cpu" if cfg.fsdp else cfg.device)
     if pretrained:
-        policy.backbone.load_state_dict(folders.read_checkpoint(pretrained, "delete it to pretrain again",
+        policy.backbone.load_state_dict(folders.read_checkpoint(pretrained,
+                                                                "delete it to pretrain again",
                                                                 cfg.device))
-    if d.rank:  # rank 0 keeps the stream of one process; every rank draws the noise of its own share
+    # rank 0 keeps the stream of one process; every rank draws the noise of its own share
+    if d.rank:
         torch.manual_seed(distributed.rank_seed(cfg.seed, d.rank))
-    # only langforce's loss reaches every parameter (its LLR reads the LM head, which Qwen3-VL does not tie)
-    model = distributed.wrap(policy, d, fsdp=cfg.fsdp, find_unused=cfg.mode != "langforce", bf16=cfg.bf16)
+    # only langforce's loss reaches every parameter (its LLR reads the LM head, which Qwen3-VL does
+    # not tie)
+    model = distributed.wrap(policy, d, fsdp=cfg.fsdp, find_unused=cfg.mode != "langforce",
+                             bf16=cfg.bf16)
     training = TrainingState(
         cfg, policy, model,
-        opt=torch.optim.AdamW(param_groups(policy, cfg), weight_decay=0.01),  # after wrap: FSDP2's shards
+        # after wrap: FSDP2's shards
+        opt=torch.optim.AdamW(param_groups(policy, cfg), weight_decay=0.01),
         ema=copy.deepcopy(policy).requires_grad_(False) if cfg.ema else None,
-        gen=torch.Generator().manual_seed(cfg.seed))  # the same on every rank: each draws the global batch
+        # the same on every rank: each draws the global batch
+        gen=torch.Generator().manual_seed(cfg.seed))
     ckpt_path = os.path.join(out_dir, "checkpoint.pt")
     if resume and os.path.exists(ckpt_path):
         resume_from(training, ckpt_path, device)
@@ -207,22 +231,26 @@ def start(cfg: RunConfig, out_dir: str, resume: bool, device: torch.device) -> T
 
 
 def get_batch(data: dict, others: np.ndarray | None, training: TrainingState) -> tuple:
-    """This rank's share of a global batch of cfg.batch_size demonstrations drawn with replacement: (x, ids,
-    mask, agent, actions, other_ids) on the device, `other_ids` (the contrast's words) None without it."""
+    """This rank's share of a global batch of cfg.batch_size demonstrations drawn with replacement:
+    (x, ids, mask, agent, actions, other_ids) on the device, `other_ids` (the contrast's words) None
+    without it."""
     cfg = training.cfg
     idx = torch.randint(0, len(data["task"]), (cfg.batch_size,), generator=training.gen).numpy()
     idx = distributed.share(idx, distributed.current())
-    x, ids, mask, agent = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx], data["agent"][idx],
-                                          cfg.device)
+    x, ids, mask, agent = to_model_inputs(data[cfg.obs][idx], data["instruction"][idx],
+                                          data["agent"][idx], cfg.device)
     actions = torch.as_tensor(data["actions"][idx], device=cfg.device)
-    return x, ids, mask, agent, actions, None if others is None else torch.as_tensor(others[idx], device=cfg.device)
+    return x, ids, mask, agent, actions, \
+        None if others is None else torch.as_tensor(others[idx], device=cfg.device)
 
 
 def clip_gradients(training: TrainingState, losses: dict, device: torch.device) -> dict:
-    """Clip the gradient to norm 1 (under FSDP2 the norm over every shard); the logged terms, each the mean
-    over the whole global batch, the same on every rank. A loss or a norm that is not finite stops the run
-    here, before the optimizer step: NaN weights would fail far from their cause."""
-    means = distributed.mean_over_ranks(torch.stack([v.detach().float().to(device) for v in losses.values()]))
+    """Clip the gradient to norm 1 (under FSDP2 the norm over every shard); the logged terms, each
+    the mean over the whole global batch, the same on every rank. A loss or a norm that is not
+    finite stops the run here, before the optimizer step: NaN weights would fail far from their
+    cause."""
+    means = distributed.mean_over_ranks(torch.stack([v.detach().float().to(device)
+                                                     for v in losses.values()]))
     terms = dict(zip(losses, means.unbind()))
     check_finite("loss", terms["total"], training, terms)
     grad_norm = torch.nn.utils.clip_grad_norm_(training.model.parameters(), 1.0)
@@ -232,10 +260,10 @@ def clip_gradients(training: TrainingState, losses: dict, device: torch.device) 
     return terms
 
 
-def after_step(training: TrainingState, terms: dict, out_dir: str, device: torch.device, log_every: int,
-               ckpt_every: int, stop_after: int | None, t0: float) -> None:
-    """What follows an optimizer step: the EMA, the logged sums, a log line (with a curve point every
-    cfg.eval_every steps), the checkpoint, and Ctrl-C, which keeps every step done so far."""
+def after_step(training: TrainingState, terms: dict, out_dir: str, device: torch.device,
+               log_every: int, ckpt_every: int, stop_after: int | None, t0: float) -> None:
+    """What follows an optimizer step: the EMA, the logged sums, a log line (with a curve point
+    every cfg.eval_every steps), the checkpoint, and Ctrl-C, which keeps every step done so far."""
     cfg, ckpt_path = training.cfg, os.path.join(out_dir, "checkpoint.pt")
     if training.ema is not None:
         update_ema(training.ema, training.model, training.step, cfg.ema)
@@ -244,13 +272,15 @@ def after_step(training: TrainingState, terms: dict, out_dir: str, device: torch
     on_curve = cfg.eval_every and training.step % cfg.eval_every == 0
     if training.step % log_every == 0 or training.step == cfg.steps or on_curve:
         n = training.step - (training.log[-1]["step"] if training.log else 0)
-        training.log.append(dict(step=training.step, **{k: v / n for k, v in training.sums.items()}))
+        training.log.append(dict(step=training.step,
+                                 **{k: v / n for k, v in training.sums.items()}))
         training.sums = {}
         if on_curve:  # the learning curve
             training.log[-1]["id_success"] = curve_point(training, device)
         if training.step % (log_every * 20) == 0 and distributed.current().main:
             now = " ".join(f"{k} {v:.3f}" for k, v in training.log[-1].items() if k != "step")
-            print(f"  {cfg.name} step {training.step}/{cfg.steps} {now} ({time.time() - t0:.0f}s)", flush=True)
+            print(f"  {cfg.name} step {training.step}/{cfg.steps} {now} ({time.time() - t0:.0f}s)",
+                  flush=True)
     if training.step % ckpt_every == 0 or training.step == cfg.steps or training.step == stop_after:
         save_checkpoint(training, ckpt_path, device)
     if pool.stop_requested() and training.step < min(cfg.steps, stop_after or cfg.steps):
@@ -260,17 +290,18 @@ def after_step(training: TrainingState, terms: dict, out_dir: str, device: torch
 
 def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after: int | None = None,
                  log_every: int = 25, ckpt_every: int = 250) -> LangForcePolicy | None:
-    """Post-train one policy, from pretrain.py's backbone where cfg.pretrain says so (pretrained once per
-    backbone and cached). Checkpoints atomically; `resume` continues from the last one and ends exactly
-    where an uninterrupted run ends. `stop_after` stops (and checkpoints) after that many steps, as an
-    interruption would.
+    """Post-train one policy, from pretrain.py's backbone where cfg.pretrain says so (pretrained
+    once per backbone and cached). Checkpoints atomically; `resume` continues from the last one and
+    ends exactly where an uninterrupted run ends. `stop_after` stops (and checkpoints) after that
+    many steps, as an interruption would.
 
-    Under torchrun (distributed.py) every rank calls this: each trains on its share of every global batch of
-    cfg.batch_size, rank 0 alone writes and evaluates the curve points, and it alone gets the trained policy
-    (with full weights under FSDP2); the other ranks get None."""
+    Under torchrun (distributed.py) every rank calls this: each trains on its share of every global
+    batch of cfg.batch_size, rank 0 alone writes and evaluates the curve points, and it alone gets
+    the trained policy (with full weights under FSDP2); the other ranks get None."""
     device = torch.device(cfg.device)
     data = training_data(cfg)
-    others = other_instructions(data["instruction"], cfg) if cfg.cf_weight else None  # the contrast's words
+    # the contrast's words
+    others = other_instructions(data["instruction"], cfg) if cfg.cf_weight else None
     training, t0 = start(cfg, out_dir, resume, device), time.time()
     training.model.train()
     while training.step < min(cfg.steps, stop_after or cfg.steps):
@@ -294,8 +325,8 @@ def train_policy(cfg: RunConfig, out_dir: str, resume: bool = False, stop_after:
 # one run, and all the runs of a command
 
 def run_one(job: tuple) -> dict | None:
-    """Train (or resume) and evaluate one config (job: cfg, out_dir, resume) in its own directory; returns
-    its metrics."""
+    """Train (or resume) and evaluate one config (job: cfg, out_dir, resume) in its own directory;
+    returns its metrics."""
     cfg, out_dir, resume = job
     torch.set_num_threads(1)
     metrics_path = os.path.join(out_dir, "metrics.json")
@@ -307,22 +338,25 @@ def run_one(job: tuple) -> dict | None:
     t_data = time.time()
     policy = train_policy(cfg, out_dir, resume=resume)
     t_train = time.time()
-    if policy is None:  # a rank other than 0 under torchrun: rank 0 evaluates and writes, whatever the world size
+    # a rank other than 0 under torchrun: rank 0 evaluates and writes, whatever the world size
+    if policy is None:
         distributed.barrier()
         return None
     log = torch.load(os.path.join(out_dir, "checkpoint.pt"), weights_only=True)["log"]
-    pretrained = pretrain.pretrain_backbone(cfg) if pretrains(cfg) else None  # what kept_measures compares to
+    # what kept_measures compares to
+    pretrained = pretrain.pretrain_backbone(cfg) if pretrains(cfg) else None
     metrics = dict(config=cfg.saved(), log=log, **evaluate.all_measures(policy, cfg, pretrained),
                    fm_post_final=float(np.mean([e["fm_post"] for e in log[-4:]])))
     folders.save_json(metrics, metrics_path)
     # wall times apart from the metrics, which stay bit-identical for the same seed
-    folders.save_json(dict(data=t_data - t0, train=t_train - t_data, evaluate=time.time() - t_train),
-                      os.path.join(out_dir, "seconds.json"))
+    folders.save_json(dict(data=t_data - t0, train=t_train - t_data,
+                           evaluate=time.time() - t_train), os.path.join(out_dir, "seconds.json"))
     why = report.divergence(metrics)
-    print(f"  done {cfg.name} ({cfg.regime}, rho {cfg.rho:g}{', pretrained' if cfg.pretrain else ''}) in "
+    print(f"  done {cfg.name} ({cfg.regime}, rho {cfg.rho:g}"
+          f"{', pretrained' if cfg.pretrain else ''}) in "
           f"{time.time() - t0:.0f}s: ID choice {metrics['choice_train_words']:.2f}, words score "
-          f"{metrics['words_score']:.2f} (the task choice with no cue and against the cue, chance 0.5), "
-          f"ID success {metrics['id_success']:.2f}"
+          f"{metrics['words_score']:.2f} (the task choice with no cue and against the cue, "
+          f"chance 0.5), ID success {metrics['id_success']:.2f}"
           + (f"; DIVERGED ({why}): left out of the means" if why else ""), flush=True)
     distributed.barrier()
     return metrics
@@ -330,13 +364,16 @@ def run_one(job: tuple) -> dict | None:
 
 def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
             deadline: float | None = None) -> list[dict]:
-    """Every config in its run folder, in parallel one-thread processes (pool.run_parallel), after the
-    pretraining they share. Under torchrun (workers 1) all ranks train each run together, one run after the
-    other; rank 0 gets the results, the others Nones. A run that diverged is None in the results (it was
-    reported); after Ctrl-C, pool.Interrupted says what each run saved."""
-    with distributed.rank0_first():  # rank 0 pretrains (or finds the cache), the others read its checkpoint
-        for seed in {c.pretrain_seed for c in cfgs if pretrains(c)}:  # one backbone a pretrain_seed (-1: all)
-            pretrain.pretrain_backbone(next(c for c in cfgs if c.pretrain_seed == seed and pretrains(c)))
+    """Every config in its run folder, in parallel one-thread processes (pool.run_parallel), after
+    the pretraining they share. Under torchrun (workers 1) all ranks train each run together, one
+    run after the other; rank 0 gets the results, the others Nones. A run that diverged is None in
+    the results (it was reported); after Ctrl-C, pool.Interrupted says what each run saved."""
+    # rank 0 pretrains (or finds the cache), the others read its checkpoint; one backbone a
+    # pretrain_seed (-1: all)
+    with distributed.rank0_first():
+        for seed in {c.pretrain_seed for c in cfgs if pretrains(c)}:
+            pretrain.pretrain_backbone(next(c for c in cfgs
+                                            if c.pretrain_seed == seed and pretrains(c)))
     d = distributed.current()
     if d.main:
         ranks = f" x {d.world} ranks" if d.world > 1 else ""
@@ -349,67 +386,81 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
 # command line: one flag per RunConfig field, its comment the help
 
 # What --quick sets, where a flag does not say otherwise (its wall time: README, "Tests")
-QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce", pretrain_steps=100,
-             max_steps=20)  # episodes of a policy that fails run 20 steps, not 80: most of its evaluation time
-# What --ambiguous sets, where a flag (or --config) does not say otherwise: post-training on one template, so
-# that the evaluation can ask for the two others, which the pretraining's language holds (held-out phrasing)
+# (max_steps: episodes of a policy that fails run 20 steps, not 80: most of its evaluation time)
+QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce",
+             pretrain_steps=100, max_steps=20)
+# What --ambiguous sets, where a flag (or --config) does not say otherwise: post-training on one
+# template, so that the evaluation can ask for the two others, which the pretraining's language
+# holds (held-out phrasing)
 AMBIGUOUS = dict(paraphrase=0)
 
 
 def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
-    """A usage error unless 1 <= workers <= the machine's cores (one-thread processes: one per core)."""
+    """A usage error unless 1 <= workers <= the machine's cores (one-thread processes: one per
+    core)."""
     cores = os.cpu_count() or 1
     if not 1 <= workers <= cores:
-        parser.error(f"--workers must be between 1 and {cores} (the cores of this machine), got {workers}")
+        parser.error(f"--workers must be between 1 and {cores} (the cores of this machine), "
+                     f"got {workers}")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0], allow_abbrev=False,
+    p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0],
+                                allow_abbrev=False,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--ambiguous", action="store_true",
-                   help=f"the main job: ambiguous data (--regime ambiguous), post-trained on instructions in one "
-                        f"template (--paraphrase {AMBIGUOUS['paraphrase']}, unless given) and evaluated on the "
-                        f"others as well (held-out phrasing)")
-    p.add_argument("--methods", default="baseline,vision_only,langforce", help=f"comma-separated modes of {MODES}")
+                   help=f"the main job: ambiguous data (--regime ambiguous), post-trained on "
+                        f"instructions in one template (--paraphrase {AMBIGUOUS['paraphrase']}, "
+                        f"unless given) and evaluated on the others as well (held-out phrasing)")
+    p.add_argument("--methods", default="baseline,vision_only,langforce",
+                   help=f"comma-separated modes of {MODES}")
     p.add_argument("--seeds", default="0,1", help="comma-separated seeds")
     add_config_flags(p)
     g = p.add_argument_group("the command")
-    g.add_argument("--config", default=None, help="a stored config (a run's metrics.json, or the config alone as "
-                                                 "JSON): its settings are the defaults; flags given still win")
+    g.add_argument("--config", default=None,
+                   help="a stored config (a run's metrics.json, or the config alone as JSON): its "
+                        "settings are the defaults; flags given still win")
     g.add_argument("--workers", type=int, default=None,
-                   help="parallel one-thread processes, at most the machine's cores (default: 2 or the cores if "
-                        "fewer; under torchrun 1, the only choice: the ranks share each run)")
+                   help="parallel one-thread processes, at most the machine's cores (default: 2 or "
+                        "the cores if fewer; under torchrun 1, the only choice: the ranks share "
+                        "each run)")
     g.add_argument("--out", default=None, help="output directory (default runs/<name>)")
     g.add_argument("--video", type=int, default=0, metavar="N",
-                   help="write GIFs of the first N closed-loop episodes of each split, for the first seed of each "
-                        "method (out/videos), and the filmstrip's episode side by side")
-    g.add_argument("--data-dir", default=None, help="the caches of expert datasets and pretrained backbones "
-                                                   f"(default ${toy_data.DATA_DIR}, else data/ here)")
+                   help="write GIFs of the first N closed-loop episodes of each split, for the "
+                        "first seed of each method (out/videos), and the filmstrip's episode side "
+                        "by side")
+    g.add_argument("--data-dir", default=None,
+                   help="the caches of expert datasets and pretrained backbones "
+                        f"(default ${toy_data.DATA_DIR}, else data/ here)")
     g.add_argument("--resume", action="store_true",
-                   help="continue interrupted runs from their checkpoints, and reuse finished ones; refused if a "
-                        "stored run was made with other settings")
+                   help="continue interrupted runs from their checkpoints, and reuse finished "
+                        "ones; refused if a stored run was made with other settings")
     g.add_argument("--overwrite", action="store_true",
-                   help="without --resume: move run folders that hold results of other settings aside "
-                        "(<folder>.old<N>) instead of refusing the command")
+                   help="without --resume: move run folders that hold results of other settings "
+                        "aside (<folder>.old<N>) instead of refusing the command")
     quick = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items())
     g.add_argument("--quick", action="store_true",
-                   help=f"a smoke test of the whole path (CI): sets {quick}, except the flags given explicitly; "
-                        f"goal-driven data unless --ambiguous, every success 0.00 at these budgets (it checks "
-                        f"the path, not the policy)")
+                   help=f"a smoke test of the whole path (CI): sets {quick}, except the flags "
+                        "given explicitly; goal-driven data unless --ambiguous, every success 0.00 "
+                        "at these budgets (it checks the path, not the policy)")
     return p
 
 
 def parse_args(argv=None):
-    """The command line, checked before anything starts: --config's and --quick's settings where no flag was
-    given for them, the device there, every run's config built, the output and data folders writable and,
-    under --resume, the stored runs made with the same settings (without it, none made with others, unless
-    --overwrite). A bad value is a usage error (one line naming it, exit status 2)."""
+    """The command line, checked before anything starts: --config's and --quick's settings where no
+    flag was given for them, the device there, every run's config built, the output and data folders
+    writable and, under --resume, the stored runs made with the same settings (without it, none made
+    with others, unless --overwrite). A bad value is a usage error (one line naming it, exit status
+    2)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     p = build_parser()
     args = p.parse_args(argv)
-    if args.config or args.quick or args.ambiguous:  # their settings as defaults, then parsed again: the
-        try:                                               # flags given still win; a stored run's its own
-            p.set_defaults(**(AMBIGUOUS if args.ambiguous and not args.config else {}) | (QUICK if args.quick else {})
+    # their settings as defaults, then parsed again: the flags given still win; a stored run's its
+    # own
+    if args.config or args.quick or args.ambiguous:
+        try:
+            p.set_defaults(**(AMBIGUOUS if args.ambiguous and not args.config else {})
+                           | (QUICK if args.quick else {})
                            | (stored_defaults(args.config) if args.config else {}))
         except ValueError as e:
             p.error(str(e))
@@ -418,23 +469,26 @@ def parse_args(argv=None):
     if not 0.0 <= args.rho <= 1.0:
         p.error(f"--rho must lie in [0, 1], got {args.rho}")
     if args.ambiguous and given & {"--rho", "--regime"}:
-        p.error(f"--ambiguous and {' and '.join(sorted(given & {'--rho', '--regime'}))} are exclusive")
-    args.regime = "ambiguous" if args.ambiguous else "graded" if "--rho" in given and "--regime" not in given \
-        else args.regime
+        p.error(f"--ambiguous and {' and '.join(sorted(given & {'--rho', '--regime'}))} are "
+                "exclusive")
+    args.regime = "ambiguous" if args.ambiguous else \
+        "graded" if "--rho" in given and "--regime" not in given else args.regime
     try:
-        args.workers = distributed.check_command(args.workers, args.batch_size, args.device, args.fsdp,
-                                                 args.shortcut_gate)
+        args.workers = distributed.check_command(args.workers, args.batch_size, args.device,
+                                                 args.fsdp, args.shortcut_gate)
     except ValueError as e:
         p.error(str(e))
     check_workers(p, args.workers)
     try:
         args.base, args.cfgs, args.seed_list = command_configs(
-            {f.name: getattr(args, f.name) for f in dataclasses.fields(RunConfig) if f.name not in NOT_FLAGS},
+            {f.name: getattr(args, f.name) for f in dataclasses.fields(RunConfig)
+             if f.name not in NOT_FLAGS},
             args.methods, args.seeds)
     except ValueError as e:
         p.error(str(e))
     args.name = args.base.regime if args.base.regime != "graded" else f"rho{args.base.rho:g}"
-    main_job = AMBIGUOUS if args.ambiguous and not args.config else {}  # its settings are its folder's defaults
+    # its settings are its folder's defaults
+    main_job = AMBIGUOUS if args.ambiguous and not args.config else {}
     args.out = args.out or folders.command_folder(args.base, RunConfig(**main_job), args.name,
                                                   QUICK if args.quick else {})
     if args.video < 0:
@@ -456,8 +510,10 @@ def main(argv=None):
     try:
         if not distributed.current().main:
             return run_main(args)
-        try:  # the folder is this command's until it ends; checked again under the lock (a command may
-            with folders.Lock(args.out):  # have written it since the flags were read)
+        # the folder is this command's until it ends; checked again under the lock (a command may
+        # have written it since the flags were read)
+        try:
+            with folders.Lock(args.out):
                 if not args.resume:
                     jobs = [(c.saved(), folders.run_folder(c, args.out)) for c in args.cfgs]
                     folders.refuse_other_results(jobs, overwrite=args.overwrite)
@@ -465,8 +521,10 @@ def main(argv=None):
         except (folders.FolderError, pool.RunFault) as e:
             sys.exit(f"train.py: error: {e}")
         except pool.Interrupted as e:  # the lock is released: the --resume line can run at once
-            given = [a for a in (sys.argv[1:] if argv is None else argv) if a not in ("--resume", "--overwrite")]
-            print(f"interrupted: {e}\nto continue: python train.py {shlex.join(given + ['--resume'])}",
+            given = [a for a in (sys.argv[1:] if argv is None else argv)
+                     if a not in ("--resume", "--overwrite")]
+            print(f"interrupted: {e}\n"
+                  f"to continue: python train.py {shlex.join(given + ['--resume'])}",
                   file=sys.stderr, flush=True)
             return 130
     finally:
@@ -478,25 +536,30 @@ def main(argv=None):
 
 
 def run_main(args) -> int | None:
-    """Every run of the command line, then (on rank 0) the report, the plots and the filmstrip; 1 if a run
-    diverged (the report holds the others)."""
+    """Every run of the command line, then (on rank 0) the report, the plots and the filmstrip; 1 if
+    a run diverged (the report holds the others)."""
     torch.set_num_threads(1)
     base, methods, out, t0 = args.base, args.methods.split(","), args.out, time.time()
     results = run_all(args.cfgs, out, args.resume, workers=args.workers)
     if not distributed.current().main:
         return
-    diverged = [c.name for c, r in zip(args.cfgs, results) if r is None]  # each reported as it stopped
+    # each reported as it stopped
+    diverged = [c.name for c, r in zip(args.cfgs, results) if r is None]
     kept = [(c, r) for c, r in zip(args.cfgs, results) if r is not None]
     if not kept:
         print(f"every run diverged ({', '.join(diverged)}): nothing to report", file=sys.stderr)
         return 1
     cfgs, results = [c for c, _ in kept], [r for _, r in kept]
-    methods = [m for m in methods if any(c.mode == m and c.seed == args.seed_list[0] for c in cfgs)]  # filmstrip
+    # the filmstrip's
+    methods = [m for m in methods if any(c.mode == m and c.seed == args.seed_list[0] for c in cfgs)]
     table = report.report(results, [folders.run_folder(c, out) for c in cfgs], out,
-                          f"LangForce on the toy world: {args.name} data", f"Regime {base.regime} (rho {base.rho})",
-                          f"{base.steps} steps, {base.eval_episodes} episodes per split", time.time() - t0)
+                          f"LangForce on the toy world: {args.name} data",
+                          f"Regime {base.regime} (rho {base.rho})",
+                          f"{base.steps} steps, {base.eval_episodes} episodes per split",
+                          time.time() - t0)
     videos.show_episodes(base, methods, args.seed_list[0], out, args.video, load_policy)
-    print(f"\n{table}\n\nwrote {out}/metrics.json, {out}/results.md and plots ({time.time() - t0:.0f} s)")
+    print(f"\n{table}\n\nwrote {out}/metrics.json, {out}/results.md and plots "
+          f"({time.time() - t0:.0f} s)")
     if diverged:
         print(f"{len(diverged)} of {len(diverged) + len(results)} runs diverged and are left out: "
               f"{', '.join(diverged)}", file=sys.stderr)

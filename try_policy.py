@@ -1,14 +1,16 @@
 """try_policy.py: a trained policy on a scene, with the words you type.
 
-    python try_policy.py runs/ambiguous/baseline_s0/checkpoint.pt "push the blue block to the left goal"
-    python try_policy.py EXPORTED_FOLDER "slide the red block all the way into the right zone" --scene 3
+    python try_policy.py runs/ambiguous/baseline_s0/checkpoint.pt \
+        "push the blue block to the left goal"
+    python try_policy.py EXPORTED_FOLDER \
+        "slide the red block all the way into the right zone" --scene 3
 
-Any phrasing the vocabulary allows (an unknown word is refused, and the vocabulary listed); the words must
-name one block of the scene (by its colour) and one goal. The policy acts in closed loop on the scene
-(`--scene` N: the N-th scene of the evaluation's fixed set, `--split` which split's), exactly as
-evaluate.record_episode plays it; the command prints the scene and what the policy did, and writes the
-rollout as a GIF. A policy is a run's checkpoint.pt (train.py writes one per run) or a folder that
-ecosystem/export.py wrote.
+Any phrasing the vocabulary allows (an unknown word is refused, and the vocabulary listed); the
+words must name one block of the scene (by its colour) and one goal. The policy acts in closed loop
+on the scene (`--scene` N: the N-th scene of the evaluation's fixed set, `--split` which split's),
+exactly as evaluate.record_episode plays it; the command prints the scene and what the policy did,
+and writes the rollout as a GIF. A policy is a run's checkpoint.pt (train.py writes one per run) or
+a folder that ecosystem/export.py wrote.
 """
 import argparse
 import os
@@ -29,17 +31,20 @@ def load(path: str):
         return export.load(path)
     if os.path.isfile(path):
         return load_policy(path)
-    raise FileNotFoundError(f"{path}: neither a run's checkpoint.pt nor a folder written by ecosystem/export.py")
+    raise FileNotFoundError(f"{path}: neither a run's checkpoint.pt nor a folder written by "
+                            "ecosystem/export.py")
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="try_policy.py", description=__doc__.split("\n\n")[0])
     p.add_argument("policy", help="a run's checkpoint.pt, or a folder ecosystem/export.py wrote")
-    p.add_argument("words", help=f"the instruction, e.g. \"push the blue block to the left goal\" (words: "
-                                 f"{' '.join(toy_env.VOCAB[1:])})")
-    p.add_argument("--scene", type=int, default=0, help="which scene of the evaluation's fixed set (0, 1, ...)")
-    p.add_argument("--split", default="train", help=f"the split the scene comes from, one of "
-                                                    f"{', '.join(toy_env.SPLITS + toy_env.HELD_OUT_SPLITS)}")
+    p.add_argument("words", help=f"the instruction, e.g. \"push the blue block to the left goal\" "
+                                 f"(words: {' '.join(toy_env.VOCAB[1:])})")
+    p.add_argument("--scene", type=int, default=0,
+                   help="which scene of the evaluation's fixed set (0, 1, ...)")
+    p.add_argument("--split", default="train",
+                   help=f"the split the scene comes from, one of "
+                        f"{', '.join(toy_env.SPLITS + toy_env.HELD_OUT_SPLITS)}")
     p.add_argument("--out", default="try_policy.gif", help="the GIF of the rollout")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -50,8 +55,10 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as e:
         p.error(str(e))
     print(f"scene {args.scene} of split {args.split}: blocks {', '.join(ep['blocks'])}; the words: "
-          f"\"{ep['words']}\"" + (f"; the cue says {' block to '.join(ep['cue'])} goal" if ep["cue"] else ""))
-    print(f"the policy {ep['outcome']} in {len(ep['frames']) - 1} steps (success {ep['info']['success']})")
+          f"\"{ep['words']}\""
+          + (f"; the cue says {' block to '.join(ep['cue'])} goal" if ep["cue"] else ""))
+    print(f"the policy {ep['outcome']} in {len(ep['frames']) - 1} steps "
+          f"(success {ep['info']['success']})")
     report.gif([(cfg.mode, ep["frames"], ep["outcome"])], f'"{ep["words"]}"', args.out,
                toy_env.PushEnv.metadata["render_fps"])
     print(f"wrote {args.out}")
