@@ -36,7 +36,7 @@ sampling noise, so that the same seed gives the same number:
      nll_<branch>_instr = -(1/B) sum_b log p(l_b | v_b, ...)
    in nats per token and per instruction. Beside them `H_l_given_v`, the exact H(task | v) of the
    training regime (toy_env.task_entropy).
-   Chance, an LM that knows nothing: log |V| = log 19 = 2.94 nats/token (toy_env.VOCAB).
+   Chance, an LM that knows nothing: log |V| = log 19 = 2.94 nats/token (toy_scene.VOCAB).
 5. The policy's conditional mutual information (`conditional_mi`) on ambiguous scenes, the
    instruction uniform over the n tasks, by Bayes inversion with the head's exact log-likelihood
    (dit.log_prob):
@@ -70,6 +70,7 @@ import torch
 
 import toy_data
 import toy_env
+import toy_scene
 from runconfig import EvalConfig
 from langforce import LangForcePolicy
 from tiny_vlm import TinyVLM
@@ -125,7 +126,7 @@ def rollout(act, cfg: "toy_env.EnvConfig", n_episodes: int, seed: int = 0, n_act
     current = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
     instr, M = np.stack([o["instruction"] for o in current]), len(seeds)                 # (M, L)
     if instruction_override == "blank":
-        instr = np.full_like(instr, toy_env.PAD_ID)
+        instr = np.full_like(instr, toy_scene.PAD_ID)
     elif instruction_override == "shuffled":
         instr = instr[(np.arange(M) + (np.random.default_rng(seed).integers(1, M) if M > 1 else 0))
                       % M]
@@ -135,7 +136,7 @@ def rollout(act, cfg: "toy_env.EnvConfig", n_episodes: int, seed: int = 0, n_act
         raise ValueError(f"instruction_override={instruction_override!r}: not 'blank', 'shuffled' "
                          "or a function")
     res = [{"seed": s, "task": env.task, "cue_task": env.cue_task,
-            "policy_task": toy_env.parse_instruction(i, cfg, env.colours),
+            "policy_task": toy_scene.parse_instruction(i, cfg, env.colours),
             "completed": -1, "success": False, "steps": 0} for s, env, i in zip(seeds, envs, instr)]
     active = list(range(M))
     while active:
@@ -187,14 +188,14 @@ def record_episode(policy, cfg: EvalConfig, split: str, seed: int = SEEDS["close
     obs, info = env.reset(seed=scene)
     if words is not None:
         try:
-            ids = toy_env.encode_instruction(words)
+            ids = toy_scene.encode_instruction(words)
         except ValueError as e:
-            raise ValueError(f"{e}; the vocabulary: {' '.join(toy_env.VOCAB[1:])}") from None
-        task = toy_env.parse_instruction(ids, env.cfg, env.colours)
+            raise ValueError(f"{e}; the vocabulary: {' '.join(toy_scene.VOCAB[1:])}") from None
+        task = toy_scene.parse_instruction(ids, env.cfg, env.colours)
         if task < 0:
             raise ValueError(f"{words!r} names no single task of this scene: name one of its "
-                             f"blocks ({', '.join(toy_env.BLOCK_NAMES[c] for c in env.colours)}) "
-                             f"and one goal ({', '.join(toy_env.GOAL_NAMES[:env.cfg.n_goals])})")
+                             f"blocks ({', '.join(toy_scene.BLOCK_NAMES[c] for c in env.colours)}) "
+                             f"and one goal ({', '.join(toy_scene.GOAL_NAMES[:env.cfg.n_goals])})")
         obs, info = env.reset(seed=scene, options={"task": task})
         # every later observation carries them too
         env.instruction, obs["instruction"] = ids, ids.copy()
@@ -214,11 +215,12 @@ def record_episode(policy, cfg: EvalConfig, split: str, seed: int = SEEDS["close
         + (" (the cue's)" if done == info["cue_task"] else "") if done >= 0 else \
         f"no task done in {len(frames) - 1} steps"
     side = env.cfg.arena  # the key's positions as fractions of the frame's side (x right, y down)
-    key = dict(goals=[(g, x / side, y / side) for g, (x, y) in zip(toy_env.GOAL_NAMES, env.goals)],
+    key = dict(goals=[(g, x / side, y / side)
+                      for g, (x, y) in zip(toy_scene.GOAL_NAMES, env.goals)],
                cue=None if cue is None else (env.cue_pos[0] / side, env.cue_pos[1] / side,
                                              tuple(c / 255 for c in env.cue_colour)))
-    return dict(frames=frames, info=info, words=toy_env.detokenize(env.instruction), cue=cue,
-                outcome=outcome, key=key, blocks=[toy_env.BLOCK_NAMES[c] for c in env.colours])
+    return dict(frames=frames, info=info, words=toy_scene.detokenize(env.instruction), cue=cue,
+                outcome=outcome, key=key, blocks=[toy_scene.BLOCK_NAMES[c] for c in env.colours])
 
 
 def rate(episodes, key) -> float:
@@ -303,7 +305,7 @@ def conditional_mi(policy, cfg: EvalConfig, n_scenes: int, seed: int = SEEDS["cm
     first, instr = [], []
     for s in toy_data.eval_seeds(SEEDS["cmi_scenes"], n_scenes):
         first.append(env.reset(seed=s)[0])
-        instr += [toy_env.encode_instruction(toy_env.instruction_text(t, 1))
+        instr += [toy_scene.encode_instruction(toy_scene.instruction_text(t, 1))
                   for t in env.task_names()]
     images, agent = np.stack([o[cfg.obs] for o in first]), np.stack([o["agent"] for o in first])
     n_l = env_cfg.n_tasks
@@ -382,7 +384,7 @@ def kept_measures(backbone, cfg: EvalConfig, prefix: str = "", n_scenes: int | N
     task = _ridge(h[:, 2], y[:, 4:])                                # the last word
     apply = lambda w, x: torch.cat([x, torch.ones(len(x), 1)], 1).double() @ w
     pred = torch.cat([apply(word, ht[:, :2].flatten(0, 1)).view(-1, 4), apply(task, ht[:, 2])], 1)
-    n_instr = env_cfg.n_tasks * len(toy_env.TEMPLATES)
+    n_instr = env_cfg.n_tasks * len(toy_scene.TEMPLATES)
     err = (pred - yt.double()) ** 2                                                   # (n, 8)
     out = {prefix + "grounding_mse": float(err.mean()),
            prefix + "grounding_chance": float(((yt - y.mean(0)) ** 2).mean()),
@@ -403,10 +405,10 @@ def held_out_groups(instr: np.ndarray, cfg: EvalConfig) -> dict:
     is held out."""
     groups = {}
     if cfg.paraphrase >= 0:
-        seen = np.array([toy_env.template_of(ids) == cfg.paraphrase for ids in instr])
+        seen = np.array([toy_scene.template_of(ids) == cfg.paraphrase for ids in instr])
         groups.update(seen_phrasing=seen, held_out_phrasing=~seen)
     if cfg.held_out_colour:
-        held = (instr == toy_env.VOCAB.index(cfg.held_out_colour)).any(1)
+        held = (instr == toy_scene.VOCAB.index(cfg.held_out_colour)).any(1)
         groups.update(seen_colours=~held, held_out_colour=held)
     return groups
 
@@ -445,7 +447,7 @@ def held_out_measures(policy, cfg: EvalConfig) -> dict:
           followed)"""
     m, act = {}, policy_fn(policy, seed=SEEDS["choice_noise"])
     if cfg.paraphrase >= 0:
-        held_out = [p for p in range(len(toy_env.TEMPLATES)) if p != cfg.paraphrase]
+        held_out = [p for p in range(len(toy_scene.TEMPLATES)) if p != cfg.paraphrase]
         for p in held_out:
             phrased = dataclasses.replace(cfg, paraphrase=p)
             m[f"phrase{p}_success"] = rate(closed_loop(policy, phrased, "train"),

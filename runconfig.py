@@ -24,6 +24,7 @@ import torch
 
 import toy_data
 import toy_env
+import toy_scene
 from dit import DiTConfig
 from langforce import MODES, LangForceConfig
 from tiny_vlm import VLMConfig
@@ -267,8 +268,8 @@ def vlm_config(cfg: RunConfig) -> VLMConfig:
     """The stand-in VLM of backbone 'tiny': its vision tower sees what cfg.obs names, its vocabulary
     is the world's."""
     return sub_config(VLMConfig, cfg, obs=cfg.obs, n_objects=cfg.n_objects,
-                      object_dim=toy_env.OBJECT_DIM, vocab_size=len(toy_env.VOCAB),
-                      max_instr_len=toy_env.MAX_INSTR_LEN,
+                      object_dim=toy_scene.OBJECT_DIM, vocab_size=len(toy_scene.VOCAB),
+                      max_instr_len=toy_scene.MAX_INSTR_LEN,
                       max_queries=max(64, cfg.n_queries))
 
 

@@ -23,10 +23,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from toy_env import (ACTION_DIM, AGENT_DIM, BLOCK_COLOURS, BLOCK_NAMES, GOAL_NAMES, MAX_INSTR_LEN,
-                     OBJECT_DIM, OBJECT_KINDS, PAD_ID, REGIMES, TEMPLATES, VOCAB, EnvConfig,
-                     PushEnv, detokenize, encode_instruction, instruction_text, object_features,
-                     render, segment_distance, task_names)
+from toy_env import ACTION_DIM, AGENT_DIM, REGIMES, EnvConfig, PushEnv
+from toy_scene import (BLOCK_COLOURS, BLOCK_NAMES, GOAL_NAMES, MAX_INSTR_LEN, OBJECT_DIM,
+                       OBJECT_KINDS, PAD_ID, TEMPLATES, VOCAB, detokenize, encode_instruction,
+                       instruction_text, object_features, render, segment_distance, task_names)
 
 # -----------------------------------------------------------------------------
 # the fixed seeds

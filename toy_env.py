@@ -1,38 +1,43 @@
 """A 2D pushing world (pymunk, quasi-static like Push-T) in which H(l | v) is a knob.
 
 The paper's diagnosis (Eq. 1-3): pi(a|v,l) = p(l|a,v) p(a|v) / p(l|v), and the words carry at most
-I(l; a | v) <= H(l | v) about the action. Every scene has blocks, goal zones named by where they lie, an
-agent, and a floor mark, the cue c, drawn uniformly over the n tasks (task = block * n_goals + goal). The
-regime sets how the instructed task depends on the scene:
+I(l; a | v) <= H(l | v) about the action. Every scene has blocks, goal zones named by where they
+lie, an agent, and a floor mark, the cue c, drawn uniformly over the n tasks
+(task = block * n_goals + goal). The regime sets how the instructed task depends on the scene:
   deterministic: task = c                         H(task|v) = 0
   ambiguous:     task ~ U(all tasks), ignores c   H(task|v) = log n
   graded:        ambiguous with probability rho, else task = c (unmarked), so p(task|v) is
                  1 - rho + rho/n on c and rho/n elsewhere (task_entropy).
-Layouts and the task marginal are the same in every regime and split (one random stream for the layout
-and the cue, another for the task). `cue_kind` says how the mark shows c: "colour" (a disc of c's cue
-colour at a random free place) or "goal_block" (a disc in c's goal zone in c's block's colour). Splits:
-train; cf_block / cf_goal / cf_both (the words' task differs from c in the block, the goal or both);
-ood_nocue (no mark) and ood_novel (a grey mark no training scene has).
+Layouts and the task marginal are the same in every regime and split (one random stream for the
+layout and the cue, another for the task). `cue_kind` says how the mark shows c: "colour" (a disc
+of c's cue colour at a random free place) or "goal_block" (a disc in c's goal zone in c's block's
+colour). Splits: train; cf_block / cf_goal / cf_both (the words' task differs from c in the block,
+the goal or both); ood_nocue (no mark) and ood_novel (a grey mark no training scene has).
 
-What the VLM knew and post-training never showed (the generalisation study): `paraphrase` fixes the template
-of every instruction (post-training on one, evaluation on the others, which pretraining's language has);
-`palette` draws each scene's block colours from BLOCK_NAMES[:palette] (one colour per block), and
-`held_out_colour` keeps one of them out of every scene of the training and counterfactual splits: split
-held_out_colour gives one block that colour and instructs it (the goal uniform), so H(task | v) = log n_goals
-there. The pretraining's world (pretrain.world) holds nothing out.
+What the VLM knew and post-training never showed (the generalisation study): `paraphrase` fixes the
+template of every instruction (post-training on one, evaluation on the others, which pretraining's
+language has); `palette` draws each scene's block colours from BLOCK_NAMES[:palette] (one colour
+per block), and `held_out_colour` keeps one of them out of every scene of the training and
+counterfactual splits: split held_out_colour gives one block that colour and instructs it (the goal
+uniform), so H(task | v) = log n_goals there. The pretraining's world (pretrain.world) holds nothing
+out.
 
-Conventions: world y points down, like image rows. An action is 2 numbers, clipped to [-1, 1] and cast
-to float32 inside the env (a float32 dataset replays bit-exactly): "delta" moves the agent's target by
-action * max_step_size, "target" is an absolute target in the observation's [-1, 1] coordinates (what
-the policies predict, as Diffusion Policy does on Push-T). Observations: "pixels" (RGB) and "objects"
-(`object_features`: one row per object, what a perfect detector reports, the cue exactly as visible as
-in the image). Success: the task's block centre is in the task's goal zone and no other block's is.
+One scene, its names and words, its layout and its two views are toy_scene.py's; this module is the
+world around them: its settings (EnvConfig), the regimes and H(l | v) (task_entropy,
+instruction_entropy), the physics and the episode (PushEnv).
+
+Conventions: world y points down, like image rows. An action is 2 numbers, clipped to [-1, 1] and
+cast to float32 inside the env (a float32 dataset replays bit-exactly): "delta" moves the agent's
+target by action * max_step_size, "target" is an absolute target in the observation's [-1, 1]
+coordinates (what the policies predict, as Diffusion Policy does on Push-T). Observations: "pixels"
+(RGB, toy_scene.render) and "objects" (toy_scene.object_features: one row per object, what a perfect
+detector reports, the cue exactly as visible as in the image). Success: the task's block centre is
+in the task's goal zone and no other block's is.
 
 NOTE: an episode ends when ANY task is satisfied (terminate_on_any), so the first task done is the
-outcome, and "followed the words" vs "followed the scene" is unambiguous. The world's physics and how
-the cue was calibrated against the words: docs/notes.md, "The toy world".
+outcome, and "followed the words" vs "followed the scene" is unambiguous. The world's physics and
+how the cue was calibrated against the words: docs/notes.md, "The toy world".
 """
-import functools
 import math
 from dataclasses import dataclass, replace
 from typing import Annotated
@@ -41,88 +46,22 @@ import gymnasium
 import numpy as np
 import pymunk
 
+import toy_scene
+
 # -----------------------------------------------------------------------------
-# vocabulary, colours, constants
-
-BLOCK_NAMES = ["red", "blue", "green", "yellow"]
-GOAL_NAMES = ["left", "right", "top", "bottom"]
-TEMPLATES = [  # paraphrases of different lengths (5, 8 and 11 words)
-    "{b} block to {g} goal",
-    "push the {b} block to the {g} goal",
-    "slide the {b} block all the way into the {g} zone",
-]
-VOCAB = ["<pad>", "block", "to", "goal", "push", "the", "slide", "all", "way", "into", "zone",
-         *BLOCK_NAMES, *GOAL_NAMES]
-PAD_ID = 0
-MAX_INSTR_LEN = 12
-_WORD_ID = {w: i for i, w in enumerate(VOCAB)}
-
-FLOOR, GOAL_COLOUR, AGENT_COLOUR = (226, 226, 226), (178, 178, 178), (45, 45, 45)
-BLOCK_COLOURS = [(215, 40, 40), (40, 90, 230), (30, 160, 60), (230, 195, 25)]
-CUE_COLOURS = [(255, 140, 0), (0, 190, 190), (170, 60, 220), (250, 110, 180),
-               (140, 90, 40), (150, 215, 40), (30, 30, 120), (0, 115, 90)]
-NOVEL_CUE_COLOUR = (110, 110, 110)  # achromatic: unlike every training cue colour
+# constants
 
 REGIMES = ("deterministic", "ambiguous", "graded")
 CUE_KINDS = ("colour", "goal_block")
 ACTIONS = ("delta", "target")
-OBJECT_KINDS = ("agent", "block", "goal", "cue")
-OBJECT_DIM = len(OBJECT_KINDS) + 7  # kind one-hot, x, y, cos 4 theta, sin 4 theta, r, g, b
 ACTION_DIM = 2   # an action: a step or a target of the agent, (x, y)
 AGENT_DIM = 2    # the "agent" observation: its position (x, y) in [-1, 1]
 OBS_KINDS = ("objects", "pixels")  # the observation entries a policy may read as v
-OBS_TYPES = (None, "pixels", "pixels_agent_pos", "environment_state_agent_pos", "state")  # PushEnv(obs_type=...)
+# PushEnv(obs_type=...)
+OBS_TYPES = (None, "pixels", "pixels_agent_pos", "environment_state_agent_pos", "state")
 SPLITS = ("train", "cf_block", "cf_goal", "cf_both", "ood_nocue", "ood_novel")
 HELD_OUT_SPLITS = ("held_out_colour",)  # a split of a world with EnvConfig.held_out_colour only
 
-
-def tokenize(text):
-    """Lower-cased whitespace split to token ids (no padding); ValueError names an unknown word."""
-    ids = []
-    for w in text.lower().split():
-        if w not in _WORD_ID:
-            raise ValueError(f"unknown word {w!r} in instruction {text!r}")
-        ids.append(_WORD_ID[w])
-    return ids
-
-
-def detokenize(ids):
-    return " ".join(VOCAB[int(i)] for i in ids if int(i) != PAD_ID)
-
-
-def encode_instruction(text):
-    """(MAX_INSTR_LEN,) int64 token ids, right-padded with PAD_ID."""
-    ids = tokenize(text)
-    if len(ids) > MAX_INSTR_LEN:
-        raise ValueError(f"instruction {text!r} has {len(ids)} tokens > MAX_INSTR_LEN={MAX_INSTR_LEN}")
-    return np.array(ids + [PAD_ID] * (MAX_INSTR_LEN - len(ids)), dtype=np.int64)
-
-
-def instruction_text(task, paraphrase=0):
-    """task: (block_name, goal_name), e.g. ("red", "left"), as listed by task_names(cfg)."""
-    return TEMPLATES[paraphrase].format(b=task[0], g=task[1])
-
-
-def template_of(ids):
-    """The index of the template the token ids were written in, or -1 if none."""
-    words = detokenize(ids).split()
-    for p, template in enumerate(TEMPLATES):
-        pattern = template.split()
-        if len(words) == len(pattern) and all(w == q or (q == "{b}" and w in BLOCK_NAMES) or
-                                              (q == "{g}" and w in GOAL_NAMES) for w, q in zip(words, pattern)):
-            return p
-    return -1
-
-
-def parse_instruction(ids, cfg, colours=None):
-    """Task index named by token ids in a scene whose blocks have `colours` (indices into BLOCK_NAMES, one
-    per block; default block i is BLOCK_NAMES[i]), or -1 if they name no single block there and goal."""
-    colours = list(range(cfg.n_blocks)) if colours is None else list(colours)
-    words = detokenize(ids).split()
-    blocks = [colours.index(BLOCK_NAMES.index(w)) for w in words
-              if w in BLOCK_NAMES and BLOCK_NAMES.index(w) in colours]
-    goals = [GOAL_NAMES.index(w) for w in words if w in GOAL_NAMES[:cfg.n_goals]]
-    return blocks[0] * cfg.n_goals + goals[0] if len(blocks) == 1 and len(goals) == 1 else -1
 
 # -----------------------------------------------------------------------------
 # config and the knob H(l|v)
@@ -130,67 +69,82 @@ def parse_instruction(ids, cfg, colours=None):
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Everything that defines the world: the tasks and the knob H(l|v), the cue, the observation and the
-    episode, the geometry and the physics. Validated on construction (a bad value raises naming it)."""
+    """Everything that defines the world: the tasks and the knob H(l|v), the cue, the observation
+    and the episode, the geometry and the physics. Validated on construction (a bad value raises
+    naming it)."""
     # tasks and the knob H(l|v)
     n_blocks: Annotated[int, "blocks, BLOCK_NAMES[:n_blocks]; 3 need arena=320, 4 do not fit"] = 2
     n_goals: Annotated[int, "goal zones, GOAL_NAMES[:n_goals]; 3 need arena=320, 4 do not fit"] = 2
     regime: Annotated[str, "how the task depends on the cue: one of REGIMES"] = "deterministic"
     rho: Annotated[float, "graded regime only: fraction of ambiguous scenes"] = 0.0
     split: Annotated[str, "one of SPLITS; reset(options={'split': ...}) overrides it"] = "train"
-    paraphrase: Annotated[int, "template index used for every instruction, -1 = uniform over TEMPLATES"] = -1
-    palette: Annotated[int, "block colours drawn per scene from BLOCK_NAMES[:palette], one per block (0: block "
-                            "i is always BLOCK_NAMES[i])"] = 0
-    held_out_colour: Annotated[str, "a palette colour no train or cf scene shows; split held_out_colour "
-                                    "instructs it ('': none)"] = ""
+    paraphrase: Annotated[int, "template index used for every instruction, -1 = uniform over "
+                               "TEMPLATES"] = -1
+    palette: Annotated[int, "block colours drawn per scene from BLOCK_NAMES[:palette], one per "
+                            "block (0: block i is always BLOCK_NAMES[i])"] = 0
+    held_out_colour: Annotated[str, "a palette colour no train or cf scene shows; split "
+                                    "held_out_colour instructs it ('': none)"] = ""
     # the cue
     cue_strength: Annotated[float, "blend weight of the cue colour over the floor, in [0, 1]"] = 1.0
     cue_radius: Annotated[float, "radius of the cue mark, world units"] = 22.0
-    cue_kind: Annotated[str, "what the mark shows, one of CUE_KINDS (the module docstring says how)"] = "colour"
+    cue_kind: Annotated[str, "what the mark shows, one of CUE_KINDS "
+                             "(the module docstring says how)"] = "colour"
     # observation and episode
     image_size: Annotated[int, "side of the observed RGB image, pixels"] = 32
     render_size: Annotated[int, "side of env.render() frames (figures)"] = 256
-    max_steps: Annotated[int, "control steps before truncation (the expert needs ~13, p95 ~21)"] = 80
-    terminate_on_any: Annotated[bool, "end when any task is satisfied (False: only on success)"] = True
+    max_steps: Annotated[int, "control steps before truncation "
+                              "(the expert needs ~13, p95 ~21)"] = 80
+    terminate_on_any: Annotated[bool, "end when any task is satisfied "
+                                      "(False: only on success)"] = True
     # geometry and physics (world units, seconds)
     arena: Annotated[float, "side of the square arena"] = 256.0
     agent_radius: Annotated[float, "the round agent (3 px across at 32x32)"] = 12.0
     block_size: Annotated[float, "side of a square block"] = 32.0
     goal_radius: Annotated[float, "large zones make pushing forgiving for a learned policy"] = 40.0
-    max_step_size: Annotated[float, "displacement of an action of 1, per axis, per control step"] = 16.0
-    action: Annotated[str, "one of ACTIONS: the action moves the target ('delta') or is the target"] = "delta"
+    max_step_size: Annotated[float, "displacement of an action of 1, per axis, per control "
+                                    "step"] = 16.0
+    action: Annotated[str, "one of ACTIONS: the action moves the target ('delta') or is the "
+                           "target"] = "delta"
     control_hz: Annotated[int, "actions per simulated second"] = 10
     substeps: Annotated[int, "physics steps per control step"] = 10
     friction: Annotated[float, "on every shape; a contact uses the product of the two"] = 0.5
-    agent_max_force: Annotated[float, "pivot-joint force bound: pushes two blocks, squeezes none through a wall"] = 1e5
+    agent_max_force: Annotated[float, "pivot-joint force bound: pushes two blocks, squeezes none "
+                                      "through a wall"] = 1e5
 
     def __post_init__(self):
-        for name, allowed in (("regime", REGIMES), ("split", SPLITS + HELD_OUT_SPLITS), ("action", ACTIONS),
-                              ("cue_kind", CUE_KINDS)):
+        for name, allowed in (("regime", REGIMES), ("split", SPLITS + HELD_OUT_SPLITS),
+                              ("action", ACTIONS), ("cue_kind", CUE_KINDS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}, expected one of {allowed}")
-        if self.palette and not self.n_blocks <= self.palette <= len(BLOCK_NAMES):
-            raise ValueError(f"palette={self.palette} must be 0 or in [n_blocks={self.n_blocks}, {len(BLOCK_NAMES)}]")
+        if self.palette and not self.n_blocks <= self.palette <= len(toy_scene.BLOCK_NAMES):
+            raise ValueError(f"palette={self.palette} must be 0 or in [n_blocks={self.n_blocks}, "
+                             f"{len(toy_scene.BLOCK_NAMES)}]")
         if self.held_out_colour:
             seen = self.palette - 1
-            if self.held_out_colour not in BLOCK_NAMES[:self.palette]:
-                raise ValueError(f"held_out_colour={self.held_out_colour!r} is not a colour of the palette "
-                                 f"{BLOCK_NAMES[:self.palette]} (palette={self.palette})")
+            if self.held_out_colour not in toy_scene.BLOCK_NAMES[:self.palette]:
+                raise ValueError(f"held_out_colour={self.held_out_colour!r} is not a colour of the "
+                                 f"palette {toy_scene.BLOCK_NAMES[:self.palette]} "
+                                 f"(palette={self.palette})")
             if seen < self.n_blocks:
-                raise ValueError(f"held_out_colour={self.held_out_colour!r} leaves {seen} colours for "
-                                 f"{self.n_blocks} blocks: palette must be > n_blocks")
+                raise ValueError(f"held_out_colour={self.held_out_colour!r} leaves {seen} colours "
+                                 f"for {self.n_blocks} blocks: palette must be > n_blocks")
         elif self.split in HELD_OUT_SPLITS:
             raise ValueError(f"split={self.split!r} needs a held_out_colour")
-        for name, lo, hi in (("rho", 0, 1), ("cue_strength", 0, 1), ("n_blocks", 1, len(BLOCK_NAMES)),
-                             ("n_goals", 1, len(GOAL_NAMES)), ("paraphrase", -1, len(TEMPLATES) - 1)):
+        for name, lo, hi in (("rho", 0, 1), ("cue_strength", 0, 1),
+                             ("n_blocks", 1, len(toy_scene.BLOCK_NAMES)),
+                             ("n_goals", 1, len(toy_scene.GOAL_NAMES)),
+                             ("paraphrase", -1, len(toy_scene.TEMPLATES) - 1)):
             if not lo <= getattr(self, name) <= hi:
                 raise ValueError(f"{name}={getattr(self, name)} must be in [{lo}, {hi}]")
-        if self.n_tasks > len(CUE_COLOURS):
-            raise ValueError(f"n_blocks*n_goals={self.n_tasks} > {len(CUE_COLOURS)} cue colours")
+        if self.n_tasks > len(toy_scene.CUE_COLOURS):
+            raise ValueError(f"n_blocks*n_goals={self.n_tasks} > "
+                             f"{len(toy_scene.CUE_COLOURS)} cue colours")
         if self.split.startswith("cf_") and not _split_candidates(self, self.split, 0):
-            raise ValueError(f"split={self.split!r} is empty with {self.n_blocks} blocks x {self.n_goals} goals")
-        for name in ("image_size", "render_size", "max_steps", "control_hz", "substeps", "arena", "agent_radius",
-                     "block_size", "goal_radius", "cue_radius", "max_step_size", "agent_max_force"):
+            raise ValueError(f"split={self.split!r} is empty with {self.n_blocks} blocks x "
+                             f"{self.n_goals} goals")
+        for name in ("image_size", "render_size", "max_steps", "control_hz", "substeps", "arena",
+                     "agent_radius", "block_size", "goal_radius", "cue_radius", "max_step_size",
+                     "agent_max_force"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be > 0")
 
@@ -204,16 +158,10 @@ class EnvConfig:
         return 1 + self.n_blocks + self.n_goals + 1
 
 
-def task_names(cfg, colours=None):
-    """[(block_name, goal_name)] in task-index order, in a scene whose blocks have `colours` (indices into
-    BLOCK_NAMES, one per block; default: block i is BLOCK_NAMES[i])."""
-    colours = range(cfg.n_blocks) if colours is None else colours
-    return [(BLOCK_NAMES[c], g) for c in colours for g in GOAL_NAMES[:cfg.n_goals]]
-
-
 def _split_candidates(cfg, split, cue):
     """Tasks a counterfactual split may instruct when the cue implies task `cue`."""
-    same_block, same_goal = {"cf_block": (False, True), "cf_goal": (True, False), "cf_both": (False, False)}[split]
+    same_block, same_goal = {"cf_block": (False, True), "cf_goal": (True, False),
+                             "cf_both": (False, False)}[split]
     cb, cg = divmod(cue, cfg.n_goals)
     return [t for t in range(cfg.n_tasks)
             if (t // cfg.n_goals == cb) == same_block and (t % cfg.n_goals == cg) == same_goal]
@@ -227,11 +175,11 @@ def task_entropy(cfg):
     """Exact H(task | v) in nats for cfg's regime and split.
 
     The task depends on v only through the drawn cue colour c (uniform), so H(task|v) = H(task|c):
-    train: the entropy of the mixture (1 - rho) onehot(c) + rho U, i.e. -(q log q + (n-1) p log p) with
-    p = rho/n, q = 1 - rho + p (0 deterministic, log n ambiguous; rho log n would hold only if the
-    ambiguous scenes were marked); cf splits: log(#tasks contradicting c as the split asks); ood splits
-    and cue_strength 0: log n; held_out_colour: log n_goals (the block is the held-out one, the goal
-    uniform). H(l|v) adds the paraphrase choice: instruction_entropy.
+    train: the entropy of the mixture (1 - rho) onehot(c) + rho U, i.e. -(q log q + (n-1) p log p)
+    with p = rho/n, q = 1 - rho + p (0 deterministic, log n ambiguous; rho log n would hold only if
+    the ambiguous scenes were marked); cf splits: log(#tasks contradicting c as the split asks); ood
+    splits and cue_strength 0: log n; held_out_colour: log n_goals (the block is the held-out one,
+    the goal uniform). H(l|v) adds the paraphrase choice: instruction_entropy.
     """
     n = cfg.n_tasks
     if cfg.split == "held_out_colour":
@@ -247,208 +195,30 @@ def task_entropy(cfg):
 
 def instruction_entropy(cfg):
     """H(l | v) in nats: the task entropy plus that of the (independent, uniform) paraphrase."""
-    return task_entropy(cfg) + (math.log(len(TEMPLATES)) if cfg.paraphrase < 0 else 0.0)
-
-# -----------------------------------------------------------------------------
-# scene state, layout sampling, rendering
-
-
-@dataclass
-class State:
-    """Everything the renderer draws, in world units."""
-    agent: np.ndarray       # (2,)
-    blocks: np.ndarray      # (n_blocks, 3): x, y, angle
-    goals: np.ndarray       # (n_goals, 2)
-    cue_pos: np.ndarray     # (2,)
-    cue_colour: tuple       # RGB, or None when the cue is absent
-    colours: tuple = None   # the blocks' colours, indices into BLOCK_NAMES (None: block i is BLOCK_NAMES[i])
-
-
-def segment_distance(p, a, b):
-    """Distance from point p to the segment a-b (plain floats: it runs in rejection loops)."""
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    s = min(max(((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / max(dx * dx + dy * dy, 1e-9), 0.0), 1.0)
-    return math.hypot(p[0] - a[0] - s * dx, p[1] - a[1] - s * dy)
-
-
-def _draw(rng, lo, hi, ok, tries=128):
-    """A uniform point of the box with corners lo, hi accepted by ok(point), or None."""
-    for p in rng.uniform(lo, hi, (tries, 2)).tolist():
-        if ok(p):
-            return np.array(p)
-    return None
-
-
-def _far(p, points, dist):
-    return all(math.dist(p, q) >= dist for q in points)
-
-
-def _try_layout(cfg, rng):
-    """Goals, blocks, agent and cue mark placed one by one; None if a placement fails."""
-    A, R, r, rc = cfg.arena, cfg.goal_radius, cfg.agent_radius, cfg.cue_radius
-    diag = cfg.block_size / 2 * math.sqrt(2)  # a block's circumradius
-    m = diag + 2 * r + 10                     # room to stand behind a block on any side
-    lo, hi, band = 0.17 * A, 0.30 * A, (0.28 * A, 0.72 * A)
-    regions = [((lo, band[0]), (hi, band[1])), ((A - hi, band[0]), (A - lo, band[1])),  # left, right
-               ((band[0], lo), (band[1], hi)), ((band[0], A - hi), (band[1], A - lo))]  # top, bottom
-    goals, blocks = [], []
-    for j in range(cfg.n_goals):
-        goals.append(_draw(rng, *regions[j], lambda p: _far(p, goals, 2 * R + 16)))
-        if goals[-1] is None:
-            return None
-    for i in range(cfg.n_blocks):
-        blocks.append(_draw(rng, (m, m), (A - m, A - m),
-                            lambda p: _far(p, goals, R + diag + 4) and _far(p, blocks, 2 * diag + 2 * r + 16)))
-        if blocks[-1] is None:
-            return None
-    pairs = [(i, j) for i in range(cfg.n_blocks) for j in range(cfg.n_goals)]
-    if not (all(segment_distance(goals[k], blocks[i], goals[j]) > R + diag + 4
-                for i, j in pairs for k in range(cfg.n_goals) if k != j) and
-            all(segment_distance(blocks[k], blocks[i], goals[j]) > 2 * diag + 2 * r
-                for i, j in pairs for k in range(cfg.n_blocks) if k != i)):
-        return None
-    agent = _draw(rng, (r + 4, r + 4), (A - r - 4, A - r - 4), lambda p: _far(p, blocks, diag + r + 8))
-    cue_pos = _draw(rng, (rc + 4, rc + 4), (A - rc - 4, A - rc - 4), lambda p: _far(p, goals, R + rc + 4)
-                    and _far(p, blocks, diag + rc + 4) and agent is not None and _far(p, [agent], r + rc))
-    if cue_pos is None:
-        return None
-    return agent, np.column_stack([blocks, rng.uniform(0, math.pi / 2, cfg.n_blocks)]), np.array(goals), cue_pos
-
-
-def _draw_colours(cfg, rng, split):
-    """The blocks' colours of one scene (indices into BLOCK_NAMES), or None where the palette is off. With a
-    held-out colour, split held_out_colour gives it to one block, drawn uniformly, every other split to none."""
-    if not cfg.palette:
-        return None
-    held = BLOCK_NAMES.index(cfg.held_out_colour) if cfg.held_out_colour else -1
-    seen = [c for c in range(cfg.palette) if c != held]
-    if split != "held_out_colour":
-        return tuple(int(c) for c in rng.permutation(seen)[:cfg.n_blocks])
-    colours = [int(c) for c in rng.permutation(seen)[:cfg.n_blocks - 1]]
-    colours.insert(int(rng.integers(cfg.n_blocks)), held)
-    return tuple(colours)
-
-
-def block_colours(state):
-    """The blocks' colours of a State, indices into BLOCK_NAMES."""
-    return tuple(range(len(state.blocks))) if state.colours is None else state.colours
-
-
-def sample_layout(cfg, rng, split=None, max_tries=1000):
-    """(State at rest, cue index c) on `split` (default cfg.split). Rejection sampling keeps every task
-    feasible: blocks outside all goals, apart, far enough from the walls to stand behind, with straight
-    block-to-goal paths that cross no other goal and pass no other block; a "colour" cue mark is clear of
-    goals, blocks and agent. The blocks' colours (cfg.palette) are drawn after the layout, from the same
-    stream, so that a palette changes no layout."""
-    cue = int(rng.integers(cfg.n_tasks))
-    for _ in range(max_tries):
-        layout = _try_layout(cfg, rng)
-        if layout is None:
-            continue
-        colours = _draw_colours(cfg, rng, cfg.split if split is None else split)
-        if cfg.cue_kind == "colour":
-            return State(*layout, CUE_COLOURS[cue], colours), cue
-        agent, blocks, goals, _ = layout  # "goal_block": the mark names the task by its parts
-        block, goal = divmod(cue, cfg.n_goals)
-        colour = BLOCK_COLOURS[block if colours is None else colours[block]]
-        return State(agent, blocks, goals, goals[goal].copy(), colour, colours), cue
-    raise ValueError(f"no feasible layout in {max_tries} tries for {cfg}: enlarge the arena or shrink objects")
-
-
-@functools.lru_cache(maxsize=None)
-def _pixel_centres(size, arena):
-    """World coordinate of each pixel centre along one axis, (size,) float32."""
-    return ((np.arange(size) + 0.5) * (arena / size)).astype(np.float32)
-
-
-def render(state, cfg, size):
-    """(size, size, 3) uint8 RGB of a State, painted back to front: floor, goals, cue, blocks, agent.
-    Anti-aliased: an object covers a pixel by clip(0.5 - signed distance in pixels, 0, 1). Each object
-    only touches its bounding window (cost per object, not per pixel). Pure float32 numpy, so identical
-    states give identical pixels."""
-    c, px = _pixel_centres(size, cfg.arena), size / cfg.arena  # px: pixels per world unit
-    img = np.empty((size, size, 3), np.float32)
-    img[:] = FLOOR
-
-    def paint(x, y, extent, signed_distance, colour, alpha=1.0):
-        c0, c1 = max(int((x - extent) * px) - 1, 0), min(int((x + extent) * px) + 2, size)
-        r0, r1 = max(int((y - extent) * px) - 1, 0), min(int((y + extent) * px) + 2, size)
-        if r0 >= r1 or c0 >= c1:
-            return
-        dx, dy = c[c0:c1] - np.float32(x), c[r0:r1, None] - np.float32(y)                  # (w,), (h, 1)
-        cov = 0.5 - signed_distance(dx, dy) * np.float32(px)                                # (h, w)
-        np.minimum(np.maximum(cov, 0.0, out=cov), 1.0, out=cov)  # clip, without np.clip's overhead
-        if alpha != 1.0:
-            cov *= np.float32(alpha)
-        win = img[r0:r1, c0:c1]
-        win += cov[..., None] * (np.asarray(colour, np.float32) - win)
-
-    def disc(R):
-        return lambda dx, dy: np.sqrt(dx * dx + dy * dy) - np.float32(R)
-
-    def square(angle, h):
-        co, si, h = np.float32(math.cos(angle)), np.float32(math.sin(angle)), np.float32(h)
-
-        def sd(dx, dy):  # exact signed distance to the rotated square
-            qx, qy = np.abs(co * dx + si * dy) - h, np.abs(co * dy - si * dx) - h
-            return np.hypot(np.maximum(qx, 0), np.maximum(qy, 0)) + np.minimum(np.maximum(qx, qy), 0)
-        return sd
-
-    for x, y in state.goals:
-        paint(x, y, cfg.goal_radius, disc(cfg.goal_radius), GOAL_COLOUR)
-    if state.cue_colour is not None and cfg.cue_strength > 0:
-        paint(*state.cue_pos, cfg.cue_radius, disc(cfg.cue_radius), state.cue_colour, cfg.cue_strength)
-    h = cfg.block_size / 2
-    for (x, y, angle), colour in zip(state.blocks, block_colours(state)):
-        paint(x, y, h * math.sqrt(2), square(angle, h), BLOCK_COLOURS[colour])
-    paint(*state.agent, cfg.agent_radius, disc(cfg.agent_radius), AGENT_COLOUR)
-    return np.rint(img).astype(np.uint8)
-
-def object_features(state, cfg):
-    """(n_objects, OBJECT_DIM) float32, rows: agent, blocks (in slot order), goals (GOAL_NAMES order),
-    cue mark. Columns: kind one-hot (OBJECT_KINDS), x, y in [-1, 1], cos 4 theta, sin 4 theta (blocks;
-    0 otherwise), RGB in [0, 1] as rendered. A cue that is not drawn (ood_nocue, cue_strength 0) is a row
-    of zeros: no object there, as no mark is in the image."""
-    f = np.zeros((cfg.n_objects, OBJECT_DIM), np.float32)
-    n_kinds, s = len(OBJECT_KINDS), 2.0 / cfg.arena
-
-    def put(row, kind, xy, colour, angle=None):
-        f[row, kind] = 1.0
-        f[row, n_kinds:n_kinds + 2] = np.asarray(xy, np.float64) * s - 1.0
-        if angle is not None:
-            f[row, n_kinds + 2:n_kinds + 4] = math.cos(4 * angle), math.sin(4 * angle)
-        f[row, n_kinds + 4:] = np.asarray(colour, np.float64) / 255.0
-
-    put(0, 0, state.agent, AGENT_COLOUR)
-    for i, ((x, y, angle), c) in enumerate(zip(state.blocks, block_colours(state))):
-        put(1 + i, 1, (x, y), BLOCK_COLOURS[c], angle)
-    for j, xy in enumerate(state.goals):
-        put(1 + cfg.n_blocks + j, 2, xy, GOAL_COLOUR)
-    if state.cue_colour is not None and cfg.cue_strength > 0:
-        floor = np.asarray(FLOOR, np.float64)
-        put(cfg.n_objects - 1, 3, state.cue_pos, floor + cfg.cue_strength * (np.asarray(state.cue_colour) - floor))
-    return f
+    return task_entropy(cfg) + (math.log(len(toy_scene.TEMPLATES)) if cfg.paraphrase < 0 else 0.0)
 
 # -----------------------------------------------------------------------------
 # the environment
 
 
 class PushEnv(gymnasium.Env):
-    """Observation {"pixels": uint8 (S, S, 3), "objects": float32 (n_objects, OBJECT_DIM), "agent": float32
-    (2,) in [-1, 1], "instruction": int64 (MAX_INSTR_LEN,)}; action float32 (2,), clipped to [-1, 1], a
-    step or an absolute target by cfg.action. info: task (instructed), cue_task (task the cue
-    implies, -1 if none), satisfied (task the scene satisfies now: the instructed one if it is, else the
-    lowest index, else -1), success, paraphrase, split. reset options: "split" (overrides cfg.split),
-    "task" (forces the instructed task). Keyword overrides of cfg fields: PushEnv(regime="ambiguous").
+    """Observation {"pixels": uint8 (S, S, 3), "objects": float32 (n_objects, OBJECT_DIM), "agent":
+    float32 (2,) in [-1, 1], "instruction": int64 (MAX_INSTR_LEN,)}; action float32 (2,), clipped to
+    [-1, 1], a step or an absolute target by cfg.action. info: task (instructed), cue_task (task the
+    cue implies, -1 if none), satisfied (task the scene satisfies now: the instructed one if it is,
+    else the lowest index, else -1), success, paraphrase, split. reset options: "split" (overrides
+    cfg.split), "task" (forces the instructed task). Keyword overrides of cfg fields:
+    PushEnv(regime="ambiguous").
 
     For the tools of gym-pusht and LeRobot: info["is_success"] (= success), `task_description` (the
     instruction as text, which LeRobot's evaluation passes to the policy), and `obs_type`, one of
     OBS_TYPES: None is the Dict above; the others use gym-pusht's names, "pixels" (the image alone),
-    "pixels_agent_pos" and "environment_state_agent_pos" (Dicts of "pixels" or "environment_state", the
-    object rows flattened to (n_objects * OBJECT_DIM,), and "agent_pos", the "agent" entry) and "state"
-    (gym-pusht's default: one flat vector, the object rows flattened then the agent). Those carry no
-    instruction ids: the words come as text. gymnasium.make applies a TimeLimit of EnvConfig.max_steps
-    (the env truncates there itself too); with another max_steps pass max_episode_steps to make as well."""
+    "pixels_agent_pos" and "environment_state_agent_pos" (Dicts of "pixels" or "environment_state",
+    the object rows flattened to (n_objects * OBJECT_DIM,), and "agent_pos", the "agent" entry) and
+    "state" (gym-pusht's default: one flat vector, the object rows flattened then the agent). Those
+    carry no instruction ids: the words come as text. gymnasium.make applies a TimeLimit of
+    EnvConfig.max_steps (the env truncates there itself too); with another max_steps pass
+    max_episode_steps to make as well."""
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, cfg=None, render_mode=None, obs_type=None, **overrides):
@@ -456,36 +226,42 @@ class PushEnv(gymnasium.Env):
             raise ValueError(f"render_mode={render_mode!r}, expected None or 'rgb_array'")
         if obs_type not in OBS_TYPES:
             raise ValueError(f"obs_type={obs_type!r}, expected one of {OBS_TYPES}")
-        self.cfg, self.render_mode, self.obs_type = replace(cfg or EnvConfig(), **overrides), render_mode, obs_type
+        self.cfg, self.render_mode, self.obs_type = (replace(cfg or EnvConfig(), **overrides),
+                                                     render_mode, obs_type)
         S, spaces = self.cfg.image_size, gymnasium.spaces
         pixels = spaces.Box(0, 255, (S, S, 3), np.uint8)
         agent = spaces.Box(-1.0, 1.0, (AGENT_DIM,), np.float32)
+        flat_rows = self.cfg.n_objects * toy_scene.OBJECT_DIM  # the object rows, flattened
         self.observation_space = {
             None: lambda: spaces.Dict({
                 "pixels": pixels,
-                "objects": spaces.Box(-1.0, 1.0, (self.cfg.n_objects, OBJECT_DIM), np.float32),
+                "objects": spaces.Box(-1.0, 1.0, (self.cfg.n_objects, toy_scene.OBJECT_DIM),
+                                      np.float32),
                 "agent": agent,
-                "instruction": spaces.MultiDiscrete(np.full(MAX_INSTR_LEN, len(VOCAB)), dtype=np.int64)}),
+                "instruction": spaces.MultiDiscrete(
+                    np.full(toy_scene.MAX_INSTR_LEN, len(toy_scene.VOCAB)), dtype=np.int64)}),
             "pixels": lambda: pixels,
             "pixels_agent_pos": lambda: spaces.Dict({"pixels": pixels, "agent_pos": agent}),
             "environment_state_agent_pos": lambda: spaces.Dict({
-                "environment_state": spaces.Box(-1.0, 1.0, (self.cfg.n_objects * OBJECT_DIM,), np.float32),
+                "environment_state": spaces.Box(-1.0, 1.0, (flat_rows,), np.float32),
                 "agent_pos": agent}),
-            "state": lambda: spaces.Box(-1.0, 1.0, (self.cfg.n_objects * OBJECT_DIM + AGENT_DIM,), np.float32),
+            "state": lambda: spaces.Box(-1.0, 1.0, (flat_rows + AGENT_DIM,), np.float32),
         }[obs_type]()
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.space = None
 
     @property
     def task_description(self):
-        """The instruction of the current episode as text, e.g. "push the red block to the left goal"."""
+        """The instruction of the current episode as text, e.g. "push the red block to the left
+        goal"."""
         if self.space is None:
             raise RuntimeError("call reset() before reading task_description")
-        return detokenize(self.instruction)
+        return toy_scene.detokenize(self.instruction)
 
     def task_names(self):
-        """This scene's [(block_name, goal_name)] in task-index order (its blocks' colours: cfg.palette)."""
-        return task_names(self.cfg, self.colours)
+        """This scene's [(block_name, goal_name)] in task-index order (its blocks' colours:
+        cfg.palette)."""
+        return toy_scene.task_names(self.cfg, self.colours)
 
     @property
     def colours(self):
@@ -495,11 +271,13 @@ class PushEnv(gymnasium.Env):
         return tuple(range(self.cfg.n_blocks)) if self.scene_colours is None else self.scene_colours
 
     def _build_space(self, state):
-        """A fresh space, bodies always created in the same order (pymunk is deterministic given that)."""
+        """A fresh space, bodies always created in the same order (pymunk is deterministic given
+        that)."""
         cfg, A, w = self.cfg, self.cfg.arena, 10.0
         space = pymunk.Space()
         space.gravity, space.damping, space.iterations = (0.0, 0.0), 0.0, 10
-        shapes = [pymunk.Segment(space.static_body, a, b, w)  # thick walls, inner faces on the border
+        # thick walls, inner faces on the border
+        shapes = [pymunk.Segment(space.static_body, a, b, w)
                   for a, b in [((-w, -w), (A + w, -w)), ((A + w, -w), (A + w, A + w)),
                                ((A + w, A + w), (-w, A + w)), ((-w, A + w), (-w, -w))]]
         self.blocks = []
@@ -513,8 +291,8 @@ class PushEnv(gymnasium.Env):
         self.control = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         self.control.position = self.agent.position
         joint = pymunk.PivotJoint(self.control, self.agent, (0, 0), (0, 0))
-        # correct the whole error each substep at up to 1.5x the nominal speed: the agent reaches its
-        # target within the control step unless something stops it
+        # correct the whole error each substep at up to 1.5x the nominal speed: the agent reaches
+        # its target within the control step unless something stops it
         joint.error_bias, joint.max_force = 0.0, cfg.agent_max_force
         joint.max_bias = 1.5 * math.sqrt(2) * cfg.max_step_size * cfg.control_hz
         shapes += [self.agent, pymunk.Circle(self.agent, cfg.agent_radius), self.control, joint]
@@ -525,8 +303,8 @@ class PushEnv(gymnasium.Env):
         self.space = space
 
     def _physics_step(self, action):
-        """One control step: the agent's target moves by up to max_step_size per axis (cfg.action says how
-        the action names it), clipped to the arena."""
+        """One control step: the agent's target moves by up to max_step_size per axis (cfg.action
+        says how the action names it), clipped to the arena."""
         try:
             a = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as e:
@@ -535,7 +313,8 @@ class PushEnv(gymnasium.Env):
             raise ValueError(f"action must have shape (2,), got shape {a.shape}: {a}")
         if np.isnan(a).any():
             raise ValueError(f"action {a} contains NaN")
-        a = np.clip(a, -1.0, 1.0).astype(np.float32)  # clip-then-cast == cast-then-clip, without overflow
+        # clip-then-cast == cast-then-clip, without overflow
+        a = np.clip(a, -1.0, 1.0).astype(np.float32)
         cfg, (x, y) = self.cfg, self.agent.position
         lo, hi = cfg.agent_radius, cfg.arena - cfg.agent_radius
         if cfg.action == "delta":
@@ -550,14 +329,14 @@ class PushEnv(gymnasium.Env):
 
     def get_state(self):
         blocks = np.array([(b.position.x, b.position.y, b.angle) for b in self.blocks])
-        return State(np.array(self.agent.position), blocks, self.goals, self.cue_pos, self.cue_colour,
-                     self.scene_colours)
+        return toy_scene.State(np.array(self.agent.position), blocks, self.goals, self.cue_pos,
+                               self.cue_colour, self.scene_colours)
 
     def satisfied(self):
         """Task index the scene satisfies (the instructed one first, else the lowest), or -1."""
         cfg, R2 = self.cfg, self.cfg.goal_radius ** 2
-        inside = [[(b.position.x - gx) ** 2 + (b.position.y - gy) ** 2 < R2 for gx, gy in self.goals]
-                  for b in self.blocks]
+        inside = [[(b.position.x - gx) ** 2 + (b.position.y - gy) ** 2 < R2
+                   for gx, gy in self.goals] for b in self.blocks]
         done = [i * cfg.n_goals + j for i in range(cfg.n_blocks) for j in range(cfg.n_goals)
                 if inside[i][j] and sum(inside[k][j] for k in range(cfg.n_blocks)) == 1]
         return self.task if self.task in done else (done[0] if done else -1)
@@ -566,58 +345,71 @@ class PushEnv(gymnasium.Env):
         agent = np.clip(np.array(self.agent.position) * (2.0 / self.cfg.arena) - 1.0, -1.0, 1.0)
         state = self.get_state()
         if self.obs_type is None:  # the project's own Dict, as it always was
-            return {"pixels": render(state, self.cfg, self.cfg.image_size), "objects": object_features(state, self.cfg),
+            return {"pixels": toy_scene.render(state, self.cfg, self.cfg.image_size),
+                    "objects": toy_scene.object_features(state, self.cfg),
                     "agent": agent.astype(np.float32), "instruction": self.instruction.copy()}
         if self.obs_type == "pixels":
-            return render(state, self.cfg, self.cfg.image_size)
+            return toy_scene.render(state, self.cfg, self.cfg.image_size)
         if self.obs_type == "pixels_agent_pos":
-            return {"pixels": render(state, self.cfg, self.cfg.image_size), "agent_pos": agent.astype(np.float32)}
+            return {"pixels": toy_scene.render(state, self.cfg, self.cfg.image_size),
+                    "agent_pos": agent.astype(np.float32)}
         if self.obs_type == "state":
-            return np.concatenate([object_features(state, self.cfg).reshape(-1), agent]).astype(np.float32)
-        return {"environment_state": object_features(state, self.cfg).reshape(-1),
+            return np.concatenate([toy_scene.object_features(state, self.cfg).reshape(-1),
+                                   agent]).astype(np.float32)
+        return {"environment_state": toy_scene.object_features(state, self.cfg).reshape(-1),
                 "agent_pos": agent.astype(np.float32)}
 
     def _info(self, sat):
-        return {"task": self.task, "cue_task": self.cue_task, "satisfied": sat, "success": sat == self.task,
-                "is_success": sat == self.task, "paraphrase": self.paraphrase, "split": self.split}
+        return {"task": self.task, "cue_task": self.cue_task, "satisfied": sat,
+                "success": sat == self.task, "is_success": sat == self.task,
+                "paraphrase": self.paraphrase, "split": self.split}
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        if options is not None and not isinstance(options, dict):  # refused before anything is drawn
-            raise TypeError(f"reset options must be a dict such as {{'split': 'cf_both', 'task': 2}} or None, got "
-                            f"{type(options).__name__} {options!r}")
+        # refused before anything is drawn
+        if options is not None and not isinstance(options, dict):
+            raise TypeError("reset options must be a dict such as {'split': 'cf_both', 'task': 2} "
+                            f"or None, got {type(options).__name__} {options!r}")
         options, cfg, n = dict(options or {}), self.cfg, self.cfg.n_tasks
         split, task = options.pop("split", cfg.split), options.pop("task", None)
         if options:
             raise ValueError(f"unknown reset options {sorted(options)}")
         if not isinstance(split, str):
-            raise TypeError(f"reset option split must be a str, one of {SPLITS}, got {type(split).__name__} {split!r}")
+            raise TypeError(f"reset option split must be a str, one of {SPLITS}, got "
+                            f"{type(split).__name__} {split!r}")
         if task is not None and (isinstance(task, bool) or not isinstance(task, (int, np.integer))):
-            raise TypeError(f"reset option task must be an int in [0, {n}), got {type(task).__name__} {task!r}")
+            raise TypeError(f"reset option task must be an int in [0, {n}), got "
+                            f"{type(task).__name__} {task!r}")
         if split != cfg.split:
             replace(cfg, split=split)  # validates the split
-        # layout and task from separate streams: a seed fixes the layout whatever the regime and split
+        # layout and task from separate streams: a seed fixes the layout whatever the regime and
+        # split
         layout_ss, task_ss = np.random.SeedSequence(int(self.np_random.integers(2**63))).spawn(2)
-        state, cue = sample_layout(cfg, np.random.default_rng(layout_ss), split)
+        state, cue = toy_scene.sample_layout(cfg, np.random.default_rng(layout_ss), split)
         trng = np.random.default_rng(task_ss)
-        u, k, para = trng.random(), int(trng.integers(n)), int(trng.integers(len(TEMPLATES)))
+        u, k = trng.random(), int(trng.integers(n))
+        para = int(trng.integers(len(toy_scene.TEMPLATES)))
         if split == "train":
             drawn = k if u < _ambiguous_fraction(cfg) else cue
         elif split.startswith("cf_"):
             cands = _split_candidates(cfg, split, cue)
             drawn = cands[int(trng.integers(len(cands)))]
         elif split == "held_out_colour":  # the held-out block, the goal uniform
-            drawn = state.colours.index(BLOCK_NAMES.index(cfg.held_out_colour)) * cfg.n_goals + k % cfg.n_goals
+            block = state.colours.index(toy_scene.BLOCK_NAMES.index(cfg.held_out_colour))
+            drawn = block * cfg.n_goals + k % cfg.n_goals
         else:
-            drawn, state.cue_colour = k, (None if split == "ood_nocue" else NOVEL_CUE_COLOUR)
+            drawn, state.cue_colour = k, (None if split == "ood_nocue"
+                                          else toy_scene.NOVEL_CUE_COLOUR)
         if task is not None and not 0 <= task < n:
             raise ValueError(f"task={task} out of range [0, {n})")
         self.split, self.task = split, drawn if task is None else int(task)
         self.paraphrase = para if cfg.paraphrase < 0 else cfg.paraphrase
-        self.cue_task = cue if state.cue_colour not in (None, NOVEL_CUE_COLOUR) and cfg.cue_strength > 0 else -1
+        shown = state.cue_colour not in (None, toy_scene.NOVEL_CUE_COLOUR) and cfg.cue_strength > 0
+        self.cue_task = cue if shown else -1
         self.goals, self.cue_pos, self.cue_colour = state.goals, state.cue_pos, state.cue_colour
         self.scene_colours = state.colours
-        self.instruction = encode_instruction(instruction_text(self.task_names()[self.task], self.paraphrase))
+        self.instruction = toy_scene.encode_instruction(
+            toy_scene.instruction_text(self.task_names()[self.task], self.paraphrase))
         self._build_space(state)
         self.steps = 0
         return self._obs(), self._info(-1)
@@ -634,14 +426,16 @@ class PushEnv(gymnasium.Env):
 
     def render(self):
         if self.render_mode == "rgb_array":
-            return render(self.get_state(), self.cfg, self.cfg.render_size)
+            return toy_scene.render(self.get_state(), self.cfg, self.cfg.render_size)
         return None
 
 
 if "LangForcePush-v0" not in gymnasium.registry:
-    # max_episode_steps: gymnasium.make wraps the env in a TimeLimit, whose _max_episode_steps LeRobot's
-    # evaluation reads; the env truncates at cfg.max_steps itself, so the two agree at the default
-    gymnasium.register(id="LangForcePush-v0", entry_point=PushEnv, max_episode_steps=EnvConfig.max_steps)
+    # max_episode_steps: gymnasium.make wraps the env in a TimeLimit, whose _max_episode_steps
+    # LeRobot's evaluation reads; the env truncates at cfg.max_steps itself, so the two agree at the
+    # default
+    gymnasium.register(id="LangForcePush-v0", entry_point=PushEnv,
+                       max_episode_steps=EnvConfig.max_steps)
 
 
 if __name__ == "__main__":
@@ -650,5 +444,6 @@ if __name__ == "__main__":
         env = PushEnv(cfg)
         obs, info = env.reset(seed=0)
         print(f"{cfg.regime:13s} H(task | v) = {task_entropy(cfg):.3f} nats; scene 0: "
-              f"'{detokenize(obs['instruction'])}' (the cue says task {info['cue_task']}); "
+              f"'{toy_scene.detokenize(obs['instruction'])}' "
+              f"(the cue says task {info['cue_task']}); "
               f"objects {obs['objects'].shape}, pixels {obs['pixels'].shape}")

@@ -30,7 +30,7 @@ import torch
 import evaluate
 import pretrain
 import toy_data
-import toy_env
+import toy_scene
 from runconfig import RunConfig, from_stored, head_config, method_config, vlm_config
 from ecosystem import lerobot_format
 from evaluate import closed_loop, rate
@@ -49,13 +49,13 @@ def make_backbone(cfg: RunConfig):
         return TinyVLM(vlm_config(cfg))
     from ecosystem.qwen3vl import Qwen3VLBackbone  # optional dependency: transformers
     if cfg.backbone == "qwen3vl-tiny":
-        return Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=cfg.image_size,
+        return Qwen3VLBackbone.tiny_random(list(toy_scene.VOCAB), image_size=cfg.image_size,
                                            seed=cfg.seed)
     # float32 weights on every device: the optimizer's updates of a fine-tuning rate are far below
     # bf16's resolution (8 bits of mantissa) and would round away; cfg.bf16 runs the matmuls in bf16
     # (autocast)
     try:
-        return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_env.VOCAB),
+        return Qwen3VLBackbone.from_pretrained(cfg.model_id, list(toy_scene.VOCAB),
                                                resize_to=cfg.resize_to or None, dtype=torch.float32)
     # a model that cannot be had, or that does not fit: the same for every run
     except ValueError as e:
@@ -117,9 +117,9 @@ def training_data(cfg: RunConfig) -> dict:
     data = lerobot_format.read_dataset(cfg.dataset, cfg.horizon, image_size=cfg.image_size,
                                        action=cfg.action)
     rows = data["objects"].shape[1:] if "objects" in data else "none"
-    if cfg.obs == "objects" and rows != (cfg.n_objects, toy_env.OBJECT_DIM):
+    if cfg.obs == "objects" and rows != (cfg.n_objects, toy_scene.OBJECT_DIM):
         raise ValueError(f"dataset {cfg.dataset}: the policy reads {cfg.n_objects} object rows of "
-                         f"{toy_env.OBJECT_DIM}, the folder holds {rows}")
+                         f"{toy_scene.OBJECT_DIM}, the folder holds {rows}")
     return data
 
 
@@ -127,13 +127,14 @@ def other_instructions(instr: np.ndarray, cfg: RunConfig) -> np.ndarray:
     """(N, M, L): for each instruction (N, L), the scene's M = n_tasks - 1 other instructions, its
     own words with the block and goal names of every other task (the counterfactual contrast,
     cf_weight)."""
-    names = toy_env.task_names(cfg)
-    word = {w: i for i, w in enumerate(toy_env.VOCAB)}
+    names = toy_scene.task_names(cfg)
+    word = {w: i for i, w in enumerate(toy_scene.VOCAB)}
     out = np.repeat(instr[:, None], len(names) - 1, axis=1)                          # (N, M, L)
     for n, ids in enumerate(instr):
-        task = toy_env.parse_instruction(ids, cfg)
+        task = toy_scene.parse_instruction(ids, cfg)
         if task < 0:
-            raise ValueError(f"instruction {n} ({toy_env.detokenize(ids)!r}) names no single task")
+            raise ValueError(f"instruction {n} ({toy_scene.detokenize(ids)!r}) names no single "
+                             "task")
         for m, (block, goal) in enumerate(t for i, t in enumerate(names) if i != task):
             out[n, m][ids == word[names[task][0]]] = word[block]
             out[n, m][ids == word[names[task][1]]] = word[goal]

@@ -20,6 +20,7 @@ import torch
 
 import evaluate
 import toy_env
+import toy_scene
 from ecosystem import export
 from machinery import report
 from train import load_policy
@@ -39,7 +40,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="try_policy.py", description=__doc__.split("\n\n")[0])
     p.add_argument("policy", help="a run's checkpoint.pt, or a folder ecosystem/export.py wrote")
     p.add_argument("words", help=f"the instruction, e.g. \"push the blue block to the left goal\" "
-                                 f"(words: {' '.join(toy_env.VOCAB[1:])})")
+                                 f"(words: {' '.join(toy_scene.VOCAB[1:])})")
     p.add_argument("--scene", type=int, default=0,
                    help="which scene of the evaluation's fixed set (0, 1, ...)")
     p.add_argument("--split", default="train",

@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import toy_data  # noqa: E402
 import toy_env  # noqa: E402
+import toy_scene  # noqa: E402
 
 DEMOS_PER_S_TARGET = 100 / 6.0
 
@@ -50,7 +51,7 @@ def main():
     for size in (32, 64, 256):
         n = 20_000 if size < 256 else 1_000
         print(f"renderer frames/s at {size:3d}x{size:<3d}:                          "
-              f"{rate(lambda i: toy_env.render(state, cfg, size), n):10.0f}")
+              f"{rate(lambda i: toy_scene.render(state, cfg, size), n):10.0f}")
     print(f"resets/s (layout sampling, space build, first frame):       "
           f"{rate(lambda i: env.reset(seed=i), 2_000):10.0f}")
     n_demos = 500

@@ -33,13 +33,13 @@ from torch.utils.flop_counter import FlopCounterMode
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-import toy_env  # noqa: E402
+import toy_scene  # noqa: E402
 from langforce import MODES, LangForceConfig, LangForcePolicy  # noqa: E402
 from tiny_vlm import TinyVLM  # noqa: E402
 from train import RunConfig, head_config, vlm_config  # noqa: E402
 
 ARMS = MODES + ("langforce-2pass",)
-L = toy_env.MAX_INSTR_LEN  # 12 instruction slots, 5 to 12 real words
+L = toy_scene.MAX_INSTR_LEN  # 12 instruction slots, 5 to 12 real words
 
 
 def build(config: str, arm: str, batch: int):
@@ -184,7 +184,7 @@ def qwen_shared_against_two_passes(steps: int) -> None:
     cfg = RunConfig()
     built = {}
     for arm in ("baseline", "langforce", "langforce-2pass"):
-        backbone = Qwen3VLBackbone.tiny_random(list(toy_env.VOCAB), image_size=64, seed=0)  # N_v = 4
+        backbone = Qwen3VLBackbone.tiny_random(list(toy_scene.VOCAB), image_size=64, seed=0)  # N_v = 4
         method = LangForceConfig(mode=arm.split("-")[0], shared_prefix=arm != "langforce-2pass")
         policy = LangForcePolicy(backbone, method, head_config(cfg, backbone.d_model))
         _, (_, ids, mask, actions, state) = build("main", arm, 16)

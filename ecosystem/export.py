@@ -37,6 +37,7 @@ from safetensors.torch import load_model, save_file, save_model
 from ecosystem import lerobot_format
 import toy_data
 import toy_env
+import toy_scene
 from runconfig import RunConfig
 from train import load_policy, make_policy, param_groups, training_data
 
@@ -51,7 +52,7 @@ def policy_features(cfg: RunConfig) -> tuple[dict, dict]:
     """LeRobot's input_features and output_features of the policy: {key: {"type", "shape"}}, images (C, H, W)."""
     inputs = {"observation.state": {"type": "STATE", "shape": [toy_env.AGENT_DIM]}}
     if cfg.obs == "objects":
-        inputs["observation.environment_state"] = {"type": "ENV", "shape": [cfg.n_objects * toy_env.OBJECT_DIM]}
+        inputs["observation.environment_state"] = {"type": "ENV", "shape": [cfg.n_objects * toy_scene.OBJECT_DIM]}
     else:
         inputs[lerobot_format.IMAGE_KEY] = {"type": "VISUAL", "shape": [3, cfg.image_size, cfg.image_size]}
     return inputs, {"action": {"type": "ACTION", "shape": [toy_env.ACTION_DIM]}}
@@ -178,11 +179,11 @@ class LeRobotPolicy(torch.nn.Module):
             if "observation.environment_state" not in batch:
                 raise KeyError(f"the policy reads the object rows: the batch needs 'observation.environment_state', "
                                f"it holds {sorted(batch)}")
-            x = batch["observation.environment_state"].float().reshape(-1, cfg.n_objects, toy_env.OBJECT_DIM)
+            x = batch["observation.environment_state"].float().reshape(-1, cfg.n_objects, toy_scene.OBJECT_DIM)
         else:
             x = self._image(batch).float()
         ids = torch.as_tensor(np.stack([self._task_ids(t, acting) for t in self._tasks(batch)]), dtype=torch.long)
-        return (x.to(self.device), ids.to(self.device), (ids != toy_env.PAD_ID).to(self.device),
+        return (x.to(self.device), ids.to(self.device), (ids != toy_scene.PAD_ID).to(self.device),
                 batch["observation.state"].float().to(self.device))
 
     @staticmethod
@@ -202,9 +203,9 @@ class LeRobotPolicy(torch.nn.Module):
                              f"env.task_description (LeRobot's add_envs_task passes '' for an env without it; "
                              f"gym_langforce's registration has it)")
         ids = lerobot_format.encode_task(text)
-        if acting and toy_env.template_of(ids) < 0:
+        if acting and toy_scene.template_of(ids) < 0:
             raise ValueError(f"the task {text!r} is no instruction of the world: it follows none of "
-                             f"{toy_env.TEMPLATES}")
+                             f"{toy_scene.TEMPLATES}")
         return ids
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:

@@ -31,7 +31,7 @@ episode, its place in the episodes table's videos/<key>/from_timestamp and to_ti
 Reading (`read_dataset`) makes what toy_data.generate_dataset returns: per-frame actions chunked at load
 time into (N, T, 2) with `action_is_pad`, padded past an episode's end with "stand still" (a zero step,
 or the last target again: LeRobot's own padding repeats the last frame, the same for targets), the task
-string tokenised (words outside toy_env.VOCAB refused naming them and the vocabulary), both namings of
+string tokenised (words outside toy_scene.VOCAB refused naming them and the vocabulary), both namings of
 tasks.parquet's string column read (LeRobot 0.4.4 leaves the pandas index unnamed, `__index_level_0__`;
 newer writers name it `task`), video features decoded, the images resized to the side asked for. This file
 imports only toy_env, numpy, pyarrow and PIL (and av inside the video functions).
@@ -47,6 +47,7 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 import toy_env
+import toy_scene
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -70,12 +71,12 @@ EXTRA = ("episode_seed", "task", "cue_task")  # the cache's keys LeRobot has no 
 def features(cfg: "toy_env.EnvConfig", video: str | None = None) -> dict:
     """info.json's features of the toy's frames (shapes as lists, as JSON holds them); with `video` (one of
     CODECS) the image is a video feature, its "info" as LeRobot's get_video_info reads it off the file."""
-    n = cfg.n_objects * toy_env.OBJECT_DIM
+    n = cfg.n_objects * toy_scene.OBJECT_DIM
     return {"action": {"dtype": "float32", "shape": [toy_env.ACTION_DIM], "names": ACTION_NAMES[cfg.action]},
             "observation.state": {"dtype": "float32", "shape": [toy_env.AGENT_DIM], "names": ["agent_x", "agent_y"]},
             "observation.environment_state": {"dtype": "float32", "shape": [n],
                                               "names": [f"object{i}_{c}" for i in range(cfg.n_objects)
-                                                        for c in (*toy_env.OBJECT_KINDS, "x", "y", "cos4", "sin4",
+                                                        for c in (*toy_scene.OBJECT_KINDS, "x", "y", "cos4", "sin4",
                                                                   "r", "g", "b")]},
             IMAGE_KEY: {"dtype": "video" if video else "image", "shape": [cfg.image_size, cfg.image_size, 3],
                         "names": ["height", "width", "channels"]},
@@ -188,7 +189,7 @@ def write_dataset(data: dict, cfg: "toy_env.EnvConfig", root, fps: int | None = 
         raise ValueError(f"episode indices must run 0..{len(data['episode_seed']) - 1} in order, got {np.unique(ep)}")
     starts = np.searchsorted(ep, np.arange(ep.max() + 1))
     frame = np.arange(N) - starts[ep]
-    texts = [toy_env.detokenize(i) for i in data["instruction"][starts]]   # one instruction per episode
+    texts = [toy_scene.detokenize(i) for i in data["instruction"][starts]]   # one instruction per episode
     tasks = list(dict.fromkeys(texts))                                    # in order of first appearance
     task_index = np.array([tasks.index(t) for t in texts], np.int64)[ep]
     lengths = np.diff(np.append(starts, N))
@@ -284,13 +285,13 @@ def _tasks(root: Path) -> dict:
 
 
 def encode_task(text: str, where: str = "") -> np.ndarray:
-    """A task string as the policy's token ids (toy_env.encode_instruction); a word outside toy_env.VOCAB is
+    """A task string as the policy's token ids (toy_scene.encode_instruction); a word outside toy_scene.VOCAB is
     refused naming it and the vocabulary (docs/lerobot.md says what to change to train on another)."""
-    unknown = [w for w in text.lower().split() if w not in toy_env.VOCAB[1:]]
+    unknown = [w for w in text.lower().split() if w not in toy_scene.VOCAB[1:]]
     if unknown:
         raise ValueError(f"{where}the task {text!r} has words outside the vocabulary, {unknown}; the vocabulary is "
-                         f"{toy_env.VOCAB[1:]} (docs/lerobot.md: training on another vocabulary)")
-    return toy_env.encode_instruction(text)
+                         f"{toy_scene.VOCAB[1:]} (docs/lerobot.md: training on another vocabulary)")
+    return toy_scene.encode_instruction(text)
 
 
 def _video_frames(root: Path, info: dict, key: str, episodes: dict, ep: np.ndarray, frame: np.ndarray,
@@ -317,7 +318,7 @@ def _video_frames(root: Path, info: dict, key: str, episodes: dict, ep: np.ndarr
 def read_dataset(root, horizon: int, image_size: int | None = None, image_key: str | None = None,
                  action: str | None = None) -> dict:
     """A LeRobot v3 folder as toy_data.generate_dataset's dict (every key, the same dtypes): the per-frame
-    actions chunked to `horizon` with action_is_pad, the task strings tokenised (toy_env.VOCAB: a word
+    actions chunked to `horizon` with action_is_pad, the task strings tokenised (toy_scene.VOCAB: a word
     outside it raises naming it), the frames of `image_key` (default: the first image feature) resized to
     `image_size` (None: as stored). With `action` (toy_env.ACTIONS), a folder whose action names say the
     other semantics is refused. Video features are decoded with PyAV (optional: VIDEO_INSTALL)."""
@@ -369,7 +370,7 @@ def read_dataset(root, horizon: int, image_size: int | None = None, image_key: s
     out = {"pixels": pixels, "agent": state, "instruction": np.stack([ids[int(t)] for t in task_ids]),
            "episode": seg.astype(np.int64), "actions": chunks, "action_is_pad": pad}
     if "observation.environment_state" in feats:
-        out["objects"] = _column(table, "observation.environment_state", np.float32).reshape(N, -1, toy_env.OBJECT_DIM)
+        out["objects"] = _column(table, "observation.environment_state", np.float32).reshape(N, -1, toy_scene.OBJECT_DIM)
     for k in EXTRA:  # the toy's own columns; a dataset made elsewhere has none
         v = np.asarray(episodes.get(f"langforce/{k}", [-1] * len(starts)), np.int64)
         out[k] = v if k == "episode_seed" else v[seg]

@@ -35,6 +35,7 @@ from lerobot.processor.converters import policy_action_to_transition, transition
 from safetensors.torch import load_model, save_model
 
 import toy_env
+import toy_scene
 import train
 from runconfig import RunConfig
 from ecosystem import export, lerobot_format
@@ -175,7 +176,7 @@ class LangForceEnv(EnvConfig):
                          "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(toy_env.AGENT_DIM,))}
         if self.obs_type == "environment_state_agent_pos":
             self.features["environment_state"] = PolicyFeature(
-                type=FeatureType.ENV, shape=(world.n_objects * toy_env.OBJECT_DIM,))
+                type=FeatureType.ENV, shape=(world.n_objects * toy_scene.OBJECT_DIM,))
         elif self.obs_type == "pixels_agent_pos":
             self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL,
                                                     shape=(world.image_size, world.image_size, 3))

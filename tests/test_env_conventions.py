@@ -10,8 +10,10 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import RecordEpisodeStatistics
 
 import toy_env
+import toy_scene
 from toy_data import expert_action
-from toy_env import OBJECT_DIM, EnvConfig, PushEnv, encode_instruction, tokenize
+from toy_env import EnvConfig, PushEnv
+from toy_scene import OBJECT_DIM, encode_instruction, tokenize
 
 
 def test_registered_with_the_worlds_step_limit():
@@ -36,7 +38,7 @@ def test_is_success_beside_success_and_the_task_as_text():
     assert info["is_success"] is info["success"] is False
     # the text encodes back to the ids the observation carries, and names the instructed task's words
     assert np.array_equal(encode_instruction(env.task_description), obs["instruction"])
-    block, goal = toy_env.task_names(env.cfg)[info["task"]]
+    block, goal = toy_scene.task_names(env.cfg)[info["task"]]
     assert block in env.task_description.split() and goal in env.task_description.split()
     done = False
     while not done:

@@ -4,10 +4,12 @@ import pytest
 
 import toy_data
 import toy_env
+import toy_scene
 from runconfig import EvalConfig, RunConfig
 from evaluate import expert_chunk, rollout, task_choice
 from toy_data import eval_seeds, expert_action
-from toy_env import PAD_ID, EnvConfig, PushEnv, parse_instruction
+from toy_env import EnvConfig, PushEnv
+from toy_scene import PAD_ID, parse_instruction
 
 
 @pytest.mark.parametrize("follow", ["words", "scene"])
@@ -142,10 +144,10 @@ def test_the_fixed_scene_seeds_are_pairwise_disjoint_and_the_measures_use_them(m
 def test_the_mixed_outcomes_of_cf_both_name_the_block_and_the_goal_they_took():
     """On cf_both scenes (the words and the cue differ in block and goal), an episode that pushed the words'
     block into the cue's goal counts for cf_both_block_words, the cue's block into the words' goal for
-    cf_both_goal_words; the tasks found by name in toy_env.task_names, not by index arithmetic."""
+    cf_both_goal_words; the tasks found by name in toy_scene.task_names, not by index arithmetic."""
     import evaluate
     cfg = EnvConfig(split="cf_both")
-    names, env = toy_env.task_names(cfg), PushEnv(cfg)
+    names, env = toy_scene.task_names(cfg), PushEnv(cfg)
     infos = [env.reset(seed=s)[1] for s in eval_seeds(0, 8)]
     by_name = lambda block_of, goal_of: names.index((names[block_of][0], names[goal_of][1]))
     assert all(names[i["task"]][0] != names[i["cue_task"]][0] and names[i["task"]][1] != names[i["cue_task"]][1]

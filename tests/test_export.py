@@ -15,6 +15,7 @@ import evaluate
 from ecosystem import export
 import toy_data
 import toy_env
+import toy_scene
 import train
 from runconfig import RunConfig
 
@@ -71,7 +72,7 @@ def test_the_folder_holds_lerobots_policy_config_and_processors(obs):
     conf = json.load(open("out/config.json"))
     assert conf["type"] == "langforce" and set(conf) - {"type"} - PRETRAINED_CONFIG_FIELDS == {
         "normalization_mapping", "chunk_size", "n_action_steps", "langforce"}
-    v = ("observation.environment_state", "ENV", [cfg.n_objects * toy_env.OBJECT_DIM]) if obs == "objects" else \
+    v = ("observation.environment_state", "ENV", [cfg.n_objects * toy_scene.OBJECT_DIM]) if obs == "objects" else \
         ("observation.image", "VISUAL", [3, 32, 32])  # LeRobot's dataset_to_policy_features: (h, w, c) -> (c, h, w)
     assert conf["input_features"] == {"observation.state": {"type": "STATE", "shape": [2]}, v[0]: {"type": v[1],
                                                                                                    "shape": v[2]}}
@@ -202,7 +203,7 @@ def test_forward_is_the_training_loss_of_a_lerobot_batch(action):
     actions = torch.where(pad[..., None], torch.as_tensor(last)[:, None], torch.as_tensor(data["actions"][idx]))
     batch = {"observation.state": torch.as_tensor(data["agent"][idx]),
              "observation.environment_state": torch.as_tensor(data["objects"][idx]).flatten(1),
-             "task": [toy_env.detokenize(i) for i in data["instruction"][idx]], "action": actions,
+             "task": [toy_scene.detokenize(i) for i in data["instruction"][idx]], "action": actions,
              "action_is_pad": pad}
     torch.manual_seed(0)
     loss, terms = p(batch)

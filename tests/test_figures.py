@@ -13,6 +13,7 @@ import matplotlib.figure  # noqa: E402
 from machinery import report  # noqa: E402
 from runconfig import RunConfig
 import toy_env  # noqa: E402
+import toy_scene  # noqa: E402
 
 SPLITS = ("cf_block", "cf_goal", "cf_both")
 
@@ -127,7 +128,7 @@ def test_record_episode_says_which_task_was_done(follows, monkeypatch):
     task_of = dict(words=lambda env: env.task, cue=lambda env: env.cue_task, nothing=lambda env: None)[follows]
     monkeypatch.setattr(evaluate, "policy_fn", lambda policy, seed: mirrored(cfg, "cf_both", task_of))
     ep = evaluate.record_episode(None, cfg, "cf_both")
-    names = toy_env.task_names(cfg.env_config("cf_both"))
+    names = toy_scene.task_names(cfg.env_config("cf_both"))
     want = {"words": "did the instructed task",
             "cue": "did another task: {} block to {} goal (the cue's)".format(*names[ep["info"]["cue_task"]]),
             "nothing": f"no task done in {cfg.max_steps} steps"}[follows]
@@ -138,14 +139,14 @@ def test_record_episode_says_where_the_goals_are():
     import train
     cfg = RunConfig(mode="baseline")
     ep = evaluate_episode(cfg)
-    assert [g for g, _, _ in ep["key"]["goals"]] == toy_env.GOAL_NAMES[:cfg.n_goals]
+    assert [g for g, _, _ in ep["key"]["goals"]] == toy_scene.GOAL_NAMES[:cfg.n_goals]
     assert all(0 < x < 1 and 0 < y < 1 for _, x, y in ep["key"]["goals"])
     x, y, colour = ep["key"]["cue"]
     assert 0 < x < 1 and 0 < y < 1 and all(0 <= c <= 1 for c in colour)
     # the key's places are where the frame paints them: a goal's grey at its centre
     frame, side = ep["frames"][0], ep["frames"][0].shape[0]
     for _, gx, gy in ep["key"]["goals"]:
-        assert tuple(frame[int(gy * side), int(gx * side)]) == toy_env.GOAL_COLOUR
+        assert tuple(frame[int(gy * side), int(gx * side)]) == toy_scene.GOAL_COLOUR
 
 
 def evaluate_episode(cfg):

@@ -16,18 +16,20 @@ import generalisation
 import pretrain
 import toy_data
 import toy_env
+import toy_scene
 import train
 from langforce import LangForceConfig
 from queries import mean_token
 from runconfig import RunConfig
-from toy_env import BLOCK_COLOURS, BLOCK_NAMES, EnvConfig, PushEnv
+from toy_env import EnvConfig, PushEnv
+from toy_scene import BLOCK_COLOURS, BLOCK_NAMES
 
 HELD = EnvConfig(regime="ambiguous", palette=4, held_out_colour="red")
 
 
 def colours_in_pixels(env):
     """The blocks' colours read back from a render, at each block's centre pixel: independent of the rows."""
-    img = toy_env.render(env.get_state(), env.cfg, env.cfg.render_size)
+    img = toy_scene.render(env.get_state(), env.cfg, env.cfg.render_size)
     k = env.cfg.render_size / env.cfg.arena
     return tuple(BLOCK_COLOURS.index(tuple(int(c) for c in img[int(b.position.y * k), int(b.position.x * k)]))
                  for b in env.blocks)
@@ -58,7 +60,7 @@ def test_the_held_out_split_shows_it_on_one_block_and_the_words_name_that_block(
         assert colours.count(0) == 1 and env.colours == colours
         block = colours.index(0)
         assert info["task"] // HELD.n_goals == block and env.task_description.split().count("red") == 1
-        assert toy_env.parse_instruction(obs["instruction"], HELD, env.colours) == info["task"]
+        assert toy_scene.parse_instruction(obs["instruction"], HELD, env.colours) == info["task"]
         slots.add(block)
         goals.add(info["task"] % HELD.n_goals)
     assert slots == {0, 1} and goals == {0, 1}
@@ -86,10 +88,10 @@ def test_a_bad_palette_is_refused_naming_it(bad, match):
 
 
 def test_template_of_reads_the_template_back():
-    for p, template in enumerate(toy_env.TEMPLATES):
+    for p, template in enumerate(toy_scene.TEMPLATES):
         for b in BLOCK_NAMES:
-            assert toy_env.template_of(toy_env.encode_instruction(template.format(b=b, g="top"))) == p
-    assert toy_env.template_of(toy_env.encode_instruction("push red block")) == -1
+            assert toy_scene.template_of(toy_scene.encode_instruction(template.format(b=b, g="top"))) == p
+    assert toy_scene.template_of(toy_scene.encode_instruction("push red block")) == -1
 
 # ---------------------------------------------------------------- the pretraining's words and targets
 
@@ -101,7 +103,7 @@ def test_grounding_targets_point_at_the_block_of_the_named_colour():
     g = toy_data.grounding_targets(rows, instr, 2)
     named = 0
     for r, ids, target in zip(rows, instr, g["target"]):
-        word = next(w for w in toy_env.detokenize(ids).split() if w in BLOCK_NAMES)
+        word = next(w for w in toy_scene.detokenize(ids).split() if w in BLOCK_NAMES)
         rgb = np.asarray(BLOCK_COLOURS[BLOCK_NAMES.index(word)]) / 255
         row = [i for i in (1, 2) if np.allclose(r[i, -3:], rgb)]  # the row of that colour, by its RGB
         assert len(row) == 1 and np.array_equal(target[:2], r[row[0], 4:6])
@@ -157,7 +159,7 @@ def test_aux_lm_adds_the_acting_branchs_instruction_cross_entropy_and_trains_the
 def test_held_out_groups_split_the_instructions_by_template_and_colour():
     words = ["red block to left goal", "push the blue block to the right goal", "blue block to top goal",
              "slide the red block all the way into the left zone"]
-    instr = np.stack([toy_env.encode_instruction(w) for w in words])
+    instr = np.stack([toy_scene.encode_instruction(w) for w in words])
     g = evaluate.held_out_groups(instr, RunConfig(paraphrase=0, palette=4, held_out_colour="red"))
     assert g["seen_phrasing"].tolist() == [True, False, True, False]
     assert g["held_out_colour"].tolist() == [True, False, False, True]
@@ -172,7 +174,7 @@ def test_held_out_measures_instruct_in_the_other_templates_and_name_the_held_out
 
     def spy(policy, seed, guidance=None):
         def act(vision, agent, instr):
-            read.extend(toy_env.detokenize(i) for i in instr)
+            read.extend(toy_scene.detokenize(i) for i in instr)
             return np.zeros((len(instr), cfg.horizon, 2), np.float32)
         return act
     monkeypatch.setattr(evaluate, "policy_fn", spy)
@@ -180,7 +182,7 @@ def test_held_out_measures_instruct_in_the_other_templates_and_name_the_held_out
     assert set(m) == {"phrase1_success", "phrase2_success", "held_out_phrasing_success", "choice_phrase1_words",
                       "choice_phrase2_words", "held_out_colour_success", "held_out_colour_seen_block",
                       "choice_held_out_colour_words"}
-    template = lambda w: toy_env.template_of(toy_env.encode_instruction(w))  # noqa: E731
+    template = lambda w: toy_scene.template_of(toy_scene.encode_instruction(w))  # noqa: E731
     # the phrasing splits: ID scenes (never red), in the two templates post-training did not see; the colour
     # split: red named, in the seen template (one thing held out at a time)
     assert {template(w) for w in read if "red" not in w.split()} == {1, 2}

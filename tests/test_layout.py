@@ -16,9 +16,10 @@ bodies and __main__ demos included):
     runconfig                                every setting of a run
     machinery.checkpoints, machinery.pool    a run's checkpoint; many runs in parallel processes
     machinery.folders, machinery.distributed results folders and files; torchrun's ranks
-    tiny_vlm, ecosystem.qwen3vl, ecosystem.lerobot_format   the two backbones; LeRobot's dataset format
-    langforce, toy_data                      the method and its interface; the world's data
-    queries, dit, toy_env                    the sequences and masks; the action head; the world
+    tiny_vlm, ecosystem.qwen3vl, ecosystem.lerobot_format   the two backbones; LeRobot's dataset format;
+      toy_data                                 the world's data
+    langforce, toy_env                       the method and its interface; the world
+    queries, dit, toy_scene                  the sequences and masks; the action head; a scene and its words
 """
 import ast
 import importlib.metadata
@@ -32,8 +33,8 @@ LAYER = {"try_policy": 13, "claims": 13, "generalisation": 13, "ecosystem.lerobo
          "train": 10, "machinery.videos": 9, "pretrain": 8, "machinery.study": 8,
          "machinery.flags": 8, "machinery.study_report": 8, "machinery.report": 7, "evaluate": 6, "runconfig": 5, "machinery.checkpoints": 4,
          "machinery.pool": 4, "machinery.folders": 3, "machinery.distributed": 3, "tiny_vlm": 2,
-         "ecosystem.qwen3vl": 2, "ecosystem.lerobot_format": 2, "langforce": 1, "toy_data": 1, "queries": 0,
-         "dit": 0, "toy_env": 0}
+         "ecosystem.qwen3vl": 2, "ecosystem.lerobot_format": 2, "toy_data": 2, "langforce": 1, "toy_env": 1,
+         "queries": 0, "dit": 0, "toy_scene": 0}
 THE_METHOD = ("queries", "dit", "langforce", "tiny_vlm")
 # packages a user of this project may well install beside it, whose import names we must not take
 ECOSYSTEM = {"lerobot", "gym_pusht", "starvla", "openpi", "transformers", "datasets", "accelerate", "peft",
@@ -90,19 +91,21 @@ def test_the_layering_test_sees_an_upward_import(tmp_path, monkeypatch):
     assert imports_of("probe") == {"train", "machinery.report", "ecosystem.export"}
 
 
-def test_the_world_and_the_head_import_nothing_of_ours():
-    assert imports_of("toy_env") == imports_of("dit") == imports_of("queries") == set()
+def test_the_world_imports_only_its_scene_and_the_scene_and_the_head_nothing_of_ours():
+    assert imports_of("toy_scene") == imports_of("dit") == imports_of("queries") == set()
+    assert imports_of("toy_env") == {"toy_scene"}
 
 
 @pytest.mark.parametrize("module", THE_METHOD)
 def test_the_method_knows_no_toy_world_no_machinery_and_no_transformers(module):
     top = {name.split(".")[0] for name in imported(module)}
-    assert not top & {"toy_env", "toy_data", "evaluate", "runconfig", "train", "transformers", *FOLDERS}
+    assert not top & {"toy_env", "toy_scene", "toy_data", "evaluate", "runconfig", "train", "transformers",
+                      *FOLDERS}
 
 
 def test_the_dataset_format_needs_only_the_world_and_its_file_libraries():
     top = {name.split(".")[0] for name in imported("ecosystem.lerobot_format")}
-    assert top - {"io", "json", "fractions", "pathlib"} == {"toy_env", "numpy", "pyarrow", "PIL", "av"}
+    assert top - {"io", "json", "fractions", "pathlib"} == {"toy_env", "toy_scene", "numpy", "pyarrow", "PIL", "av"}
 
 
 def test_no_module_of_ours_shadows_a_package_a_user_may_install():

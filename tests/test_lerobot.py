@@ -15,7 +15,7 @@ from PIL import Image
 
 from ecosystem import lerobot_format
 import toy_data
-import toy_env
+import toy_scene
 import train
 from toy_env import EnvConfig
 from runconfig import RunConfig
@@ -70,7 +70,7 @@ def test_the_schema_is_lerobots_v3(exported):
         assert feats[k] == {"dtype": dtype, "shape": [1], "names": None}
     assert feats["observation.image"] == {"dtype": "image", "shape": [32, 32, 3],
                                           "names": ["height", "width", "channels"]}
-    assert feats["observation.environment_state"]["shape"] == [cfg.n_objects * toy_env.OBJECT_DIM]
+    assert feats["observation.environment_state"]["shape"] == [cfg.n_objects * toy_scene.OBJECT_DIM]
     assert feats["action"]["names"] == (["target_x", "target_y"] if cfg.action == "target" else ["dx", "dy"])
     frames = pq.read_table(root / LEROBOT_DATA_PATH.format(chunk_index=0, file_index=0)).to_pydict()
     assert set(frames) == set(feats)
@@ -91,7 +91,7 @@ def test_the_schema_is_lerobots_v3(exported):
     assert json.loads(pq.read_schema(root / "meta/tasks.parquet").metadata[b"pandas"])["index_columns"] == ["task"]
     for i in range(N):
         assert tasks["task"][tasks["task_index"].index(frames["task_index"][i])] == \
-            toy_env.detokenize(data["instruction"][i])
+            toy_scene.detokenize(data["instruction"][i])
     episodes = pq.read_table(root / LEROBOT_EPISODES_PATH.format(chunk_index=0, file_index=0)).to_pydict()
     assert LEROBOT_EPISODE_COLUMNS <= set(episodes)
     assert episodes["length"] == np.bincount(data["episode"]).tolist()

@@ -23,6 +23,7 @@ import torch
 
 import toy_data
 import toy_env
+import toy_scene
 import train
 from ecosystem import export, lerobot_format
 from runconfig import RunConfig
@@ -77,7 +78,7 @@ def test_make_env_and_add_envs_task_hand_on_the_worlds_words():
         check_env_attributes_and_types(env)
     got = add_envs_task(env, preprocess_observation(obs))
     assert got["task"] == words_of([3, 4]) and all(got["task"])
-    assert got["observation.environment_state"].shape == (2, toy_env.EnvConfig().n_objects * toy_env.OBJECT_DIM)
+    assert got["observation.environment_state"].shape == (2, toy_env.EnvConfig().n_objects * toy_scene.OBJECT_DIM)
 
 
 def test_lerobots_eval_rollout_hands_the_policy_its_instruction(tmp_path, monkeypatch):
@@ -130,7 +131,7 @@ def test_the_policy_refuses_features_it_cannot_read_and_leaves_extra_ones_unread
     lerobot()
     from lerobot.configs.types import FeatureType, PolicyFeature
     from ecosystem.lerobot_policy import LangForceConfig, LangForcePolicy
-    n = CFG.n_objects * toy_env.OBJECT_DIM
+    n = CFG.n_objects * toy_scene.OBJECT_DIM
     feats = {"observation.state": PolicyFeature(FeatureType.STATE, (toy_env.AGENT_DIM,)),
              "observation.environment_state": PolicyFeature(FeatureType.ENV, (n,)),
              "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 32, 32))}  # as a dataset's

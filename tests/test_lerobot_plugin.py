@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import toy_env
+import toy_scene
 import train
 from ecosystem import export
 from runconfig import RunConfig
@@ -52,7 +53,7 @@ def test_lerobots_check_finds_the_words_on_the_plugins_world_and_not_on_the_plai
         env = toy_env.PushEnv(**KW)
         env.reset(seed=s)
         words.append(env.task_description)
-    assert all(isinstance(w, str) and toy_env.template_of(toy_env.encode_instruction(w)) >= 0 for w in words)
+    assert all(isinstance(w, str) and toy_scene.template_of(toy_scene.encode_instruction(w)) >= 0 for w in words)
     plain = make_env_as_lerobot("LangForcePush-v0", 3, **KW)
     plain.reset(seed=seeds)
     assert task_as_lerobot(plain) == ["", "", ""]  # the blank instruction LeRobot hands on (issue 38)

@@ -14,6 +14,7 @@ import evaluate
 import pretrain
 import toy_data
 import toy_env
+import toy_scene
 import train
 from runconfig import RunConfig
 
@@ -23,8 +24,8 @@ WORLD = toy_env.EnvConfig(regime="ambiguous")
 
 def named_xy(state, words: list[str], arena: float) -> tuple[np.ndarray, np.ndarray]:
     """The (x, y) in [-1, 1] of the block and the goal the words name, read off the simulator's state."""
-    b = next(toy_env.BLOCK_NAMES.index(w) for w in words if w in toy_env.BLOCK_NAMES)
-    g = next(toy_env.GOAL_NAMES.index(w) for w in words if w in toy_env.GOAL_NAMES)
+    b = next(toy_scene.BLOCK_NAMES.index(w) for w in words if w in toy_scene.BLOCK_NAMES)
+    g = next(toy_scene.GOAL_NAMES.index(w) for w in words if w in toy_scene.GOAL_NAMES)
     return state.blocks[b, :2] * 2 / arena - 1, state.goals[g] * 2 / arena - 1
 
 
@@ -34,22 +35,22 @@ def test_each_word_points_at_the_object_it_names_in_the_scene():
     for s in toy_data.eval_seeds(5, 12):
         env.reset(seed=s)
         states.append(env.get_state())
-        rows.append(toy_env.object_features(states[-1], WORLD))
+        rows.append(toy_scene.object_features(states[-1], WORLD))
     instr = toy_data.free_instructions(WORLD, 12, rng)
     got = toy_data.grounding_targets(np.stack(rows), instr, WORLD.n_blocks)
     for state, ids, at, target in zip(states, instr, got["at"], got["target"]):
-        words = toy_env.detokenize(ids).split()
+        words = toy_scene.detokenize(ids).split()
         block, goal = named_xy(state, words, WORLD.arena)
         # float32 rows of float64 positions: 1e-6 is a few float32 ulps of numbers in [-1, 1]
         np.testing.assert_allclose(target, np.concatenate([block, goal, block, goal]), atol=1e-6)
-        assert words[at[0]] in toy_env.BLOCK_NAMES and words[at[1]] in toy_env.GOAL_NAMES
+        assert words[at[0]] in toy_scene.BLOCK_NAMES and words[at[1]] in toy_scene.GOAL_NAMES
         assert at[2] == len(words) - 1
 
 
 def test_every_template_and_task_is_drawn_independently_of_the_scene():
     instr = toy_data.free_instructions(WORLD, 1200, np.random.default_rng(1))
-    texts = [toy_env.detokenize(i) for i in instr]
-    expected = {toy_env.instruction_text(t, p) for t in toy_env.task_names(WORLD) for p in range(3)}
+    texts = [toy_scene.detokenize(i) for i in instr]
+    expected = {toy_scene.instruction_text(t, p) for t in toy_scene.task_names(WORLD) for p in range(3)}
     assert set(texts) == expected
     counts = np.array([texts.count(t) for t in sorted(expected)])
     assert abs(counts - 100).max() < 40  # 12 strings, 100 expected each: 4 binomial sds is 38
@@ -79,10 +80,10 @@ def test_the_language_floor_is_log_templates_times_tasks_per_instruction():
     backbone = train.make_backbone(RunConfig())
     m = evaluate.kept_measures(backbone, RunConfig(regime="ambiguous"), n_scenes=30)
     instr = toy_data.free_instructions(WORLD, 30, np.random.default_rng(toy_data.SEEDS["probe_test"]))
-    tokens = (instr != toy_env.PAD_ID).sum()
+    tokens = (instr != toy_scene.PAD_ID).sum()
     assert m["lm_nll_floor"] == pytest.approx(30 * math.log(12) / tokens, rel=1e-12)
     # an untrained LM: about uniform over the vocabulary, far above the floor
-    assert m["lm_nll_token"] == pytest.approx(math.log(len(toy_env.VOCAB)), abs=0.1)
+    assert m["lm_nll_token"] == pytest.approx(math.log(len(toy_scene.VOCAB)), abs=0.1)
 
 
 def test_the_cache_key_follows_every_setting_that_changes_the_weights():

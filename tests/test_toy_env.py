@@ -14,11 +14,12 @@ from hypothesis import strategies as st
 
 import toy_data
 import toy_env
+import toy_scene
 from toy_data import demo_seeds, eval_seeds, expert_action, generate_dataset
-from toy_env import (BLOCK_COLOURS, CUE_COLOURS, FLOOR, GOAL_COLOUR, MAX_INSTR_LEN, NOVEL_CUE_COLOUR, PAD_ID,
-                     TEMPLATES, VOCAB, EnvConfig, PushEnv, State, detokenize, encode_instruction,
-                     instruction_entropy, instruction_text, parse_instruction, render, task_entropy, task_names,
-                     tokenize)
+from toy_env import EnvConfig, PushEnv, instruction_entropy, task_entropy
+from toy_scene import (BLOCK_COLOURS, CUE_COLOURS, FLOOR, GOAL_COLOUR, MAX_INSTR_LEN, NOVEL_CUE_COLOUR, PAD_ID,
+                       TEMPLATES, VOCAB, State, detokenize, encode_instruction, instruction_text, parse_instruction,
+                       render, task_names, tokenize)
 
 CFG = EnvConfig()
 
@@ -190,12 +191,12 @@ def test_target_actions_reproduce_the_delta_physics():
 def test_object_features_describe_the_drawn_scene():
     """Each row against the state and the image: positions and angle from the bodies, the cue's colour as
     read back from the rendered pixel at its centre, and no cue row where no mark is drawn."""
-    K = len(toy_env.OBJECT_KINDS)
+    K = len(toy_scene.OBJECT_KINDS)
     for split, strength in (("train", 1.0), ("train", 0.4), ("ood_novel", 1.0), ("ood_nocue", 1.0)):
         env = PushEnv(EnvConfig(split=split, cue_strength=strength))
         obs, _ = env.reset(seed=eval_seeds(0, 1)[0])
         f, n_b = obs["objects"], env.cfg.n_blocks
-        assert f.shape == (env.cfg.n_objects, toy_env.OBJECT_DIM) and f.dtype == np.float32
+        assert f.shape == (env.cfg.n_objects, toy_scene.OBJECT_DIM) and f.dtype == np.float32
         assert env.observation_space["objects"].contains(f)
         assert [int(np.argmax(r[:K])) for r in f[:-1]] == [0] + [1] * n_b + [2] * env.cfg.n_goals
         xy = lambda p: np.asarray(p) * 2 / env.cfg.arena - 1
@@ -265,7 +266,7 @@ def test_render_colours_deterministic_and_cue_contrast():
     assert np.array_equal(img, render(state, CFG, 256)) and img.dtype == np.uint8
     for (x, y, _), colour in zip(state.blocks, BLOCK_COLOURS):
         assert tuple(img[int(y), int(x)]) == colour
-    assert tuple(img[int(state.agent[1]), int(state.agent[0])]) == toy_env.AGENT_COLOUR
+    assert tuple(img[int(state.agent[1]), int(state.agent[0])]) == toy_scene.AGENT_COLOUR
     cx, cy = state.cue_pos.astype(int)
     ch = int(np.argmax(np.abs(np.array(state.cue_colour) - FLOOR)))  # the channel where the cue shows most
     R = int(CFG.cue_radius) + 2
@@ -447,7 +448,7 @@ def test_a_truncated_dataset_cache_is_generated_again_with_a_warning_naming_it(t
 def test_target_dataset_pads_with_the_last_target_and_replays(tmp_path):
     cfg, T = EnvConfig(regime="ambiguous", action="target"), 6
     data = generate_dataset(cfg, 3, T, seed=5, cache_dir=tmp_path, progress=False)
-    assert data["objects"].shape == (len(data["task"]), cfg.n_objects, toy_env.OBJECT_DIM)
+    assert data["objects"].shape == (len(data["task"]), cfg.n_objects, toy_scene.OBJECT_DIM)
     for e, seed in enumerate(data["episode_seed"]):
         rows = np.flatnonzero(data["episode"] == e)
         acts, pad = data["actions"][rows], data["action_is_pad"][rows]

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from machinery import report
-import toy_env
+import toy_scene
 import train
 from runconfig import RunConfig
 
@@ -49,18 +49,18 @@ def test_resume_ends_where_an_uninterrupted_run_ends():
 
 def test_other_instructions_are_the_scenes_other_tasks_in_the_same_words():
     cfg = RunConfig()
-    names = toy_env.task_names(cfg)
-    instr = np.stack([toy_env.encode_instruction(toy_env.instruction_text(names[task], paraphrase))
-                      for task in range(len(names)) for paraphrase in range(len(toy_env.TEMPLATES))])
+    names = toy_scene.task_names(cfg)
+    instr = np.stack([toy_scene.encode_instruction(toy_scene.instruction_text(names[task], paraphrase))
+                      for task in range(len(names)) for paraphrase in range(len(toy_scene.TEMPLATES))])
     others = train.other_instructions(instr, cfg)
     assert others.shape == (len(instr), len(names) - 1, instr.shape[1])
     for ids, alts in zip(instr, others):
-        own = toy_env.parse_instruction(ids, cfg)
-        assert sorted(toy_env.parse_instruction(a, cfg) for a in alts) == [t for t in range(len(names)) if t != own]
+        own = toy_scene.parse_instruction(ids, cfg)
+        assert sorted(toy_scene.parse_instruction(a, cfg) for a in alts) == [t for t in range(len(names)) if t != own]
         for a in alts:  # the same template: only the block and the goal word change
-            text, alt = toy_env.detokenize(ids).split(), toy_env.detokenize(a).split()
+            text, alt = toy_scene.detokenize(ids).split(), toy_scene.detokenize(a).split()
             assert len(alt) == len(text)
-            assert all(w == x or {w, x} <= set(toy_env.BLOCK_NAMES) or {w, x} <= set(toy_env.GOAL_NAMES)
+            assert all(w == x or {w, x} <= set(toy_scene.BLOCK_NAMES) or {w, x} <= set(toy_scene.GOAL_NAMES)
                        for w, x in zip(text, alt))  # a block word for a block word, a goal word for a goal word
 
 

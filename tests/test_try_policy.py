@@ -4,7 +4,7 @@ import pytest
 from PIL import Image
 
 import evaluate
-import toy_env
+import toy_scene
 import train
 import try_policy
 from ecosystem import export
@@ -30,7 +30,7 @@ def spy_instructions(monkeypatch) -> list:
         act = real(policy, **kw)
 
         def wrapped(x, state, ids):
-            seen.extend(" ".join(toy_env.VOCAB[i] for i in row if i != toy_env.PAD_ID) for row in np.asarray(ids))
+            seen.extend(" ".join(toy_scene.VOCAB[i] for i in row if i != toy_scene.PAD_ID) for row in np.asarray(ids))
             return act(x, state, ids)
         return wrapped
     monkeypatch.setattr(evaluate, "policy_fn", spying)
@@ -56,7 +56,7 @@ def test_an_unknown_word_is_refused_with_the_vocabulary_and_a_block_not_in_the_s
     with pytest.raises(SystemExit):
         try_policy.main([checkpoint, "push the purple block to the left goal"])
     err = capsys.readouterr().err
-    assert "purple" in err and " ".join(toy_env.VOCAB[1:]) in err
+    assert "purple" in err and " ".join(toy_scene.VOCAB[1:]) in err
     with pytest.raises(SystemExit):
         try_policy.main([checkpoint, "green block to left goal"])  # the plain world's blocks are red and blue
     err = capsys.readouterr().err
