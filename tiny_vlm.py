@@ -42,7 +42,7 @@ class VLMConfig:
     obs: Annotated[str, "what v is, hence the vision tower: 'pixels' (image patches) or 'objects' "
                         "(a token per object)"] = "pixels"
     n_objects: Annotated[int, "'objects': N_v, rows per observation"] = 6
-    object_dim: Annotated[int, "'objects': F, features per row (toy_env.object_features: kind, "
+    object_dim: Annotated[int, "'objects': F, features per row (toy_scene.object_features: kind, "
                                "position, angle, colour)"] = 11
     vocab_size: Annotated[int, "instruction vocabulary, pad (id 0) included"] = 32
     max_instr_len: Annotated[int, "L, the longest instruction the position table holds"] = 16
