@@ -40,11 +40,10 @@ import time
 import numpy as np
 import torch
 
-import runconfig
 import evaluate
 import pretrain
 import train
-from machinery import folders, pool, report, study, study_report
+from machinery import flags, folders, pool, report, study, study_report
 from machinery.study import commit_file, parse_seeds, result_record
 from runconfig import RunConfig
 
@@ -86,9 +85,7 @@ MEASURES = ("id_success", "cf_both_words", "cf_both_scene", "cf_block_words", "c
 # the same for every run (one pretrained backbone, one world): what the backbone's measures are read
 # against
 REFERENCES = ("lm_nll_floor", "pre_lm_nll_token", "grounding_chance", "pre_grounding_mse")
-# added after the first runs: --remeasure
-LATER_MEASURES = ("cf_both_block_words", "cf_both_goal_words")
-MEASURES += LATER_MEASURES
+MEASURES += ("cf_both_block_words", "cf_both_goal_words")  # cf_both's mixed outcomes
 CALIBRATION_STRENGTHS = (0.25, 0.5, 1.0)
 # open-loop pairwise task-choice accuracy that counts as "solved" (chance 0.5)
 CALIBRATION_THRESHOLD = 0.7
@@ -162,51 +159,6 @@ def run_study(runs, workers: int = 2, runs_dir: str = "runs/study", results: str
         pretrain.pretrain_backbone(run_config(*todo[0]))
     jobs = [(arm, rho, seed, runs_dir, results, commit) for arm, rho, seed in todo]
     return [p for p in pool.run_parallel(_study_job, jobs, workers) if p]
-
-
-def remeasure(runs, runs_dir: str = "runs/study", results: str = STUDY_DIR,
-              commit: bool = False) -> list[str]:
-    """LATER_MEASURES for the result files made before them, from their run's finished checkpoint
-    (the weights the run was evaluated with, on the same fixed scenes). The recomputed cf_both words
-    rate must equal the stored one, or the weights are not those (a run stopped and made again
-    elsewhere; other kernels): the file is then left as it is, as is one whose checkpoint is not
-    here or not finished. The files written."""
-    written = []
-    for arm, rho, seed in runs:
-        path = result_path(arm, rho, seed, results)
-        record = json.load(open(path)) if os.path.exists(path) else None
-        if record is None or all(k in record["measures"] for k in LATER_MEASURES):
-            continue
-        ck = os.path.join(runs_dir, f"{arm}_rho{rho:g}_s{seed}", "checkpoint.pt")
-        if not os.path.exists(ck):
-            print(f"{path}: no checkpoint at {ck}, its {', '.join(LATER_MEASURES)} stay unmeasured",
-                  flush=True)
-            continue
-        step = folders.read_checkpoint(ck, "train that run again", keys=("step",))["step"]
-        policy, cfg = train.load_policy(ck)
-        if step != cfg.steps:
-            print(f"{path}: the checkpoint at {ck} stopped at step {step} of {cfg.steps}: "
-                  "left as it is", flush=True)
-            continue
-        if cfg != runconfig.from_stored(record["config"], path):
-            stored = runconfig.from_stored(record["config"], path)
-            raise ValueError(f"{ck} is a run of other settings than {path}: "
-                             f"{folders.config_diff(cfg.saved(), stored.saved())}")
-        episodes = evaluate.closed_loop(policy, cfg, "cf_both")
-        words = evaluate.rate(episodes, lambda e: e["completed"] == e["task"])
-        if words != record["measures"]["cf_both_words"]:
-            print(f"{path}: cf_both words {words:.2f} from {ck} against "
-                  f"{record['measures']['cf_both_words']:.2f} "
-                  f"stored: not the evaluated weights, left as it is", flush=True)
-            continue
-        record["measures"].update(evaluate.mixed_outcomes(episodes, cfg.env_config().n_goals))
-        record["remeasured"] = dict(measures=list(LATER_MEASURES), cf_both_words=words)
-        folders.save_json(record, path)
-        written.append(path)
-        if commit:
-            commit_file(path, f"study: {arm} rho {rho:g} seed {seed}: cf_both's mixed outcomes "
-                              f"from its checkpoint (python claims.py --remeasure)")
-    return written
 
 
 def load_results(results: str = STUDY_DIR) -> list[dict]:
@@ -484,9 +436,6 @@ def main(argv=None):
                    help="list the runs asked for, done or to run, and stop")
     p.add_argument("--commit", action="store_true",
                    help="git-commit each result file as its run finishes")
-    p.add_argument("--remeasure", action="store_true",
-                   help="only add the measures newer than a result file (cf_both's mixed outcomes) "
-                        "from its run's checkpoint in runs/study")
     p.add_argument("--calibrate", action="store_true",
                    help="only calibrate the cue against the words")
     p.add_argument("--cue-kind", default=WORLD["cue_kind"], help="the world of --calibrate")
@@ -496,7 +445,7 @@ def main(argv=None):
                    help="parallel one-thread processes, at most the machine's cores "
                         "(default: 2 where there are 2)")
     args = p.parse_args(argv)
-    train.check_workers(p, args.workers)
+    flags.check_workers(p, args.workers)
     try:
         arms = args.arms.split(",") if args.arms else None
         for arm in arms or ():
@@ -511,8 +460,6 @@ def main(argv=None):
     torch.set_num_threads(1)
     if args.calibrate:
         calibrate(out=args.out or "runs/calibration", workers=args.workers, cue_kind=args.cue_kind)
-    elif args.remeasure:
-        print(f"{len(remeasure(runs, commit=args.commit))} result files remeasured")
     elif args.dry_run:
         for run in runs:
             print(f"{'to run' if run in todo else 'done  '} {result_path(*run)}")

@@ -170,59 +170,6 @@ def closed_loop(policy, cfg: EvalConfig, split: str, override=None, guidance=Non
                    instruction_override=override, obs=cfg.obs)
 
 
-def record_episode(policy, cfg: EvalConfig, split: str, seed: int = SEEDS["closed_loop"],
-                   episode: int = 0, words: str | None = None) -> dict:
-    """Closed-loop episode `episode` of `split` (0: the scene closed_loop starts with), rendered
-    frame by frame: frames (render_size, render_size, 3) uint8, the last info, the instruction's
-    words, the cue's task names (None without a cue), the outcome in words, the figures' key (each
-    goal's name and place, the cue's place and colour) and the blocks' colours in slot order. The
-    policy runs on this scene alone, with closed_loop's noise seed: the scene is closed_loop's, the
-    noise draws are not (those are shared over its batch). `words` replaces the scene's instruction
-    (any phrasing of the vocabulary; success is then judged on the task they name): ValueError
-    naming an unknown word, or words that name no single block of the scene and goal."""
-    if episode < 0:
-        raise ValueError(f"episode={episode} must be >= 0")
-    act = policy_fn(policy, seed=seed + SEEDS["closed_loop_noise"])
-    env = toy_env.PushEnv(cfg.env_config(split), render_mode="rgb_array")
-    scene = toy_data.eval_seeds(seed, episode + 1)[episode]
-    obs, info = env.reset(seed=scene)
-    if words is not None:
-        try:
-            ids = toy_scene.encode_instruction(words)
-        except ValueError as e:
-            raise ValueError(f"{e}; the vocabulary: {' '.join(toy_scene.VOCAB[1:])}") from None
-        task = toy_scene.parse_instruction(ids, env.cfg, env.colours)
-        if task < 0:
-            raise ValueError(f"{words!r} names no single task of this scene: name one of its "
-                             f"blocks ({', '.join(toy_scene.BLOCK_NAMES[c] for c in env.colours)}) "
-                             f"and one goal ({', '.join(toy_scene.GOAL_NAMES[:env.cfg.n_goals])})")
-        obs, info = env.reset(seed=scene, options={"task": task})
-        # every later observation carries them too
-        env.instruction, obs["instruction"] = ids, ids.copy()
-    frames, done = [env.render()], False
-    while not done:
-        chunk = act(obs[cfg.obs][None], obs["agent"][None], obs["instruction"][None])[0]
-        for a in chunk[:cfg.n_action_steps]:
-            obs, _, term, trunc, info = env.step(a)
-            frames.append(env.render())
-            if (done := term or trunc):
-                break
-    names = env.task_names()
-    cue = names[info["cue_task"]] if info["cue_task"] >= 0 else None
-    done = info["satisfied"]
-    outcome = "did the instructed task" if info["success"] else \
-        "did another task: {} block to {} goal".format(*names[done]) \
-        + (" (the cue's)" if done == info["cue_task"] else "") if done >= 0 else \
-        f"no task done in {len(frames) - 1} steps"
-    side = env.cfg.arena  # the key's positions as fractions of the frame's side (x right, y down)
-    key = dict(goals=[(g, x / side, y / side)
-                      for g, (x, y) in zip(toy_scene.GOAL_NAMES, env.goals)],
-               cue=None if cue is None else (env.cue_pos[0] / side, env.cue_pos[1] / side,
-                                             tuple(c / 255 for c in env.cue_colour)))
-    return dict(frames=frames, info=info, words=toy_scene.detokenize(env.instruction), cue=cue,
-                outcome=outcome, key=key, blocks=[toy_scene.BLOCK_NAMES[c] for c in env.colours])
-
-
 def rate(episodes, key) -> float:
     return float(np.mean([key(e) for e in episodes]))
 

@@ -45,7 +45,7 @@ import torch
 
 import pretrain
 import train
-from machinery import folders, pool, report, study
+from machinery import flags, folders, pool, report, study
 from runconfig import RunConfig
 
 HELD_OUT = dict(paraphrase=0, palette=4, held_out_colour="red")  # what post-training never shows
@@ -349,7 +349,7 @@ def main(argv=None):
                    help="parallel one-thread processes, at most the machine's cores "
                         "(default: 2 where there are 2)")
     args = p.parse_args(argv)
-    train.check_workers(p, args.workers)
+    flags.check_workers(p, args.workers)
     try:
         arms = args.arms.split(",") if args.arms else None
         for arm in arms or ():

@@ -15,9 +15,7 @@ of runconfig.RunConfig and a flag (machinery/flags.py). Under torchrun `--batch-
 batch, split over the ranks; rank 0 alone writes and evaluates.
 """
 
-import argparse
 import copy
-import dataclasses
 import math
 import os
 import shlex
@@ -34,10 +32,10 @@ import toy_scene
 from runconfig import RunConfig, from_stored, head_config, method_config, vlm_config
 from ecosystem import lerobot_format
 from evaluate import closed_loop, rate
-from langforce import MODES, LangForcePolicy
+from langforce import LangForcePolicy
 from machinery import distributed, folders, pool, report, videos
 from machinery.checkpoints import TrainingState, resume_from, save_checkpoint
-from machinery.flags import NOT_FLAGS, add_config_flags, command_configs, stored_defaults
+from machinery.flags import parse_args
 from tiny_vlm import TinyVLM
 from toy_data import load_data, to_model_inputs
 
@@ -384,127 +382,10 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
 
 
 # -----------------------------------------------------------------------------
-# command line: one flag per RunConfig field, its comment the help
-
-# What --quick sets, where a flag does not say otherwise (its wall time: README, "Tests")
-# (max_steps: episodes of a policy that fails run 20 steps, not 80: most of its evaluation time)
-QUICK = dict(steps=60, n_demos=40, eval_episodes=8, seeds="0", methods="baseline,langforce",
-             pretrain_steps=100, max_steps=20)
-# What --ambiguous sets, where a flag (or --config) does not say otherwise: post-training on one
-# template, so that the evaluation can ask for the two others, which the pretraining's language
-# holds (held-out phrasing)
-AMBIGUOUS = dict(paraphrase=0)
-
-
-def check_workers(parser: argparse.ArgumentParser, workers: int) -> None:
-    """A usage error unless 1 <= workers <= the machine's cores (one-thread processes: one per
-    core)."""
-    cores = os.cpu_count() or 1
-    if not 1 <= workers <= cores:
-        parser.error(f"--workers must be between 1 and {cores} (the cores of this machine), "
-                     f"got {workers}")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0],
-                                allow_abbrev=False,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--ambiguous", action="store_true",
-                   help=f"the main job: ambiguous data (--regime ambiguous), post-trained on "
-                        f"instructions in one template (--paraphrase {AMBIGUOUS['paraphrase']}, "
-                        f"unless given) and evaluated on the others as well (held-out phrasing)")
-    p.add_argument("--methods", default="baseline,vision_only,langforce",
-                   help=f"comma-separated modes of {MODES}")
-    p.add_argument("--seeds", default="0,1", help="comma-separated seeds")
-    add_config_flags(p)
-    g = p.add_argument_group("the command")
-    g.add_argument("--config", default=None,
-                   help="a stored config (a run's metrics.json, or the config alone as JSON): its "
-                        "settings are the defaults; flags given still win")
-    g.add_argument("--workers", type=int, default=None,
-                   help="parallel one-thread processes, at most the machine's cores (default: 2 or "
-                        "the cores if fewer; under torchrun 1, the only choice: the ranks share "
-                        "each run)")
-    g.add_argument("--out", default=None, help="output directory (default runs/<name>)")
-    g.add_argument("--video", type=int, default=0, metavar="N",
-                   help="write GIFs of the first N closed-loop episodes of each split, for the "
-                        "first seed of each method (out/videos), and the filmstrip's episode side "
-                        "by side")
-    g.add_argument("--data-dir", default=None,
-                   help="the caches of expert datasets and pretrained backbones "
-                        f"(default ${toy_data.DATA_DIR}, else data/ here)")
-    g.add_argument("--resume", action="store_true",
-                   help="continue interrupted runs from their checkpoints, and reuse finished "
-                        "ones; refused if a stored run was made with other settings")
-    g.add_argument("--overwrite", action="store_true",
-                   help="without --resume: move run folders that hold results of other settings "
-                        "aside (<folder>.old<N>) instead of refusing the command")
-    quick = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items())
-    g.add_argument("--quick", action="store_true",
-                   help=f"a smoke test of the whole path (CI): sets {quick}, except the flags "
-                        "given explicitly; goal-driven data unless --ambiguous, every success 0.00 "
-                        "at these budgets (it checks the path, not the policy)")
-    return p
-
-
-def parse_args(argv=None):
-    """The command line, checked before anything starts: --config's and --quick's settings where no
-    flag was given for them, the device there, every run's config built, the output and data folders
-    writable and, under --resume, the stored runs made with the same settings (without it, none made
-    with others, unless --overwrite). A bad value is a usage error (one line naming it, exit status
-    2)."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    p = build_parser()
-    args = p.parse_args(argv)
-    # their settings as defaults, then parsed again: the flags given still win; a stored run's its
-    # own
-    if args.config or args.quick or args.ambiguous:
-        try:
-            p.set_defaults(**(AMBIGUOUS if args.ambiguous and not args.config else {})
-                           | (QUICK if args.quick else {})
-                           | (stored_defaults(args.config) if args.config else {}))
-        except ValueError as e:
-            p.error(str(e))
-        args = p.parse_args(argv)
-    given = {a.split("=")[0] for a in argv if a.startswith("--")}
-    if not 0.0 <= args.rho <= 1.0:
-        p.error(f"--rho must lie in [0, 1], got {args.rho}")
-    if args.ambiguous and given & {"--rho", "--regime"}:
-        p.error(f"--ambiguous and {' and '.join(sorted(given & {'--rho', '--regime'}))} are "
-                "exclusive")
-    args.regime = "ambiguous" if args.ambiguous else \
-        "graded" if "--rho" in given and "--regime" not in given else args.regime
-    try:
-        args.workers = distributed.check_command(args.workers, args.batch_size, args.device,
-                                                 args.fsdp, args.shortcut_gate)
-    except ValueError as e:
-        p.error(str(e))
-    check_workers(p, args.workers)
-    try:
-        args.base, args.cfgs, args.seed_list = command_configs(
-            {f.name: getattr(args, f.name) for f in dataclasses.fields(RunConfig)
-             if f.name not in NOT_FLAGS},
-            args.methods, args.seeds)
-    except ValueError as e:
-        p.error(str(e))
-    args.name = args.base.regime if args.base.regime != "graded" else f"rho{args.base.rho:g}"
-    # its settings are its folder's defaults
-    main_job = AMBIGUOUS if args.ambiguous and not args.config else {}
-    args.out = args.out or folders.command_folder(args.base, RunConfig(**main_job), args.name,
-                                                  QUICK if args.quick else {})
-    if args.video < 0:
-        p.error(f"--video must be an integer >= 0, got {args.video}")
-    args.data_dir = args.data_dir or toy_data.data_dir()
-    try:
-        jobs = [(c.saved(), folders.run_folder(c, args.out)) for c in args.cfgs]
-        folders.check_folders(jobs, args.out, args.data_dir, args.resume, args.overwrite)
-    except ValueError as e:
-        p.error(str(e))
-    return args
-
+# the command
 
 def main(argv=None):
-    args = parse_args(argv)
+    args = parse_args(argv, __doc__.split("\n\n")[0])
     distributed.setup(args.base.device)  # joins the torchrun job, if any
     data_dir = os.environ.get(toy_data.DATA_DIR)
     os.environ[toy_data.DATA_DIR] = args.data_dir  # read here and by the spawned workers

@@ -8,7 +8,7 @@
 Any phrasing the vocabulary allows (an unknown word is refused, and the vocabulary listed); the
 words must name one block of the scene (by its colour) and one goal. The policy acts in closed loop
 on the scene (`--scene` N: the N-th scene of the evaluation's fixed set, `--split` which split's),
-exactly as evaluate.record_episode plays it; the command prints the scene and what the policy did,
+exactly as videos.record_episode plays it; the command prints the scene and what the policy did,
 and writes the rollout as a GIF. A policy is a run's checkpoint.pt (train.py writes one per run) or
 a folder that ecosystem/export.py wrote.
 """
@@ -18,11 +18,10 @@ import sys
 
 import torch
 
-import evaluate
 import toy_env
 import toy_scene
 from ecosystem import export
-from machinery import report
+from machinery import report, videos
 from train import load_policy
 
 
@@ -52,7 +51,7 @@ def main(argv=None) -> int:
     try:
         policy, cfg = load(args.policy)
         cfg.env_config(args.split)  # a split this world does not have is refused here
-        ep = evaluate.record_episode(policy, cfg, args.split, episode=args.scene, words=args.words)
+        ep = videos.record_episode(policy, cfg, args.split, episode=args.scene, words=args.words)
     except (ValueError, FileNotFoundError) as e:
         p.error(str(e))
     print(f"scene {args.scene} of split {args.split}: blocks {', '.join(ep['blocks'])}; the words: "

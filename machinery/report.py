@@ -1,7 +1,7 @@
 """report.py: what a command's runs measured, as a table, plots, a filmstrip and a time breakdown.
 
 Everything here takes results (the dicts that train.run_one writes as metrics.json) and paths, never a
-policy or a config to rebuild one from: train.py records what a figure needs (evaluate.record_episode)
+policy or a config to rebuild one from: train.py records what a figure needs (videos.record_episode)
 and passes it in. Statistics: each measure's mean over the seeds and the half-width of its 95%
 t-interval, mean +- t_(0.975, n-1) s / sqrt(n), and the two intervals the claims study's verdicts use (of a
 paired difference, and Welch's of a difference of means); a run whose figures are impossible for a run that
@@ -239,7 +239,7 @@ def plot_results(results: list[dict], out_dir: str) -> list[str]:
 
 def filmstrip(rows: list[tuple], title: str, path: str, n_frames: int = 6, key: dict | None = None) -> str:
     """One episode per row, (label, frames, outcome), `n_frames` frames of each spread over its length,
-    its outcome in words beside it. `key` (evaluate.record_episode's) names each goal on the first frames
+    its outcome in words beside it. `key` (videos.record_episode's) names each goal on the first frames
     and adds a legend: the agent, the cue disc, the goals."""
     import matplotlib
     matplotlib.use("Agg")

@@ -1,5 +1,6 @@
-"""The episodes a command shows after its runs: one scene side by side (the filmstrip) and --video's GIFs
-(and mp4s as LeRobot's evaluation writes them, with PyAV installed).
+"""The episodes a command shows after its runs: one episode played and rendered frame by frame
+(`record_episode`), one scene side by side (the filmstrip) and --video's GIFs (and mp4s as LeRobot's
+evaluation writes them, with PyAV installed).
 
 The policies come back from their checkpoints through the caller's `load_policy` (train.load_policy), so
 nothing here imports the training code.
@@ -8,12 +9,67 @@ import dataclasses
 import os
 
 import evaluate
+import toy_data
 import toy_env
+import toy_scene
 from ecosystem import lerobot_format
 from machinery import report
 from machinery.folders import run_folder
 
 GIF_KEY = "dark disc: the agent; grey discs: the goal zones; the other disc: the cue mark on the floor"
+
+
+def record_episode(policy, cfg, split: str, seed: int = toy_data.SEEDS["closed_loop"],
+                   episode: int = 0, words: str | None = None) -> dict:
+    """Closed-loop episode `episode` of `split` (0: the scene closed_loop starts with), rendered
+    frame by frame: frames (render_size, render_size, 3) uint8, the last info, the instruction's
+    words, the cue's task names (None without a cue), the outcome in words, the figures' key (each
+    goal's name and place, the cue's place and colour) and the blocks' colours in slot order. The
+    policy runs on this scene alone, with closed_loop's noise seed: the scene is closed_loop's, the
+    noise draws are not (those are shared over its batch). `words` replaces the scene's instruction
+    (any phrasing of the vocabulary; success is then judged on the task they name): ValueError
+    naming an unknown word, or words that name no single block of the scene and goal."""
+    if episode < 0:
+        raise ValueError(f"episode={episode} must be >= 0")
+    act = evaluate.policy_fn(policy, seed=seed + toy_data.SEEDS["closed_loop_noise"])
+    env = toy_env.PushEnv(cfg.env_config(split), render_mode="rgb_array")
+    scene = toy_data.eval_seeds(seed, episode + 1)[episode]
+    obs, info = env.reset(seed=scene)
+    if words is not None:
+        try:
+            ids = toy_scene.encode_instruction(words)
+        except ValueError as e:
+            raise ValueError(f"{e}; the vocabulary: {' '.join(toy_scene.VOCAB[1:])}") from None
+        task = toy_scene.parse_instruction(ids, env.cfg, env.colours)
+        if task < 0:
+            raise ValueError(f"{words!r} names no single task of this scene: name one of its "
+                             f"blocks ({', '.join(toy_scene.BLOCK_NAMES[c] for c in env.colours)}) "
+                             f"and one goal ({', '.join(toy_scene.GOAL_NAMES[:env.cfg.n_goals])})")
+        obs, info = env.reset(seed=scene, options={"task": task})
+        # every later observation carries them too
+        env.instruction, obs["instruction"] = ids, ids.copy()
+    frames, done = [env.render()], False
+    while not done:
+        chunk = act(obs[cfg.obs][None], obs["agent"][None], obs["instruction"][None])[0]
+        for a in chunk[:cfg.n_action_steps]:
+            obs, _, term, trunc, info = env.step(a)
+            frames.append(env.render())
+            if (done := term or trunc):
+                break
+    names = env.task_names()
+    cue = names[info["cue_task"]] if info["cue_task"] >= 0 else None
+    done = info["satisfied"]
+    outcome = "did the instructed task" if info["success"] else \
+        "did another task: {} block to {} goal".format(*names[done]) \
+        + (" (the cue's)" if done == info["cue_task"] else "") if done >= 0 else \
+        f"no task done in {len(frames) - 1} steps"
+    side = env.cfg.arena  # the key's positions as fractions of the frame's side (x right, y down)
+    key = dict(goals=[(g, x / side, y / side)
+                      for g, (x, y) in zip(toy_scene.GOAL_NAMES, env.goals)],
+               cue=None if cue is None else (env.cue_pos[0] / side, env.cue_pos[1] / side,
+                                             tuple(c / 255 for c in env.cue_colour)))
+    return dict(frames=frames, info=info, words=toy_scene.detokenize(env.instruction), cue=cue,
+                outcome=outcome, key=key, blocks=[toy_scene.BLOCK_NAMES[c] for c in env.colours])
 
 
 def cue_said(ep: dict) -> str:
@@ -27,7 +83,7 @@ def write_videos(base, methods: list[str], seed: int, out: str, n: int, load_pol
         policy, cfg = load_policy(os.path.join(run_folder(dataclasses.replace(base, mode=m, seed=seed), out),
                                                "checkpoint.pt"))
         for split, i in ((s, i) for s in toy_env.SPLITS for i in range(n)):
-            ep = evaluate.record_episode(policy, cfg, split, episode=i)
+            ep = record_episode(policy, cfg, split, episode=i)
             report.gif([(f"{m}, seed {seed}", ep["frames"], ep["outcome"])], f'"{ep["words"]}"',
                        os.path.join(out, "videos", f"{m}_s{seed}_{split}_{i}.gif"),
                        toy_env.PushEnv.metadata["render_fps"], key=f"split {split}, episode {i}: {cue_said(ep)}")
@@ -49,7 +105,7 @@ def show_episodes(base, methods: list[str], seed: int, out: str, video: int, loa
         rows = []
         for m in pair:
             folder = run_folder(dataclasses.replace(base, mode=m, seed=seed), out)
-            ep = evaluate.record_episode(*load_policy(os.path.join(folder, "checkpoint.pt")), split)
+            ep = record_episode(*load_policy(os.path.join(folder, "checkpoint.pt")), split)
             rows.append((m, ep["frames"], ep["outcome"]))
         what = cue_said(ep) if split.startswith("cf_") else \
             f"regime {base.regime}: the cue {'tells' if base.regime == 'deterministic' else 'does not tell'} the task"

@@ -162,52 +162,6 @@ def test_the_study_skips_what_is_there_and_runs_the_rest(tmp_path, monkeypatch):
     assert claims.pending(runs, results) == []  # every seed there, s1 read as the same run
 
 
-def test_remeasure_adds_the_later_measures_from_the_runs_checkpoint(tmp_path, monkeypatch, capsys):
-    """A result file made before LATER_MEASURES gains them from its run's checkpoint, the same numbers that
-    evaluate gives for those weights on cf_both; the rest of the file is kept; a file without a checkpoint is
-    named and left alone; a checkpoint of other settings is refused."""
-    import torch
-    real = claims.run_config
-    monkeypatch.setattr(claims, "run_config", lambda *a: dataclasses.replace(real(*a), eval_episodes=4))
-    results, runs_dir = str(tmp_path / "study"), str(tmp_path / "runs")
-    old = [record("baseline", 0.0, s, 0.9, 0.5, 0.8) for s in (0, 1)]
-    for rec in old:
-        for k in claims.LATER_MEASURES:
-            del rec["measures"][k]
-        write(results, rec)
-    cfg = claims.run_config("baseline", 0.0, 0)
-    policy = claims.train.make_policy(cfg)
-    os.makedirs(os.path.join(runs_dir, "baseline_rho0_s0"))
-    ck = os.path.join(runs_dir, "baseline_rho0_s0", "checkpoint.pt")
-    torch.save(dict(config=cfg.saved(), model=policy.state_dict(), step=cfg.steps - 1), ck)
-    runs = claims.plan(["baseline"], (0.0,), (0, 1))
-    assert claims.remeasure(runs, runs_dir, results) == []  # a run stopped before its end
-    assert "stopped at step 1499 of 1500" in capsys.readouterr().out
-    torch.save(dict(config=cfg.saved(), model=policy.state_dict(), step=cfg.steps), ck)
-    stored_words = claims.evaluate.rate(claims.evaluate.closed_loop(policy.eval(), cfg, "cf_both"),
-                                        lambda e: e["completed"] == e["task"])
-    old[0]["measures"]["cf_both_words"] = 1.0 - stored_words  # other weights than those evaluated
-    write(results, old[0])
-    assert claims.remeasure(runs, runs_dir, results) == []
-    assert "not the evaluated weights" in capsys.readouterr().out
-    old[0]["measures"]["cf_both_words"] = stored_words
-    write(results, old[0])
-    assert claims.remeasure(runs, runs_dir, results) == [claims.result_path("baseline", 0.0, 0, results)]
-    assert "baseline_rho0_s1.json: no checkpoint" in capsys.readouterr().out
-    got = json.load(open(claims.result_path("baseline", 0.0, 0, results)))
-    want = claims.evaluate.mixed_outcomes(claims.evaluate.closed_loop(policy.eval(), cfg, "cf_both"), cfg.n_goals)
-    assert {k: got["measures"][k] for k in claims.LATER_MEASURES} == want
-    assert {k: v for k, v in got["measures"].items() if k not in want} == old[0]["measures"]
-    assert "cf_both_block_words" not in json.load(open(claims.result_path("baseline", 0.0, 1, results)))["measures"]
-    assert claims.remeasure(runs, runs_dir, results) == []  # nothing left to add
-    other = record("baseline", 0.0, 0, 0.9, 0.5, 0.8)
-    del other["measures"]["cf_both_goal_words"]
-    other["config"] = dict(other["config"], lam=0.5)
-    write(results, other)
-    with pytest.raises(ValueError, match="is a run of other settings"):
-        claims.remeasure(runs, runs_dir, results)
-
-
 def test_the_time_per_run_is_the_median_of_the_result_files():
     runs = [dict(record("baseline", 0.0, s, 0.9, 0.5, 0.8), seconds=dict(data=1.0, train=t, evaluate=9.0))
             for s, t in enumerate((100.0, 300.0, 140.0))]               # totals 110, 310, 150: median 150

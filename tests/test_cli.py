@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from commands import TINY, usage_error
-from machinery import report
+from machinery import flags, report
 import train
 from runconfig import RunConfig
 
@@ -63,7 +63,7 @@ def test_model_id_reads_a_path_as_a_folder_and_org_name_as_a_hub_id(capsys):
          "(a hub id reads 'org/name')")
     os.mkdir("saved")
     for model_id in ("saved", "Qwen/Qwen3-VL-4B-Instruct"):  # accepted; nothing is loaded while parsing
-        args = train.parse_args(["--backbone", "qwen3vl", "--obs", "pixels", "--model-id", model_id, "--resize-to", "64"])
+        args = flags.parse_args(["--backbone", "qwen3vl", "--obs", "pixels", "--model-id", model_id, "--resize-to", "64"])
         assert args.base.model_id == model_id and args.base.resize_to == 64
 
 
@@ -76,7 +76,7 @@ def test_an_unwritable_out_is_refused_before_anything_starts(capsys):
 
 def test_workers_are_capped_at_the_machines_cores(monkeypatch, capsys):
     monkeypatch.setattr(os, "cpu_count", lambda: 3)
-    assert train.parse_args(["--workers", "3"]).workers == 3
+    assert flags.parse_args(["--workers", "3"]).workers == 3
     assert usage_error(["--workers", "4"], capsys) == \
         "train.py: error: --workers must be between 1 and 3 (the cores of this machine), got 4"
     assert usage_error(["--workers", "0"], capsys) == \
@@ -88,30 +88,30 @@ def test_workers_are_capped_at_the_machines_cores(monkeypatch, capsys):
 
 def test_quick_sets_its_budgets_only_where_no_flag_was_given():
     runs = lambda args: [(c.mode, c.seed) for c in args.cfgs]
-    q = train.parse_args(["--quick"])
+    q = flags.parse_args(["--quick"])
     assert (q.base.steps, q.base.n_demos, q.base.eval_episodes, q.base.pretrain_steps) == (60, 40, 8, 100)
     assert runs(q) == [("baseline", 0), ("langforce", 0)]
-    q = train.parse_args(["--quick", "--steps", "5", "--seeds", "3,4", "--eval-episodes", "3"])
+    q = flags.parse_args(["--quick", "--steps", "5", "--seeds", "3,4", "--eval-episodes", "3"])
     assert (q.base.steps, q.base.n_demos, q.base.eval_episodes) == (5, 40, 3)
     assert runs(q) == [("baseline", 3), ("baseline", 4), ("langforce", 3), ("langforce", 4)]
-    q = train.parse_args(["--quick", "--methods", "vision_only", "--n-demos", "7"])
+    q = flags.parse_args(["--quick", "--methods", "vision_only", "--n-demos", "7"])
     assert (q.base.steps, q.base.n_demos) == (60, 7) and runs(q) == [("vision_only", 0)]
 
 
 def test_ambiguous_holds_out_two_phrasings_unless_a_flag_says_otherwise():
     """The main job post-trains on template 0 only (issue 35), so that its evaluation asks for the others."""
-    p = lambda *argv: train.parse_args(list(argv)).base.paraphrase
+    p = lambda *argv: flags.parse_args(list(argv)).base.paraphrase
     assert p("--ambiguous") == 0 and p("--ambiguous", "--quick") == 0
     assert p("--ambiguous", "--paraphrase", "-1") == -1 and p("--ambiguous", "--paraphrase", "2") == 2
     assert p("--quick") == p() == RunConfig().paraphrase == -1
-    out = train.parse_args(["--ambiguous", "--paraphrase", "-1"]).out
+    out = flags.parse_args(["--ambiguous", "--paraphrase", "-1"]).out
     assert out == os.path.join("runs", "ambiguous_paraphrase--1")  # the folder names what differs from the job
 
 
 def test_default_folders_differ_wherever_the_settings_differ():
     """Two commands of the README must not share a results folder (the second would be refused): the default
     --out names every setting in which the runs differ from the defaults, and nothing else."""
-    out = lambda *argv: train.parse_args(list(argv)).out
+    out = lambda *argv: flags.parse_args(list(argv)).out
     assert out("--quick") == os.path.join("runs", "deterministic_quick")
     assert out("--ambiguous") == os.path.join("runs", "ambiguous")
     qwen = out("--backbone", "qwen3vl-tiny", "--obs", "pixels", "--quick")
@@ -125,12 +125,12 @@ def test_default_folders_differ_wherever_the_settings_differ():
 
 def test_help_states_what_quick_sets(capsys):
     with pytest.raises(SystemExit) as e:
-        train.parse_args(["--help"])
+        flags.parse_args(["--help"])
     assert e.value.code == 0
     text = " ".join(capsys.readouterr().out.split()).replace("- ", "-")  # argparse wraps the lines, at hyphens too
     assert ("sets --steps 60, --n-demos 40, --eval-episodes 8, --seeds 0, --methods baseline,langforce, "
             "--pretrain-steps 100, --max-steps 20, except the flags given explicitly") in text
-    assert ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in train.QUICK.items()) in text
+    assert ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in flags.QUICK.items()) in text
 
 
 # -----------------------------------------------------------------------------
@@ -251,4 +251,4 @@ def test_the_command_lines_of_ci_are_valid():
     runs = [words[2:] for words in lines if words[:2] == ["python", "train.py"]]
     assert len(runs) == 2
     for argv in runs:
-        train.parse_args(argv)  # exits with a usage error if CI's run would fail at once
+        flags.parse_args(argv)  # exits with a usage error if CI's run would fail at once

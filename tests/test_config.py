@@ -16,6 +16,7 @@ from runconfig import RunConfig
 from dit import DiTConfig
 from langforce import LangForceConfig
 from tiny_vlm import VLMConfig
+from machinery import flags
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # what the run derives instead of reading a field: from the world, the backbone or the measure
@@ -47,19 +48,19 @@ def test_every_field_of_every_config_the_run_builds_is_a_run_field_or_derived():
     ("--max-steps", "50", lambda c: c.env_config().max_steps == 50),
 ])
 def test_a_flag_reaches_the_config_it_sets(flag, value, built):
-    args = train.parse_args([flag, value, "--methods", "baseline", "--seeds", "0"])
+    args = flags.parse_args([flag, value, "--methods", "baseline", "--seeds", "0"])
     assert built(args.cfgs[0])
 
 
 def test_every_field_is_a_flag_with_help_and_its_default():
-    p = train.build_parser()
-    flags = {a.dest: a for a in p._actions}
+    p = flags.build_parser()
+    actions = {a.dest: a for a in p._actions}
     default = RunConfig()
     for f in dataclasses.fields(RunConfig):
         if f.name in NOT_FLAGS:
             continue
-        assert f.name in flags, f"--{f.name.replace('_', '-')} is missing"
-        assert flags[f.name].help and flags[f.name].default == getattr(default, f.name)
+        assert f.name in actions, f"--{f.name.replace('_', '-')} is missing"
+        assert actions[f.name].help and actions[f.name].default == getattr(default, f.name)
     for a in p._actions:
         assert a.help, f"{a.option_strings} has no help"
     text = p.format_help()
@@ -69,14 +70,14 @@ def test_every_field_is_a_flag_with_help_and_its_default():
 @pytest.mark.slow
 def test_each_flag_parses_its_own_default():
     """The flag of every field takes its default written out, and gives back the same config."""
-    base = train.parse_args(["--methods", "baseline", "--seeds", "0"]).cfgs[0]
+    base = flags.parse_args(["--methods", "baseline", "--seeds", "0"]).cfgs[0]
     for f in dataclasses.fields(RunConfig):
         if f.name in NOT_FLAGS:
             continue
         value = getattr(base, f.name)
         argv = [f"--{'' if value else 'no-'}{f.name.replace('_', '-')}"] if field_type(f) is bool else \
             [f"--{f.name.replace('_', '-')}", str(value)] + (["--regime", base.regime] if f.name == "rho" else [])
-        args = train.parse_args(argv + ["--methods", "baseline", "--seeds", "0"])
+        args = flags.parse_args(argv + ["--methods", "baseline", "--seeds", "0"])
         assert args.cfgs[0] == base, f.name
 
 
@@ -84,14 +85,14 @@ def test_config_file_repeats_a_stored_run_and_flags_still_win(capsys):
     stored = RunConfig(mode="vision_only", seed=3, regime="ambiguous", head_width=32, lr=2e-3, steps=7)
     with open("metrics.json", "w") as fh:
         json.dump(dict(config=stored.saved(), id_success=0.5), fh)
-    args = train.parse_args(["--config", "metrics.json"])
+    args = flags.parse_args(["--config", "metrics.json"])
     assert args.cfgs == [stored]
-    args = train.parse_args(["--config", "metrics.json", "--steps", "9", "--seeds", "0,1"])
+    args = flags.parse_args(["--config", "metrics.json", "--steps", "9", "--seeds", "0,1"])
     assert args.cfgs == [dataclasses.replace(stored, steps=9, seed=s) for s in (0, 1)]
     with open("bad.json", "w") as fh:
         json.dump(dict(config=dict(stored.saved(), warp_drive=1)), fh)
     with pytest.raises(SystemExit) as e:
-        train.parse_args(["--config", "bad.json"])
+        flags.parse_args(["--config", "bad.json"])
     assert e.value.code == 2 and "warp_drive" in capsys.readouterr().err.strip().splitlines()[-1]
 
 

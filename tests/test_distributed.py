@@ -24,7 +24,7 @@ import torch.multiprocessing as mp
 
 from commands import usage_error
 import runconfig
-from machinery import distributed
+from machinery import distributed, flags
 from machinery import folders
 import train
 from evaluate import all_measures
@@ -260,7 +260,7 @@ def under_torchrun(monkeypatch, tmp_path):
 
 def test_a_global_batch_that_the_ranks_cannot_share_is_refused(under_torchrun, capsys):
     assert "--batch-size 64 is the global batch and must split into 3 equal shares" in usage_error([], capsys)
-    assert train.parse_args(["--batch-size", "66"]).workers == 1
+    assert flags.parse_args(["--batch-size", "66"]).workers == 1
 
 
 def test_workers_beside_torchrun_are_refused(under_torchrun, capsys):
@@ -272,7 +272,7 @@ def test_the_shortcut_gate_is_refused_under_torchrun_where_each_rank_would_keep_
     assert "--shortcut-gate keeps a running mean of the instruction NLL per process" in \
         usage_error(["--batch-size", "66", "--shortcut-gate"], capsys)
     monkeypatch.delenv("RANK")  # without torchrun: one process, one statistic
-    assert train.parse_args(["--shortcut-gate"]).base.shortcut_gate
+    assert flags.parse_args(["--shortcut-gate"]).base.shortcut_gate
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a machine without CUDA")

@@ -14,7 +14,7 @@ from commands import TINY, usage_error
 import pretrain
 import toy_data
 import train
-from machinery import folders
+from machinery import flags, folders
 from runconfig import RunConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -190,7 +190,7 @@ def test_a_stored_config_with_unknown_or_missing_keys_loads_with_a_warning_namin
         runconfig.from_stored(stored | dict(lr=-1.0), "r/checkpoint.pt")
     json.dump(dict(config=stored), open("m.json", "w"))
     with pytest.warns(UserWarning, match="^--config m.json lacks ema: those take the flags' defaults$"):
-        assert train.parse_args(["--config", "m.json"]).base == RunConfig(lr=0.002)
+        assert flags.parse_args(["--config", "m.json"]).base == RunConfig(lr=0.002)
 
 
 # -----------------------------------------------------------------------------

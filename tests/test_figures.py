@@ -10,7 +10,7 @@ import pytest
 matplotlib.use("Agg")
 import matplotlib.figure  # noqa: E402
 
-from machinery import report  # noqa: E402
+from machinery import report, videos  # noqa: E402
 from runconfig import RunConfig
 import toy_env  # noqa: E402
 import toy_scene  # noqa: E402
@@ -123,11 +123,10 @@ def mirrored(cfg, split, task_of):
 @pytest.mark.parametrize("follows", ["words", "cue", "nothing"])
 def test_record_episode_says_which_task_was_done(follows, monkeypatch):
     import evaluate
-    import train
     cfg = RunConfig(mode="baseline")
     task_of = dict(words=lambda env: env.task, cue=lambda env: env.cue_task, nothing=lambda env: None)[follows]
     monkeypatch.setattr(evaluate, "policy_fn", lambda policy, seed: mirrored(cfg, "cf_both", task_of))
-    ep = evaluate.record_episode(None, cfg, "cf_both")
+    ep = videos.record_episode(None, cfg, "cf_both")
     names = toy_scene.task_names(cfg.env_config("cf_both"))
     want = {"words": "did the instructed task",
             "cue": "did another task: {} block to {} goal (the cue's)".format(*names[ep["info"]["cue_task"]]),
@@ -136,7 +135,6 @@ def test_record_episode_says_which_task_was_done(follows, monkeypatch):
 
 
 def test_record_episode_says_where_the_goals_are():
-    import train
     cfg = RunConfig(mode="baseline")
     ep = evaluate_episode(cfg)
     assert [g for g, _, _ in ep["key"]["goals"]] == toy_scene.GOAL_NAMES[:cfg.n_goals]
@@ -150,6 +148,5 @@ def test_record_episode_says_where_the_goals_are():
 
 
 def evaluate_episode(cfg):
-    import evaluate
     import train
-    return evaluate.record_episode(train.make_policy(cfg).eval(), cfg, "cf_both")
+    return videos.record_episode(train.make_policy(cfg).eval(), cfg, "cf_both")

@@ -17,6 +17,7 @@ import toy_env
 import toy_scene
 import train
 from runconfig import RunConfig
+from machinery import flags
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORLD = toy_env.EnvConfig(regime="ambiguous")
@@ -77,6 +78,7 @@ def test_the_readout_fit_recovers_a_linear_map():
 
 
 def test_the_language_floor_is_log_templates_times_tasks_per_instruction():
+    torch.manual_seed(0)  # the untrained LM's NLL below varies by 0.1 with its init (2.95-3.05 over seeds)
     backbone = train.make_backbone(RunConfig())
     m = evaluate.kept_measures(backbone, RunConfig(regime="ambiguous"), n_scenes=30)
     instr = toy_data.free_instructions(WORLD, 30, np.random.default_rng(toy_data.SEEDS["probe_test"]))
@@ -141,4 +143,4 @@ def test_pretraining_is_the_default_of_the_stand_in_and_skipped_for_a_qwen3vl():
     assert RunConfig().pretrain and train.pretrains(RunConfig())
     assert not train.pretrains(RunConfig(pretrain=False))
     assert not train.pretrains(RunConfig(backbone="qwen3vl-tiny", obs="pixels"))
-    assert train.parse_args(["--no-pretrain"]).base.pretrain is False
+    assert flags.parse_args(["--no-pretrain"]).base.pretrain is False

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from machinery import report
+from machinery import flags, report
 import pretrain
 import toy_scene
 import train
@@ -104,7 +104,7 @@ def test_the_t_quantile_holds_at_other_levels():
                                          (["--seeds", "a,b"], "a,b"), (["--ambiguous", "--rho", "0.1"], "exclusive")])
 def test_bad_flags_name_the_bad_value(argv, needle, capsys):
     with pytest.raises(SystemExit):
-        train.parse_args(argv)
+        flags.parse_args(argv)
     assert needle in capsys.readouterr().err
 
 

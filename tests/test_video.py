@@ -9,7 +9,7 @@ from PIL import Image, ImageSequence
 
 import evaluate
 from ecosystem import lerobot_format
-from machinery import folders, report, videos
+from machinery import flags, folders, report, videos
 import toy_data
 import toy_env
 import train
@@ -29,17 +29,17 @@ def policy():
 
 def test_record_episode_i_starts_on_closed_loops_scene_i_and_runs_as_the_rollout(policy):
     for i in (0, 2):
-        ep = evaluate.record_episode(policy, CFG, "train", episode=i)
+        ep = videos.record_episode(policy, CFG, "train", episode=i)
         env = toy_env.PushEnv(CFG.env_config("train"), render_mode="rgb_array")
         env.reset(seed=toy_data.eval_seeds(0, 3)[i])
         assert np.array_equal(ep["frames"][0], env.render()) and ep["words"] == env.task_description
     # episode 0, alone with closed_loop's noise seed: as long as the batched rollout of that scene alone
     ref = evaluate.rollout(evaluate.policy_fn(policy, seed=toy_data.SEEDS["closed_loop_noise"]), CFG.env_config("train"),
                            n_episodes=1, n_action_steps=CFG.n_action_steps, obs=CFG.obs)[0]
-    ep = evaluate.record_episode(policy, CFG, "train")
+    ep = videos.record_episode(policy, CFG, "train")
     assert len(ep["frames"]) - 1 == ref["steps"] and ep["info"]["success"] == ref["success"]
     with pytest.raises(ValueError, match="episode=-1"):
-        evaluate.record_episode(policy, CFG, "train", episode=-1)
+        videos.record_episode(policy, CFG, "train", episode=-1)
 
 
 def test_the_gif_holds_every_frame_side_by_side_at_the_envs_fps(tmp_path):
@@ -81,4 +81,4 @@ def test_video_writes_n_episodes_of_every_split_for_each_method():
                               for s in toy_env.SPLITS)
         frames, times = lerobot_format.read_mp4(mp4s[0])
         assert frames.shape[1:] == (64, 64, 3) and np.allclose(times, np.arange(len(frames)) / 10)
-    assert train.parse_args(["--video", "2", "--out", out]).video == 2
+    assert flags.parse_args(["--video", "2", "--out", out]).video == 2
