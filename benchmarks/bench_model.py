@@ -36,7 +36,8 @@ sys.path.insert(0, ROOT)
 import toy_scene  # noqa: E402
 from langforce import MODES, LangForceConfig, LangForcePolicy  # noqa: E402
 from tiny_vlm import TinyVLM  # noqa: E402
-from train import RunConfig, head_config, vlm_config  # noqa: E402
+from runconfig import RunConfig  # noqa: E402
+from train import head_config, vlm_config  # noqa: E402
 
 ARMS = MODES + ("langforce-2pass",)
 L = toy_scene.MAX_INSTR_LEN  # 12 instruction slots, 5 to 12 real words

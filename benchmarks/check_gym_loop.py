@@ -21,10 +21,10 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import toy_data  # noqa: E402
-import toy_env  # noqa: E402
 from evaluate import policy_fn, rollout  # noqa: E402
 from toy_data import to_model_inputs  # noqa: E402
-from train import RunConfig, load_policy  # noqa: E402
+from runconfig import RunConfig  # noqa: E402
+from train import load_policy  # noqa: E402
 
 UNUSED_BASE = toy_data.SEEDS["gym_loop_check"]  # a base seed of toy_data.eval_seeds that no measure uses
 

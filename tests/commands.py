@@ -2,7 +2,6 @@
 of a refused command line."""
 import pytest
 
-import train
 from machinery import flags
 
 # the smallest budget that runs the whole path; lr and cue strength given, as the resume tests change them

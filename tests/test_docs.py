@@ -5,13 +5,11 @@ import re
 
 import pytest
 
-import runconfig
 import dit
-import evaluate
 import langforce
 import queries
+import runconfig
 import tiny_vlm
-import train
 from runconfig import RunConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -91,7 +89,7 @@ def test_install_md_says_where_to_stand():
 def test_the_results_quote_the_claims_studys_constants():
     import claims
     text = " ".join(open(os.path.join(ROOT, "docs", "results", "README.md")).read().split())
-    assert f"`BUDGET`: {claims.RunConfig().steps} steps a run" in text
+    assert f"`BUDGET`: {RunConfig().steps} steps a run" in text
     assert f"`RHOS` = {', '.join(f'{r:g}' for r in claims.RHOS)}," in text
     assert f"`FIRST_SEEDS` = {len(claims.FIRST_SEEDS)} seeds to start with" in text
 

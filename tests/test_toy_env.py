@@ -94,6 +94,7 @@ def test_same_seed_same_actions_bit_identical():
     actions = np.random.default_rng(0).uniform(-1, 1, (60, 2)).astype(np.float32)
     a, b = PushEnv(replace(CFG, max_steps=1000)), PushEnv(replace(CFG, max_steps=1000))
     oa, ob = a.reset(seed=7)[0], b.reset(seed=7)[0]
+    assert all(oa[k].tobytes() == ob[k].tobytes() for k in oa)
     for (o1, *_), (o2, *_) in zip(rollout(a, actions), rollout(b, actions)):
         for k in o1:
             assert o1[k].tobytes() == o2[k].tobytes()

@@ -156,7 +156,7 @@ def test_eval_every_gives_a_curve_point_at_each_multiple_whatever_log_every():
     log = torch.load("runs/curve/checkpoint.pt", weights_only=True)["log"]
     assert [e["step"] for e in log if "id_success" in e] == [3, 6]
     assert [e["step"] for e in log] == [2, 3, 4, 6]
-    flat = train.train_policy(dataclasses.replace(cfg, eval_every=0), "runs/flat", log_every=1, ckpt_every=100)
+    train.train_policy(dataclasses.replace(cfg, eval_every=0), "runs/flat", log_every=1, ckpt_every=100)
     per_step = [e["fm_post"] for e in torch.load("runs/flat/checkpoint.pt", weights_only=True)["log"]]
     spans = [(0, 2), (2, 3), (3, 4), (4, 6)]
     for e, (a, b) in zip(log, spans):
