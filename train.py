@@ -386,35 +386,39 @@ def run_all(cfgs: list[RunConfig], out_dir: str, resume: bool, workers: int = 2,
 
 def main(argv=None):
     args = parse_args(argv, __doc__.split("\n\n")[0])
-    distributed.setup(args.base.device)  # joins the torchrun job, if any
     data_dir = os.environ.get(toy_data.DATA_DIR)
     os.environ[toy_data.DATA_DIR] = args.data_dir  # read here and by the spawned workers
     try:
-        if not distributed.current().main:
-            return run_main(args)
-        # the folder is this command's until it ends; checked again under the lock (a command may
-        # have written it since the flags were read)
-        try:
-            with folders.Lock(args.out):
-                if not args.resume:
-                    jobs = [(c.saved(), folders.run_folder(c, args.out)) for c in args.cfgs]
-                    folders.refuse_other_results(jobs, overwrite=args.overwrite)
-                return run_main(args)
-        except (folders.FolderError, pool.RunFault) as e:
-            sys.exit(f"train.py: error: {e}")
-        except pool.Interrupted as e:  # the lock is released: the --resume line can run at once
-            given = [a for a in (sys.argv[1:] if argv is None else argv)
-                     if a not in ("--resume", "--overwrite")]
-            print(f"interrupted: {e}\n"
-                  f"to continue: python train.py {shlex.join(given + ['--resume'])}",
-                  file=sys.stderr, flush=True)
-            return 130
+        with distributed.joined(args.base.device):  # the torchrun job, if any
+            return main_rank(args, argv)
     finally:
-        distributed.teardown()
         if data_dir is None:
             os.environ.pop(toy_data.DATA_DIR, None)
         else:
             os.environ[toy_data.DATA_DIR] = data_dir
+
+
+def main_rank(args, argv) -> int | None:
+    """The command on this rank: rank 0 holds the results folder's lock while the runs go."""
+    if not distributed.current().main:
+        return run_main(args)
+    # the folder is this command's until it ends; checked again under the lock (a command may
+    # have written it since the flags were read)
+    try:
+        with folders.Lock(args.out):
+            if not args.resume:
+                jobs = [(c.saved(), folders.run_folder(c, args.out)) for c in args.cfgs]
+                folders.refuse_other_results(jobs, overwrite=args.overwrite)
+            return run_main(args)
+    except (folders.FolderError, pool.RunFault) as e:
+        sys.exit(f"train.py: error: {e}")
+    except pool.Interrupted as e:  # the lock is released: the --resume line can run at once
+        given = [a for a in (sys.argv[1:] if argv is None else argv)
+                 if a not in ("--resume", "--overwrite")]
+        print(f"interrupted: {e}\n"
+              f"to continue: python train.py {shlex.join(given + ['--resume'])}",
+              file=sys.stderr, flush=True)
+        return 130
 
 
 def run_main(args) -> int | None:

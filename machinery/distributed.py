@@ -31,6 +31,7 @@ NOTE (deviations):
 """
 
 import contextlib
+import gc
 import os
 from dataclasses import dataclass
 
@@ -134,9 +135,35 @@ def current() -> Dist:
     return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)))
 
 
-def teardown() -> None:
-    if dist.is_initialized():
-        dist.destroy_process_group()
+def teardown(clean: bool = True) -> None:
+    """Leave the torchrun job: on a clean exit every rank first waits for the others (rank 0 may still be
+    writing its report), then the process group goes while the interpreter is whole.
+
+    NOTE: why the collections. FSDP2's modules and hooks hold one another in reference cycles, and through
+    them the process group and the gloo work they last waited on; left to the interpreter's shutdown, a gloo
+    worker thread can drop the last reference to a tensor after Python is finalised, take the GIL, and the
+    thread's forced exit aborts the process ("terminate called without an active exception"). Collecting
+    the cycles before and after the group is destroyed frees all of it while Python still runs."""
+    if not dist.is_initialized():
+        return
+    if clean:
+        dist.barrier()
+    gc.collect()
+    dist.destroy_process_group()
+    gc.collect()
+
+
+@contextlib.contextmanager
+def joined(device: str):
+    """`setup`, the block, `teardown`: without the barrier when the block raised, since the other ranks may
+    never reach it."""
+    d = setup(device)
+    try:
+        yield d
+    except BaseException:
+        teardown(clean=False)
+        raise
+    teardown()
 
 
 def barrier() -> None:

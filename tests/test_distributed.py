@@ -14,6 +14,7 @@ from that recipe with a plain AdamW, not from train.py's loop.
 What would fail: gradients not averaged (each rank steps on its own share), overlapping shares (every rank
 the same block), every rank on the same stream, or a rank's stream not restored on --resume.
 """
+import dataclasses
 import os
 import shutil
 import socket
@@ -44,12 +45,9 @@ def _rank(rank: int, port: int, cwd: str, jobs: list) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(WORLD),
                       LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
-    distributed.setup("cpu")
-    try:
+    with distributed.joined("cpu"):
         for fn, args, kw in jobs:
             getattr(train, fn)(*args, **kw)
-    finally:
-        distributed.teardown()
 
 
 def spawn(cwd, jobs) -> None:
@@ -176,7 +174,7 @@ def test_fsdp2_on_two_gloo_ranks_trains_what_one_process_trains(tmp_path, monkey
 @pytest.mark.slow
 @pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the tiny Qwen3-VL needs transformers")
 def test_fsdp2_with_bf16_computes_the_layers_in_bf16_and_keeps_float32_weights(tmp_path, monkeypatch):
-    cfg = train.dataclasses.replace(FSDP_CFG, steps=1, bf16=True)
+    cfg = dataclasses.replace(FSDP_CFG, steps=1, bf16=True)
     spawn(tmp_path, [("train_policy", (cfg, "runs/bf16"), {})])
     monkeypatch.chdir(tmp_path)
     mixed, start = stored("runs/bf16")["model"], train.make_policy(cfg).state_dict()
