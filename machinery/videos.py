@@ -96,14 +96,15 @@ def write_videos(base, methods: list[str], seed: int, out: str, n: int, load_pol
 
 
 def show_episodes(base, methods: list[str], seed: int, out: str, video: int, load_policy) -> None:
-    """The filmstrip of one scene for the pair of methods that shows the regime's point (the collapse on
-    ambiguous scenes, where the words are all there is; the shortcut on counterfactual ones), as a GIF too
-    with --video, then --video's GIFs of every method."""
-    pair, split = (("baseline", "vision_only"), "train") if base.regime == "ambiguous" else \
+    """The filmstrip of one scene for the methods that show the regime's point (the collapse on ambiguous
+    scenes, where the words are all there is: the baseline, LangForce and vision-only; the shortcut on
+    counterfactual ones), as a GIF too with --video, then --video's GIFs of every method."""
+    shown, split = (("baseline", "langforce", "vision_only"), "train") if base.regime == "ambiguous" else \
         (("baseline", "langforce"), "cf_both")
-    if set(pair) <= set(methods):
+    shown = [m for m in shown if m in methods]
+    if len(shown) > 1:
         rows = []
-        for m in pair:
+        for m in shown:
             folder = run_folder(dataclasses.replace(base, mode=m, seed=seed), out)
             ep = record_episode(*load_policy(os.path.join(folder, "checkpoint.pt")), split)
             rows.append((m, ep["frames"], ep["outcome"]))
