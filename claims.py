@@ -44,7 +44,7 @@ import evaluate
 import pretrain
 import train
 from machinery import flags, folders, pool, report, study, study_report
-from machinery.study import commit_file, parse_seeds, result_record
+from machinery.study import commit_file, result_record
 from runconfig import RunConfig
 
 # the grounded backbone: whatever pretrain.py gives `pretrain`
@@ -432,29 +432,16 @@ def main(argv=None):
                    help=f"seeds, e.g. 0-7 or 0,2 (default {FIRST_SEEDS[0]}-{FIRST_SEEDS[-1]})")
     p.add_argument("--report", action="store_true",
                    help="only write docs/results/claims.md from the result files")
-    p.add_argument("--dry-run", action="store_true",
-                   help="list the runs asked for, done or to run, and stop")
-    p.add_argument("--commit", action="store_true",
-                   help="git-commit each result file as its run finishes")
+    study.add_run_flags(p)
     p.add_argument("--calibrate", action="store_true",
                    help="only calibrate the cue against the words")
     p.add_argument("--cue-kind", default=WORLD["cue_kind"], help="the world of --calibrate")
     p.add_argument("--out", default=None,
                    help="--calibrate's output directory (default runs/calibration)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="parallel one-thread processes, at most the machine's cores "
-                        "(default: 2 where there are 2)")
     args = p.parse_args(argv)
     flags.check_workers(p, args.workers)
     try:
-        arms = args.arms.split(",") if args.arms else None
-        for arm in arms or ():
-            run_config(arm, 0.0, 0)
-        rhos = tuple(float(r) for r in args.rho.split(",")) if args.rho else None
-        for rho in rhos or ():
-            run_config("baseline", rho, 0)  # refused here if rho is not a fraction
-        runs = plan(arms, rhos, parse_seeds(args.seeds) if args.seeds else None)
-        todo = pending(runs)
+        runs, todo = study.runs_asked(args, run_config, plan, pending, 0.0)
     except ValueError as e:
         p.error(str(e))
     torch.set_num_threads(1)

@@ -341,24 +341,11 @@ def main(argv=None):
                    help=f"seeds, e.g. 0-7 or 0,2 (default {FIRST_SEEDS[0]}-{FIRST_SEEDS[-1]})")
     p.add_argument("--report", action="store_true",
                    help=f"only write {REPORT} from the result files")
-    p.add_argument("--dry-run", action="store_true",
-                   help="list the runs asked for, done or to run, and stop")
-    p.add_argument("--commit", action="store_true",
-                   help="git-commit each result file as its run finishes")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                   help="parallel one-thread processes, at most the machine's cores "
-                        "(default: 2 where there are 2)")
+    study.add_run_flags(p)
     args = p.parse_args(argv)
     flags.check_workers(p, args.workers)
     try:
-        arms = args.arms.split(",") if args.arms else None
-        for arm in arms or ():
-            run_config(arm, RHOS[0], 0)
-        rhos = tuple(float(r) for r in args.rho.split(",")) if args.rho else None
-        for rho in rhos or ():
-            run_config("baseline", rho, 0)  # refused here if rho is not a fraction
-        runs = plan(arms, rhos, study.parse_seeds(args.seeds) if args.seeds else None)
-        todo = pending(runs)
+        runs, todo = study.runs_asked(args, run_config, plan, pending, RHOS[0])
     except ValueError as e:
         p.error(str(e))
     torch.set_num_threads(1)

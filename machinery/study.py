@@ -75,6 +75,30 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return tuple(seeds)
 
 
+def add_run_flags(p) -> None:
+    """The flags of a study's command line beside its arms, rhos and seeds."""
+    p.add_argument("--dry-run", action="store_true",
+                   help="list the runs asked for, done or to run, and stop")
+    p.add_argument("--commit", action="store_true",
+                   help="git-commit each result file as its run finishes")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="parallel one-thread processes, at most the machine's cores "
+                        "(default: 2 where there are 2)")
+
+
+def runs_asked(args, run_config, plan, pending, first_rho: float) -> tuple[list, list]:
+    """The runs that --arms, --rho and --seeds ask for, and those of them not yet run; an unknown arm or a
+    rho that is not a fraction raises ValueError (from `run_config`) before anything runs."""
+    arms = args.arms.split(",") if args.arms else None
+    for arm in arms or ():
+        run_config(arm, first_rho, 0)
+    rhos = tuple(float(r) for r in args.rho.split(",")) if args.rho else None
+    for rho in rhos or ():
+        run_config("baseline", rho, 0)
+    runs = plan(arms, rhos, parse_seeds(args.seeds) if args.seeds else None)
+    return runs, pending(runs)
+
+
 def median_seconds(records: list[dict], arms) -> str:
     """The measured time of one run, per arm: the median over its result files of their "seconds" (data,
     training and evaluation; one thread, the other core busy with another run, or with more)."""

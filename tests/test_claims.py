@@ -8,7 +8,7 @@ import os
 import pytest
 
 import claims
-from machinery import report, study_report
+from machinery import report, study, study_report
 
 
 def test_workers_are_capped_at_the_machines_cores(capsys, monkeypatch):
@@ -125,9 +125,9 @@ def test_the_plan_is_in_the_preregistered_order():
     assert [r for r in runs if r[1] > 0] == [(a, rho, s) for rho in (0.1, 0.3) for a in claims.SWEEP_ARMS
                                              for s in (0, 1)]
     assert claims.plan(["cfg_null"], (0.3,), (5,)) == [("cfg_null", 0.3, 5)]
-    assert claims.parse_seeds("0-2,7") == (0, 1, 2, 7)
+    assert study.parse_seeds("0-2,7") == (0, 1, 2, 7)
     with pytest.raises(ValueError, match="'3-1'"):
-        claims.parse_seeds("3-1")
+        study.parse_seeds("3-1")
 
 
 def test_the_study_skips_what_is_there_and_runs_the_rest(tmp_path, monkeypatch):
