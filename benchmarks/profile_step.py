@@ -23,6 +23,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_model import ATTENTION_FLOPS, build, matmul_peak, median, step_fn  # noqa: E402
+from langforce import MODES  # noqa: E402  (bench_model put the repository on the path)
 
 # (class, name fragments of the ATen ops in it); an op's class is the first whose fragment its name holds
 CLASSES = (
@@ -113,6 +114,9 @@ def main(argv=None):
     for flag in ("batch", "steps", "threads"):
         if getattr(args, flag) < 1:
             p.error(f"--{flag} must be >= 1, got {getattr(args, flag)}")
+    for mode in args.modes.split(","):
+        if mode not in MODES:
+            p.error(f"--modes: {mode!r} is not a mode; one of {', '.join(MODES)}")
     torch.set_num_threads(args.threads)
     peak = matmul_peak()
     print(f"threads {args.threads}, batch {args.batch}; fp32 matmul peak (1024 x 1024 torch.mm) "

@@ -228,6 +228,24 @@ def test_bench_model_refuses_empty_budgets(argv, message, capsys):
     assert usage_error(argv, capsys, parse=load_bench("bench_model").main) == f"bench_model.py: error: {message}"
 
 
+@pytest.mark.parametrize("argv, message", [(["--steps", "0"], "--steps must be >= 1, got 0"),
+                                           (["--modes", "baseline,ours"], "--modes: 'ours' is not a mode; one of ")])
+def test_profile_step_refuses_empty_budgets_and_unknown_modes(argv, message, capsys):
+    assert usage_error(argv, capsys, parse=load_bench("profile_step").main).startswith(
+        f"profile_step.py: error: {message}")
+
+
+def test_the_profiles_flops_all_fall_in_the_matmul_and_attention_classes():
+    """Every FLOP the counter finds in a LangForce step is put in a class that a FLOP rate is read for, and
+    none is lost: the classes' sum is the step's total as bench_model counts it."""
+    profile_step, bench_model = load_bench("profile_step"), load_bench("bench_model")
+    policy, batch = bench_model.build("main", "langforce", 4)
+    step = bench_model.step_fn(policy, batch)
+    by_class = profile_step.flops_by_class(step)
+    assert set(by_class) == {"matmul", "attention"}
+    assert sum(by_class.values()) == bench_model.count(step)
+
+
 def test_bench_env_shows_progress_at_once_even_through_a_pipe(monkeypatch):
     """Through a pipe, stdout is block-buffered: unless the script asks for line buffering, its header
     would reach the reader only at exit, minutes later. Here stdout is such a buffered stream, and the
