@@ -21,7 +21,7 @@ sampling noise, so that the same seed gives the same number:
    1/n each.
 3. Task choice, open loop (`task_choice`, `choice_<split>_words`, `choice_cf_*_scene`): the first
    sampled chunk a^ of each scene against the expert's first chunks a*_t of every task t
-   (`expert_chunk`),
+   (`expert_chunk`; `expert_chunks` keeps a split's for the process),
      d_t = mean_(k, i) (a^_ki - a*_t,ki)^2,
      words = mean over scenes and tasks t' != task, where |a*_task - a*_t'|^2 > min_gap,
              of 1[d_task < d_t'],
@@ -63,6 +63,7 @@ file imports the method's interface and the world, never train.py.
 
 import copy
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -103,6 +104,17 @@ def expert_chunk(env, seed: int, task: int, T: int) -> np.ndarray:
                 chunk[k + 1:] = chunk[k]
             break
     return chunk
+
+
+@functools.lru_cache(maxsize=64)
+def expert_chunks(env_cfg: "toy_env.EnvConfig", seeds: tuple[int, ...], T: int) -> np.ndarray:
+    """`expert_chunk` for every task of every scene of `seeds`, (n_scenes, n_tasks, T, 2), read-only.
+    NOTE: kept for the process: they are the same for every policy evaluated on these scenes, and a pool
+    worker evaluates one run after another (the physics of 4 tasks x 100 scenes a split, each time)."""
+    env = toy_env.PushEnv(env_cfg)
+    chunks = np.stack([[expert_chunk(env, s, t, T) for t in range(env_cfg.n_tasks)] for s in seeds])
+    chunks.setflags(write=False)
+    return chunks
 
 
 # -----------------------------------------------------------------------------
@@ -206,10 +218,9 @@ def task_choice(act, cfg: EvalConfig, split: str, seed: int = SEEDS["closed_loop
     chunks = act(np.stack([o[cfg.obs] for o in obs]), np.stack([o["agent"] for o in obs]),
                  np.stack([o["instruction"] for o in obs]))  # act: the batched policy (policy_fn)
     words, scene = [], []
-    for (_, info), s, chunk in zip(first, seeds, chunks):
-        experts = np.stack([expert_chunk(env, s, t, cfg.horizon)
-                            for t in range(env_cfg.n_tasks)])                       # (n, T, 2)
-        experts, chunk = experts * scale, chunk * scale
+    every = expert_chunks(env_cfg, tuple(int(s) for s in seeds), cfg.horizon)      # (scenes, n, T, 2)
+    for (_, info), experts, chunk in zip(first, every, chunks):
+        experts, chunk = experts * scale, chunk * scale                            # (n, T, 2), (T, 2)
         dist = ((experts - chunk) ** 2).mean((1, 2))                                # (n,)
         task, cue = info["task"], info["cue_task"]
         for other in range(env_cfg.n_tasks):

@@ -6,7 +6,7 @@ import toy_data
 import toy_env
 import toy_scene
 from runconfig import EvalConfig, RunConfig
-from evaluate import expert_chunk, rollout, task_choice
+from evaluate import expert_chunk, expert_chunks, rollout, task_choice
 from toy_data import eval_seeds, expert_action
 from toy_env import EnvConfig, PushEnv
 from toy_scene import PAD_ID, parse_instruction
@@ -25,6 +25,22 @@ def test_task_choice_scores_an_oracle_that_follows_the_words_or_the_scene(follow
         assert got["choice_cf_both_words"] == 1.0 and got["choice_cf_both_scene"] == 0.0
     else:
         assert got["choice_cf_both_scene"] == 1.0 and got["choice_cf_both_words"] < 0.5
+
+
+def test_the_kept_expert_chunks_are_a_fresh_envs_chunks_scene_by_scene_and_cannot_be_written():
+    """What task_choice reads from the process's store is what the expert does on a world that has run
+    nothing before, every task of every scene, whichever split filled the store first."""
+    cfg = EvalConfig(regime="ambiguous", eval_episodes=3)
+    expert_chunks(cfg.env_config("cf_goal"), (5, 6), cfg.horizon)  # another split's entry first
+    env_cfg = cfg.env_config("cf_both")
+    seeds = tuple(int(s) for s in toy_data.eval_seeds(0, cfg.eval_episodes))
+    kept = expert_chunks(env_cfg, seeds, cfg.horizon)
+    for i, s in enumerate(seeds):
+        for t in range(env_cfg.n_tasks):
+            np.testing.assert_array_equal(kept[i, t], expert_chunk(toy_env.PushEnv(env_cfg), s, t, cfg.horizon))
+    assert expert_chunks(env_cfg, seeds, cfg.horizon) is kept
+    with pytest.raises(ValueError, match="read-only"):
+        kept[0, 0, 0, 0] = 1.0
 
 
 def test_bad_config_names_the_bad_value():
