@@ -99,7 +99,7 @@ def test_quick_sets_its_budgets_only_where_no_flag_was_given():
 
 
 def test_ambiguous_holds_out_two_phrasings_unless_a_flag_says_otherwise():
-    """The main job post-trains on template 0 only (issue 35), so that its evaluation asks for the others."""
+    """The main job post-trains on template 0 only, so that its evaluation asks for the others."""
     p = lambda *argv: flags.parse_args(list(argv)).base.paraphrase
     assert p("--ambiguous") == 0 and p("--ambiguous", "--quick") == 0
     assert p("--ambiguous", "--paraphrase", "-1") == -1 and p("--ambiguous", "--paraphrase", "2") == 2

@@ -56,7 +56,7 @@ def test_lerobots_check_finds_the_words_on_the_plugins_world_and_not_on_the_plai
     assert all(isinstance(w, str) and toy_scene.template_of(toy_scene.encode_instruction(w)) >= 0 for w in words)
     plain = make_env_as_lerobot("LangForcePush-v0", 3, **KW)
     plain.reset(seed=seeds)
-    assert task_as_lerobot(plain) == ["", "", ""]  # the blank instruction LeRobot hands on (issue 38)
+    assert task_as_lerobot(plain) == ["", "", ""]  # the blank instruction LeRobot hands on
     env = make_env_as_lerobot(gym_langforce.ENV_ID, 3, **KW)
     env.reset(seed=seeds)
     assert task_as_lerobot(env) == words

@@ -165,7 +165,7 @@ def test_eval_every_gives_a_curve_point_at_each_multiple_whatever_log_every():
 
 @pytest.mark.slow  # the pretraining draws its 4096 scenes
 def test_train_policy_starts_from_the_pretrained_backbone_whenever_the_config_says_so():
-    """cfg.pretrain alone decides (issue 36): the backbone after one step at a negligible rate is the cached
+    """cfg.pretrain alone decides: the backbone after one step at a negligible rate is the cached
     pretrained one, read back from its file here; with pretrain=False it is the seed's fresh init."""
     cfg = dataclasses.replace(TINY, mode="baseline", pretrain=True, pretrain_steps=3, steps=1,
                               backbone_lr=1e-12, ema=0.0)

@@ -1,4 +1,4 @@
-"""try_policy.py: a trained policy acts on the words a user types (issue 35), and refuses words it cannot."""
+"""try_policy.py: a trained policy acts on the words a user types, and refuses words it cannot."""
 import numpy as np
 import pytest
 from PIL import Image
