@@ -6,11 +6,12 @@ the FLOPs of each class and this machine's fp32 matmul peak (prints figures; not
 Per mode: the policy and seeded random batch of `bench_model.build("main", mode, 64)` (the main job's
 policy, batch 64), a few warm-up steps, then the median wall time of `--steps` steps (loss, backward,
 AdamW: `bench_model.step_fn`) without the profiler, then the same steps under torch.profiler. The profile's
-ATen ops are grouped into classes by name (`CLASSES`, first match wins) and each class's self CPU time per
-profiled step (its share: of the profiled step's wall time, which holds the profiler's cost) is set against the FLOPs that torch.utils.flop_counter counts for its ops (matmuls and attention; an
-elementwise op counts 0, so its GFLOP/s is blank). "outside ATen" is the profiled step's wall time less every op's self
-time: Python, the autograd engine's bookkeeping, dispatch and the profiler's own cost (an upper figure).
-The GFLOP/s of a class is its counted FLOPs over its profiled self time. A figure taken beside another job is not a timing of the step alone: say so.
+ATen ops are grouped into classes by name (`CLASSES`, first match wins). A class's share is its self CPU
+time over the profiled step's wall time (which holds the profiler's own cost); its GFLOP/s, the FLOPs that
+torch.utils.flop_counter counts for its ops (matmuls and attention; an elementwise op counts 0, so its rate
+is blank) over that self time. "outside ATen" is the profiled step's wall time less every op's self time:
+Python, the autograd engine's bookkeeping, dispatch and the profiler's cost (an upper figure). A figure
+taken beside another job is not a timing of the step alone: say so.
 """
 import argparse
 import os

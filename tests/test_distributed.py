@@ -14,6 +14,7 @@ from that recipe with a plain AdamW, not from train.py's loop.
 What would fail: gradients not averaged (each rank steps on its own share), overlapping shares (every rank
 the same block), every rank on the same stream, or a rank's stream not restored on --resume.
 """
+import contextlib
 import dataclasses
 import os
 import shutil
@@ -254,6 +255,28 @@ def under_torchrun(monkeypatch, tmp_path):
     monkeypatch.setenv("RANK", "0")
     monkeypatch.setenv("WORLD_SIZE", "3")
     monkeypatch.setenv("LOCAL_RANK", "0")
+
+
+@pytest.mark.parametrize("raised", [False, True])
+def test_joined_waits_for_the_other_ranks_only_on_a_clean_exit_and_always_leaves_the_group(raised, monkeypatch):
+    """A one-rank gloo job in this process: leaving it cleanly passes a barrier (the other ranks may still be
+    writing) and destroys the group; leaving it by an exception destroys it without the barrier, which
+    ranks that never reach it would hang in."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    for k, v in dict(RANK="0", WORLD_SIZE="1", LOCAL_RANK="0", MASTER_ADDR="127.0.0.1",
+                     MASTER_PORT=str(port)).items():
+        monkeypatch.setenv(k, v)
+    barriers, barrier = [], torch.distributed.barrier
+    monkeypatch.setattr(torch.distributed, "barrier", lambda *a, **kw: barriers.append(1) or barrier(*a, **kw))
+    with pytest.raises(RuntimeError, match="a rank failed") if raised else contextlib.nullcontext():
+        with distributed.joined("cpu") as d:
+            assert torch.distributed.is_initialized() and (d.rank, d.world) == (0, 1)
+            if raised:
+                raise RuntimeError("a rank failed")
+    assert not torch.distributed.is_initialized()
+    assert barriers == ([] if raised else [1])
 
 
 def test_a_global_batch_that_the_ranks_cannot_share_is_refused(under_torchrun, capsys):
